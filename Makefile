@@ -1,0 +1,53 @@
+# FITE avatar service: one entry point for install, tests, benchmarks and the demo.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+STAMP := $(VENV)/.installed
+export PYOPENGL_PLATFORM := osmesa
+
+.PHONY: install system-deps test test-quick bench demo lint format clean
+
+install: $(STAMP)
+
+# Debian packages the project needs at run time (OSMesa for off-screen float rendering).
+system-deps:
+	@if ! ldconfig -p | grep -q 'libOSMesa\.so'; then \
+	  echo "installing libosmesa6 (apt-get)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends libosmesa6; \
+	fi
+
+# torch==2.13.0 first: it resolves to the local CPU build (an unpinned torch pulls CUDA).
+# pyrender 0.1.45 pins PyOpenGL 3.1.0, which lacks OSMesaCreateContextAttribs: install
+# pyrender, then PyOpenGL 3.1.10 over it.
+$(STAMP): pyproject.toml | system-deps
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install -q torch==2.13.0
+	$(PIP) install -q -e '.[dev]'
+	$(PIP) install -q pyrender==0.1.45
+	$(PIP) install -q PyOpenGL==3.1.10
+	touch $(STAMP)
+
+test: install
+	$(PY) -m pytest -q
+
+test-quick: install
+	$(PY) -m pytest -q -m "not slow"
+
+bench: install
+	$(PY) -m bench
+
+demo: install
+	$(PY) -m fite_core.cli.main synth out/demo --outfits tight,skirt,dress --frames 24 --seed 0
+
+lint: install
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+format: install
+	$(VENV)/bin/ruff check --fix .
+	$(VENV)/bin/ruff format .
+
+clean:
+	rm -rf $(VENV) out .pytest_cache .ruff_cache

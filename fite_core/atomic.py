@@ -1,0 +1,51 @@
+"""Atomic artefact writes: write to a temporary file beside the target, then rename.
+
+A reader never sees a half-written artefact, and a failed or cancelled write leaves nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+
+@contextlib.contextmanager
+def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
+    """Yield a temporary path beside ``target``; on success it is renamed onto ``target``.
+
+    The temporary name keeps the target's suffix, so writers that pick a format from the
+    suffix (``np.savez`` appends ``.npz`` otherwise) behave.
+    """
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=f".tmp{target.suffix}", dir=target.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        yield tmp
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise
+
+
+@contextlib.contextmanager
+def atomic_open(target: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[Any]]:
+    """Open a temporary file for writing; it replaces ``target`` only if the block succeeds."""
+    with atomic_path(target) as tmp, open(tmp, mode) as fh:
+        yield fh
+
+
+def save_npz_atomic(target: str | os.PathLike[str], compressed: bool = False, **arrays: Any) -> Path:
+    """Save arrays as an ``.npz`` file atomically and return its path."""
+    target = Path(target)
+    with atomic_open(target, "wb") as fh:
+        (np.savez_compressed if compressed else np.savez)(fh, **arrays)
+    return target

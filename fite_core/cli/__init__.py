@@ -1,0 +1,1 @@
+"""The ``fite`` command line: thin typed wrappers around the library (printing is allowed here)."""

@@ -1,0 +1,27 @@
+"""Entry point of the ``fite`` command."""
+
+from __future__ import annotations
+
+import logging
+
+import typer
+
+from fite_core.cli import body_cmd
+
+app = typer.Typer(
+    name="fite",
+    help="FITE avatars from clothed scans: body models, data, skinning, templates, avatars.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+app.add_typer(body_cmd.app, name="body")
+# Sub-commands register below, one line each.
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    app()
+
+
+if __name__ == "__main__":
+    main()
