@@ -9,6 +9,7 @@ files contain (numpy arrays, scipy sparse matrices, chumpy arrays as plain data)
 
 from __future__ import annotations
 
+import _compat_pickle
 import io
 import pickle
 import zipfile
@@ -164,6 +165,10 @@ def _sparse(kind: str) -> Any:
 _ALLOWED: dict[tuple[str, str], Any] = {
     ("copyreg", "_reconstructor"): lambda: __import__("copyreg")._reconstructor,
     ("builtins", "object"): lambda: object,
+    ("builtins", "set"): lambda: set,
+    ("builtins", "frozenset"): lambda: frozenset,
+    # protocol-2 pickles written by Python 3 encode bytes with _codecs.encode(str, "latin1")
+    ("_codecs", "encode"): lambda: __import__("_codecs").encode,
     ("numpy", "ndarray"): lambda: np.ndarray,
     ("numpy", "dtype"): lambda: np.dtype,
     ("numpy.core.multiarray", "_reconstruct"): _numpy_reconstruct,
@@ -178,6 +183,9 @@ for _mod in ("scipy.sparse.csc", "scipy.sparse._csc", "scipy.sparse.csr", "scipy
 
 class _SMPLUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str) -> Any:
+        # Python 2 pickles (the official files) name modules the Python 2 way.
+        module, name = _compat_pickle.NAME_MAPPING.get((module, name), (module, name))
+        module = _compat_pickle.IMPORT_MAPPING.get(module, module)
         if module.split(".")[0] == "chumpy":
             return _ChumpyArray
         factory = _ALLOWED.get((module, name))

@@ -1,0 +1,5 @@
+"""Test-wide settings."""
+
+import os
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
