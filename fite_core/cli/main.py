@@ -6,7 +6,7 @@ import logging
 
 import typer
 
-from fite_core.cli import body_cmd
+from fite_core.cli import body_cmd, data_cmd
 
 app = typer.Typer(
     name="fite",
@@ -15,6 +15,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.add_typer(body_cmd.app, name="body")
+app.add_typer(data_cmd.app, name="data")
 # Sub-commands register below, one line each.
 
 

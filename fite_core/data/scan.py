@@ -3,18 +3,33 @@
 Keys: ``pose`` (72), ``transl`` (3), ``scan_v`` (V x 3), ``scan_f`` (F x 3, a closed mesh),
 ``scan_pc`` (N x 3 surface samples), ``scan_n`` (N x 3 unit normals). Dimension legend:
 V vertices, F faces, N sampled points.
+
+Scans are also built from a PLY/OBJ mesh plus a fit (:func:`load_scan_from_mesh`), sampling
+``scan_pc``/``scan_n`` with :func:`fite_core.data.sampling.sample_surface`.
 """
 
 from __future__ import annotations
 
-import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 from jaxtyping import Float, Int
 
 from fite_core.atomic import save_npz_atomic
+from fite_core.data.fit import Fit, load_fit
+from fite_core.data.mesh_io import load_mesh
+from fite_core.data.npz import read_npz
+from fite_core.data.sampling import NormalMode, sample_surface
+from fite_core.data.validate import (
+    MeshCheckConfig,
+    check_normals,
+    check_points_near_mesh,
+    check_pose,
+    check_transl,
+    check_vectors,
+    validate_mesh,
+)
 from fite_core.errors import InvalidInputError, ShapeError
 
 SCAN_KEYS = ("pose", "transl", "scan_v", "scan_f", "scan_pc", "scan_n")
@@ -32,6 +47,7 @@ class Scan:
         faces: scan mesh triangles (``scan_f``).
         points: uniform surface samples (``scan_pc``).
         normals: unit normals at ``points`` (``scan_n``).
+        repairs: what the loader repaired in the mesh, in words (not saved; empty when nothing was).
     """
 
     pose: Float[np.ndarray, " 72"]
@@ -40,6 +56,7 @@ class Scan:
     faces: Int[np.ndarray, "F 3"]
     points: Float[np.ndarray, "N 3"]
     normals: Float[np.ndarray, "N 3"]
+    repairs: tuple[str, ...] = ()
 
     def to_npz_dict(self) -> dict[str, np.ndarray]:
         return {
@@ -57,39 +74,75 @@ def save_scan(path: str | Path, scan: Scan) -> Path:
     return save_npz_atomic(path, **scan.to_npz_dict())
 
 
-def load_scan(path: str | Path) -> Scan:
-    """Read a scan npz (no pickles) and check shapes; raises :class:`InvalidInputError`."""
-    path = Path(path)
+def load_scan(path: str | Path, config: MeshCheckConfig | None = None) -> Scan:
+    """Read a scan npz (never unpickling) and validate it; raises one :class:`InvalidInputError`.
+
+    Checks: every key present, numbers finite, pose 72 values (radians), transl 3 (metres), the mesh
+    (indices in range, not degenerate, a person's size in metres, closed: repaired when that
+    provably closes it, see :attr:`Scan.repairs`), unit normals, one normal per point, points on
+    the mesh (same units). ``config`` relaxes the mesh checks (default: :class:`MeshCheckConfig`).
+    """
     src = str(path)
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as err:
-        raise InvalidInputError(f"cannot read as npz ({err})", _ACCEPTED, source=src) from None
+    arrays = read_npz(path, _ACCEPTED, src).arrays
     missing = [k for k in SCAN_KEYS if k not in arrays]
     if missing:
-        raise InvalidInputError(f"missing keys {missing}", _ACCEPTED, source=src)
-    pose = arrays["pose"].reshape(-1)
-    if pose.shape != (72,):
-        raise ShapeError(f"pose has {pose.size} values", "72 axis-angle values (24 joints x 3)", source=src)
-    transl = arrays["transl"].reshape(-1)
-    if transl.shape != (3,):
-        raise ShapeError(f"transl has {transl.size} values", "3 values (metres)", source=src)
-    for key in ("scan_v", "scan_f", "scan_pc", "scan_n"):
-        a = arrays[key]
-        if a.ndim != 2 or a.shape[1] != 3:
-            raise ShapeError(f"{key} has shape {a.shape}", f"{key} of shape K x 3", source=src)
-    if arrays["scan_pc"].shape != arrays["scan_n"].shape:
-        raise ShapeError(
-            f"scan_pc {arrays['scan_pc'].shape} and scan_n {arrays['scan_n'].shape} differ",
-            "one normal per point",
-            source=src,
-        )
+        raise InvalidInputError(f"missing keys {missing} (keys: {sorted(arrays)[:12]})", _ACCEPTED, source=src)
+    pose = check_pose(arrays["pose"], src)
+    transl = check_transl(arrays["transl"], src)
+    mesh = validate_mesh(arrays["scan_v"], arrays["scan_f"], src, config)
+    points = check_vectors("scan_pc", arrays["scan_pc"], src)
+    normals = check_vectors("scan_n", arrays["scan_n"], src)
+    if points.shape != normals.shape:
+        raise ShapeError(f"scan_pc {points.shape} and scan_n {normals.shape} differ", "one normal per point", src)
+    check_normals(normals, src, "scan_n normals")
+    check_points_near_mesh(points, mesh.vertices, src, "scan_pc points")
     return Scan(
-        pose=pose.astype(np.float64),
-        transl=transl.astype(np.float64),
-        vertices=arrays["scan_v"].astype(np.float64),
-        faces=arrays["scan_f"].astype(np.int64),
-        points=arrays["scan_pc"].astype(np.float64),
-        normals=arrays["scan_n"].astype(np.float64),
+        pose=pose,
+        transl=transl,
+        vertices=mesh.vertices,
+        faces=mesh.faces,
+        points=points,
+        normals=normals,
+        repairs=mesh.repairs,
     )
+
+
+def scan_from_mesh(
+    vertices: Float[np.ndarray, "V 3"],
+    faces: Int[np.ndarray, "F 3"],
+    fit: Fit,
+    num_points: int,
+    seed: int = 0,
+    normals: NormalMode = "face",
+    config: MeshCheckConfig | None = None,
+    source: str | None = None,
+) -> Scan:
+    """A :class:`Scan` from an in-memory mesh and fit: the mesh is validated (and repaired when that
+    provably closes it), then ``num_points`` surface samples with unit normals are drawn (seeded)."""
+    mesh = validate_mesh(vertices, faces, source, config)
+    samples = sample_surface(mesh.vertices, mesh.faces, num_points, seed=seed, normals=normals)
+    return Scan(
+        pose=fit.pose,
+        transl=fit.transl,
+        vertices=mesh.vertices,
+        faces=mesh.faces,
+        points=samples.points,
+        normals=samples.normals,
+        repairs=mesh.repairs,
+    )
+
+
+def load_scan_from_mesh(
+    mesh_path: str | Path,
+    fit_path: str | Path,
+    num_points: int,
+    seed: int = 0,
+    normals: NormalMode = "face",
+    config: MeshCheckConfig | None = None,
+) -> Scan:
+    """A :class:`Scan` from a PLY/OBJ mesh file and a fit file (JSON or npz), sampled as
+    :func:`scan_from_mesh` does."""
+    mesh = load_mesh(mesh_path, config)
+    fit = load_fit(fit_path)
+    scan = scan_from_mesh(mesh.vertices, mesh.faces, fit, num_points, seed, normals, config, str(mesh_path))
+    return replace(scan, repairs=mesh.repairs + scan.repairs)
