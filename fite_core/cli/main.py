@@ -6,7 +6,7 @@ import logging
 
 import typer
 
-from fite_core.cli import body_cmd, data_cmd
+from fite_core.cli import body_cmd, data_cmd, synth_cmd
 
 app = typer.Typer(
     name="fite",
@@ -17,6 +17,7 @@ app = typer.Typer(
 app.add_typer(body_cmd.app, name="body")
 app.add_typer(data_cmd.app, name="data")
 # Sub-commands register below, one line each.
+app.command("synth")(synth_cmd.synth)
 
 
 def main() -> None:

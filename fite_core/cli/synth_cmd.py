@@ -1,0 +1,80 @@
+"""``fite synth``: build a synthetic clothed-people data set with known canonical geometry."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from fite_core.cli.common import library_errors, print_json, progress_bar
+
+
+def synth(
+    out: Annotated[Path, typer.Argument(help="output folder (one sub-folder per outfit)")],
+    outfits: Annotated[
+        str, typer.Option("--outfits", help="comma-separated outfits out of tight, skirt, dress")
+    ] = "tight,skirt,dress",
+    frames: Annotated[
+        int, typer.Option("--frames", help="frames spread over the motion (>= 2; even: train, odd: test)")
+    ] = 24,
+    seed: Annotated[int, typer.Option("--seed", help="seed of the pose noise and the surface samples")] = 0,
+    body: Annotated[
+        str, typer.Option("--body", help="'default' (built-in body) or a .npz/.pkl body model")
+    ] = "default",
+    preset: Annotated[
+        str, typer.Option("--preset", help="generator settings: 'default' or 'test' (small)")
+    ] = "default",
+    points: Annotated[int | None, typer.Option("--points", help="surface samples per scan (default: preset's)")] = None,
+    resolution: Annotated[
+        int | None, typer.Option("--resolution", help="marching-cubes cells along the longest side (default: preset's)")
+    ] = None,
+    motion: Annotated[
+        Path | None, typer.Option("--motion", help="motion npz (poses T x 72, trans T x 3); default: built-in dance")
+    ] = None,
+    show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show a progress bar")] = True,
+    as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
+) -> None:
+    """Build outfits (tight, skirt, dress) on a body, pose them by a real motion and write FITE scans.
+
+    Writes OUT/<outfit>/train/*.npz, test/*.npz, gt_canonical.ply, body.npz and manifest.json.
+    """
+    from fite_core.data.synthetic import SynthConfig, generate
+
+    overrides: dict[str, object] = {}
+    if points is not None:
+        overrides["points_per_scan"] = points
+    if resolution is not None:
+        overrides["resolution"] = resolution
+    if motion is not None:
+        overrides["motion"] = str(motion)
+    with library_errors():
+        config = SynthConfig.from_preset(preset, **overrides)
+        with progress_bar(show_progress and not as_json) as progress:
+            result = generate(out, outfits, frames=frames, seed=seed, body=body, config=config, progress=progress)
+    summary = {
+        "out": str(result.out_dir),
+        "config": dataclasses.asdict(config),
+        "seed": seed,
+        "motion_frames": list(result.motion_frames),
+        "outfits": [
+            {
+                "name": o.name,
+                "train": len(o.train_files),
+                "test": len(o.test_files),
+                "canonical_vertices": o.canonical_vertices,
+                "canonical_faces": o.canonical_faces,
+                "directory": str(o.directory),
+            }
+            for o in result.outfits
+        ],
+    }
+    if as_json:
+        print_json(summary)
+        return
+    for o in summary["outfits"]:  # type: ignore[union-attr]
+        typer.echo(
+            f"{o['name']:>6}: {o['train']} train + {o['test']} test scans, canonical mesh "
+            f"{o['canonical_vertices']} vertices / {o['canonical_faces']} faces -> {o['directory']}"
+        )

@@ -1,0 +1,65 @@
+"""Byte-reproducible artefact writers for the synthetic data set (atomic, like every artefact).
+
+``numpy.savez`` stamps each zip member with the current time, so two identical runs would give
+different bytes. These writers produce the same npz layout (one ``.npy`` member per key, readable
+by ``numpy.load`` and :func:`fite_core.data.scan.load_scan`) with a fixed timestamp, and JSON with
+sorted keys.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fite_core.atomic import atomic_open
+from fite_core.data.scan import Scan
+
+# The earliest date a zip archive can store: used for every member so the bytes never depend on time.
+ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
+JSON_INDENT = 2
+
+
+def write_npz_reproducible(path: str | Path, arrays: dict[str, np.ndarray], compress: bool = False) -> Path:
+    """Write arrays as an npz whose bytes depend only on the arrays (atomically)."""
+    path = Path(path)
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    with atomic_open(path, "wb") as fh, zipfile.ZipFile(fh, mode="w", compression=method, allowZip64=True) as zf:
+        for key in arrays:
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=ZIP_EPOCH)
+            info.compress_type = method
+            info.external_attr = 0o600 << 16
+            with zf.open(info, "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.ascontiguousarray(arrays[key]), allow_pickle=False)
+    return path
+
+
+def write_scan(path: str | Path, scan: Scan) -> Path:
+    """A FITE scan npz (the keys of :func:`fite_core.data.scan.save_scan`), byte-reproducible."""
+    return write_npz_reproducible(path, scan.to_npz_dict())
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _plain(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def write_json(path: str | Path, obj: Any) -> Path:
+    """Write JSON (sorted keys, numpy values made plain) atomically."""
+    path = Path(path)
+    text = json.dumps(_plain(obj), indent=JSON_INDENT, sort_keys=True) + "\n"
+    with atomic_open(path, "w") as fh:
+        fh.write(text)
+    return path

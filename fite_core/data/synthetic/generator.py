@@ -1,0 +1,318 @@
+"""The synthetic clothed-people generator: canonical clothed meshes with known geometry, posed by
+a real motion, written as a FITE data set.
+
+Output, per outfit, under ``OUT/<outfit>/``::
+
+    train/frame_0000.npz, frame_0002.npz, ...   FITE scan npz files (even frames)
+    test/frame_0001.npz, frame_0003.npz, ...    (odd frames: they lie between training frames)
+    gt_canonical.ply                            the canonical clothed mesh (canonical pose)
+    body.npz                                    the minimal body (BodyModel.save layout)
+    manifest.json                               outfit, seed, frames, split, parameters, body
+
+Every file is written atomically and its bytes depend only on the inputs (seed, outfits, frames,
+body, config): every random number comes from a generator seeded by the seed, nothing depends on
+time. The manifest is written last: an outfit folder with a manifest is complete.
+
+Dimension legend: N frames, M garment vertices, J joints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fite_core.body import BodyModel, load_body
+from fite_core.data.mesh_io import save_mesh_ply
+from fite_core.data.sampling import sample_surface
+from fite_core.data.scan import Scan
+from fite_core.data.synthetic.canonical_body import CanonicalBody, pose_canonical
+from fite_core.data.synthetic.files import write_json, write_npz_reproducible, write_scan
+from fite_core.data.synthetic.garment import (
+    CanonicalOutfit,
+    ShapeGrid,
+    build_canonical_outfit,
+    pose_outfit,
+    prepare_grid,
+)
+from fite_core.data.synthetic.outfits import OUTFIT_NAMES, OUTFITS, Outfit, resolve_outfits
+from fite_core.data.synthetic.poses import FramePoses, choose_poses, load_motion
+from fite_core.errors import InvalidInputError, ResourceLimitError
+from fite_core.progress import NULL_PROGRESS, Progress
+
+log = logging.getLogger(__name__)
+
+MANIFEST_FORMAT = "fite-synth/1"
+FRAME_NAME = "frame_{:04d}.npz"
+# Independent random streams derived from the seed (numpy SeedSequence spawn keys).
+POSE_STREAM = 0
+SAMPLE_STREAM = 1
+SPLITS = ("train", "test")  # frame k goes to SPLITS[k % 2]
+MIN_RESOLUTION = 16
+# Above this the grid (about resolution^3 / 4 samples of 3 float64 and their distances) needs GBs.
+MAX_RESOLUTION = 384
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Settings of the generator.
+
+    Attributes:
+        preset: the preset these settings started from.
+        resolution: marching-cubes cells along the longest side of the clothed bounding box.
+        points_per_scan: uniform surface samples (scan_pc / scan_n) in every scan.
+        pose_noise_rad: standard deviation of the gaussian noise added to joint angles 1..23.
+        canonical_hip_deg: the canonical pose's hip spread (FITE uses 15 degrees).
+        motion: motion npz (poses, trans) the frames are taken from; ``None``: the built-in dance.
+    """
+
+    preset: str = "default"
+    resolution: int = 144
+    points_per_scan: int = 20_000
+    pose_noise_rad: float = 0.03
+    canonical_hip_deg: float = 15.0
+    motion: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.resolution > MAX_RESOLUTION:
+            raise ResourceLimitError(f"resolution = {self.resolution}", f"at most {MAX_RESOLUTION} cells")
+        if self.resolution < MIN_RESOLUTION:
+            raise InvalidInputError(f"resolution = {self.resolution}", f"at least {MIN_RESOLUTION} cells")
+        if self.points_per_scan < 1:
+            raise InvalidInputError(f"points_per_scan = {self.points_per_scan}", "at least 1 point per scan")
+        if self.pose_noise_rad < 0:
+            raise InvalidInputError(f"pose_noise_rad = {self.pose_noise_rad}", "a non-negative angle in radians")
+
+    @classmethod
+    def from_preset(cls, name: str, **overrides: object) -> SynthConfig:
+        """A named preset (see :data:`SYNTH_PRESETS`), with fields overridden by keyword."""
+        if name not in SYNTH_PRESETS:
+            raise InvalidInputError(f"unknown synth preset {name!r}", f"one of {', '.join(SYNTH_PRESETS)}")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        bad = sorted(set(overrides) - fields)
+        if bad:
+            raise InvalidInputError(f"unknown SynthConfig fields {bad}", f"fields {sorted(fields)}")
+        return dataclasses.replace(SYNTH_PRESETS[name], **overrides)  # type: ignore[arg-type]
+
+
+SYNTH_PRESETS: dict[str, SynthConfig] = {
+    # The data set of the issue: ~35-60k faces per canonical mesh, 20k samples per scan.
+    "default": SynthConfig(preset="default"),
+    # Small and fast, for tests: ~5-10k faces, 2k samples.
+    "test": SynthConfig(preset="test", resolution=72, points_per_scan=2000),
+}
+
+
+@dataclass(frozen=True)
+class OutfitResult:
+    """What was written for one outfit."""
+
+    name: str
+    directory: Path
+    train_files: tuple[Path, ...]
+    test_files: tuple[Path, ...]
+    canonical_vertices: int
+    canonical_faces: int
+
+
+@dataclass(frozen=True)
+class SynthResult:
+    """What :func:`generate` wrote."""
+
+    out_dir: Path
+    outfits: tuple[OutfitResult, ...]
+    motion_frames: tuple[int, ...]
+
+
+def _resolve_config(config: SynthConfig | str) -> SynthConfig:
+    return SynthConfig.from_preset(config) if isinstance(config, str) else config
+
+
+def _check_seed(seed: int) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise InvalidInputError(f"seed = {seed!r}", "a non-negative integer")
+    return int(seed)
+
+
+def _sample_seed(seed: int, outfit: str, frame: int) -> int:
+    seq = np.random.SeedSequence([seed, SAMPLE_STREAM, OUTFIT_NAMES.index(outfit), frame])
+    return int(seq.generate_state(1)[0])
+
+
+def frame_scan(
+    co: CanonicalOutfit, canon: CanonicalBody, poses: FramePoses, k: int, config: SynthConfig, seed: int
+) -> Scan:
+    """The posed scan of frame ``k`` (mesh and uniform samples with unit normals)."""
+    posed = pose_outfit(co, canon, poses.poses[k], poses.transl[k])
+    samples = sample_surface(posed, co.faces, config.points_per_scan, seed=_sample_seed(seed, co.outfit.name, k))
+    return Scan(
+        pose=poses.poses[k],
+        transl=poses.transl[k],
+        vertices=posed,
+        faces=co.faces,
+        points=samples.points,
+        normals=samples.normals,
+    )
+
+
+def _manifest(
+    co: CanonicalOutfit,
+    canon: CanonicalBody,
+    poses: FramePoses,
+    files: list[str],
+    config: SynthConfig,
+    seed: int,
+    motion_name: str,
+) -> dict[str, object]:
+    body = canon.body
+    skirt = None
+    if co.skirt is not None:
+        loft = co.skirt.loft
+        skirt = {
+            "region": dataclasses.asdict(co.skirt.region),
+            "loft_heights": loft.heights,
+            "loft_centres": loft.centres,
+            "loft_semi_axes": loft.semi_axes,
+        }
+    frames = [
+        {"index": k, "motion_frame": int(poses.motion_frames[k]), "split": SPLITS[k % 2], "file": files[k]}
+        for k in range(len(files))
+    ]
+    return {
+        "format": MANIFEST_FORMAT,
+        "outfit": co.outfit.name,
+        "seed": seed,
+        "config": dataclasses.asdict(config),
+        "parameters": dataclasses.asdict(co.outfit),
+        "fitted_skirt": skirt,
+        "body": {
+            "name": body.name,
+            "fingerprint": body.fingerprint(),
+            "vertices": body.num_vertices,
+            "faces": int(body.faces.shape[0]),
+            "file": "body.npz",
+        },
+        "canonical_pose": canon.pose,
+        "canonical_mesh": {
+            "file": "gt_canonical.ply",
+            "vertices": int(co.vertices.shape[0]),
+            "faces": int(co.faces.shape[0]),
+            "volume_m3": co.mesh.volume,
+            "dropped_components": co.mesh.dropped_components,
+        },
+        "motion": {"name": motion_name, "frames_used": [int(i) for i in poses.motion_frames]},
+        "points_per_scan": config.points_per_scan,
+        "split": {
+            "rule": "frame k: even k -> train, odd k -> test",
+            "train": [f["file"] for f in frames if f["split"] == "train"],
+            "test": [f["file"] for f in frames if f["split"] == "test"],
+        },
+        "frames": frames,
+    }
+
+
+def _remove_stale(directory: Path, keep: set[str]) -> None:
+    """Delete frame files of an earlier, longer run so a folder holds exactly this run's frames."""
+    for split in SPLITS:
+        for path in sorted((directory / split).glob("frame_*.npz")):
+            if f"{split}/{path.name}" not in keep:
+                path.unlink()
+
+
+def write_outfit(
+    out_dir: Path,
+    co: CanonicalOutfit,
+    canon: CanonicalBody,
+    poses: FramePoses,
+    config: SynthConfig,
+    seed: int,
+    motion_name: str,
+    progress: Progress = NULL_PROGRESS,
+) -> OutfitResult:
+    """Write one outfit's data set (frames, canonical mesh, body, manifest) under ``out_dir``."""
+    directory = out_dir / co.outfit.name
+    save_mesh_ply(directory / "gt_canonical.ply", co.vertices, co.faces)
+    write_npz_reproducible(directory / "body.npz", canon.body.to_npz_dict(), compress=True)
+    frames = poses.poses.shape[0]
+    files: list[str] = []
+    stage = f"synth.{co.outfit.name}.frames"
+    for k in range(frames):
+        progress.check_cancelled()
+        rel = f"{SPLITS[k % 2]}/{FRAME_NAME.format(k)}"
+        write_scan(directory / rel, frame_scan(co, canon, poses, k, config, seed))
+        files.append(rel)
+        progress.update(stage, k + 1, frames)
+    _remove_stale(directory, set(files))
+    write_json(directory / "manifest.json", _manifest(co, canon, poses, files, config, seed, motion_name))
+    return OutfitResult(
+        name=co.outfit.name,
+        directory=directory,
+        train_files=tuple(directory / f for f in files if f.startswith("train/")),
+        test_files=tuple(directory / f for f in files if f.startswith("test/")),
+        canonical_vertices=int(co.vertices.shape[0]),
+        canonical_faces=int(co.faces.shape[0]),
+    )
+
+
+def canonical_outfits(
+    body: BodyModel,
+    outfits: tuple[Outfit, ...],
+    config: SynthConfig,
+    progress: Progress = NULL_PROGRESS,
+) -> tuple[CanonicalBody, ShapeGrid, tuple[CanonicalOutfit, ...]]:
+    """The canonical body, its shape grid and the canonical clothed meshes of ``outfits``.
+
+    The grid covers every built-in outfit (not only those asked for), so an outfit's canonical
+    mesh does not depend on which other outfits are built with it.
+    """
+    canon = pose_canonical(body, config.canonical_hip_deg)
+    progress.update("synth.body_sdf", 0, 1)
+    shape_grid = prepare_grid(canon, tuple(OUTFITS.values()), config.resolution)
+    progress.update("synth.body_sdf", 1, 1)
+    built = []
+    for i, outfit in enumerate(outfits):
+        progress.check_cancelled()
+        built.append(build_canonical_outfit(canon, shape_grid, outfit))
+        progress.update("synth.canonical", i + 1, len(outfits))
+    return canon, shape_grid, tuple(built)
+
+
+def generate(
+    out_dir: str | Path,
+    outfits: str | tuple[str, ...] | list[str] = OUTFIT_NAMES,
+    frames: int = 24,
+    seed: int = 0,
+    body: str | Path | BodyModel = "default",
+    config: SynthConfig | str = "default",
+    progress: Progress = NULL_PROGRESS,
+) -> SynthResult:
+    """Build the synthetic data set (see the module docstring).
+
+    Args:
+        out_dir: output folder (created; one sub-folder per outfit).
+        outfits: outfit names (comma-separated or a sequence) out of :data:`OUTFIT_NAMES`.
+        frames: number of frames (>= 2), spread over the motion; even ones train, odd ones test.
+        seed: the seed of every random choice (pose noise, surface samples).
+        body: ``"default"`` (the built-in body), a body model file, or a :class:`BodyModel`.
+        config: a :class:`SynthConfig` or a preset name (``"default"``, ``"test"``).
+        progress: progress and cancellation.
+    """
+    cfg = _resolve_config(config)
+    chosen = resolve_outfits(outfits)
+    seed = _check_seed(seed)
+    motion = load_motion(cfg.motion)
+    if isinstance(frames, bool) or not isinstance(frames, int | np.integer):
+        raise InvalidInputError(f"frames = {frames!r}", "an integer number of frames (at least 2)")
+    rng = np.random.default_rng(np.random.SeedSequence([seed, POSE_STREAM]))
+    poses = choose_poses(motion, int(frames), cfg.pose_noise_rad, rng)
+    model = body if isinstance(body, BodyModel) else load_body(body)
+    canon, _, built = canonical_outfits(model, chosen, cfg, progress)
+    out = Path(out_dir)
+    results = []
+    for co in built:
+        log.info("outfit %s: %d vertices, %d faces", co.outfit.name, co.vertices.shape[0], co.faces.shape[0])
+        results.append(write_outfit(out, co, canon, poses, cfg, seed, motion.name, progress))
+    return SynthResult(out_dir=out, outfits=tuple(results), motion_frames=tuple(int(i) for i in poses.motion_frames))

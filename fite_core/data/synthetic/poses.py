@@ -1,0 +1,93 @@
+"""Poses of the synthetic scans: frames spread over a real motion, with seeded perturbation.
+
+Dimension legend: T motion frames, N chosen frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from jaxtyping import Float, Int
+
+from fite_core.body import POSE_DIM
+from fite_core.data.npz import read_npz
+from fite_core.errors import InvalidInputError
+
+MIN_FRAMES = 2  # at least one training and one test frame
+MOTION_ACCEPTED = "an npz with poses (T x 72, Y-up SMPL axis-angle) and trans (T x 3, metres)"
+# Joint 0 is the global orientation: it is kept as captured; joints 1..23 are perturbed.
+FIRST_PERTURBED_JOINT = 1
+
+
+def default_motion_path() -> Path:
+    """The built-in real dance motion (127 frames, AIST++ annotations, CC BY 4.0)."""
+    return Path(str(resources.files("fite_core.data") / "assets" / "motions" / "dance_127f.npz"))
+
+
+@dataclass(frozen=True, eq=False)
+class Motion:
+    """A motion: SMPL poses and translations per frame."""
+
+    poses: Float[np.ndarray, "T 72"]
+    transl: Float[np.ndarray, "T 3"]
+    name: str
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.poses.shape[0])
+
+
+def load_motion(path: str | Path | None = None) -> Motion:
+    """Read a motion npz (``poses``, ``trans``); the built-in dance when ``path`` is ``None``."""
+    path = Path(path) if path is not None else default_motion_path()
+    contents = read_npz(path, MOTION_ACCEPTED, keys=("poses", "trans"))
+    if "poses" not in contents.arrays or "trans" not in contents.arrays:
+        raise InvalidInputError("missing poses or trans", MOTION_ACCEPTED, source=str(path))
+    poses = np.asarray(contents.arrays["poses"], np.float64)
+    transl = np.asarray(contents.arrays["trans"], np.float64)
+    if poses.ndim != 2 or poses.shape[1] != POSE_DIM or transl.shape != (poses.shape[0], 3):
+        raise InvalidInputError(f"poses {poses.shape}, trans {transl.shape}", MOTION_ACCEPTED, source=str(path))
+    if not (np.isfinite(poses).all() and np.isfinite(transl).all()):
+        raise InvalidInputError("poses or trans contain NaN or Inf", MOTION_ACCEPTED, source=str(path))
+    return Motion(poses=poses, transl=transl, name=path.name)
+
+
+def check_frame_count(frames: int, motion: Motion) -> None:
+    if not MIN_FRAMES <= frames <= motion.num_frames:
+        raise InvalidInputError(
+            f"frames = {frames}",
+            f"{MIN_FRAMES} to {motion.num_frames} frames (even frames train, odd frames test; "
+            f"at most the {motion.num_frames} frames of the motion {motion.name})",
+        )
+
+
+def spread_frames(num_frames: int, motion_frames: int) -> Int[np.ndarray, " N"]:
+    """``num_frames`` distinct motion frame indices spread evenly from the first to the last."""
+    return np.round(np.linspace(0, motion_frames - 1, num_frames)).astype(np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class FramePoses:
+    """The chosen frames: motion indices, perturbed poses and translations."""
+
+    motion_frames: Int[np.ndarray, " N"]
+    poses: Float[np.ndarray, "N 72"]
+    transl: Float[np.ndarray, "N 3"]
+
+
+def choose_poses(motion: Motion, frames: int, noise_rad: float, rng: np.random.Generator) -> FramePoses:
+    """Frames spread over ``motion``, joint angles of joints 1..23 perturbed by N(0, noise_rad²)."""
+    check_frame_count(frames, motion)
+    idx = spread_frames(frames, motion.num_frames)
+    poses = motion.poses[idx].copy()
+    noise = noise_rad * rng.standard_normal((frames, POSE_DIM - 3 * FIRST_PERTURBED_JOINT))
+    poses[:, 3 * FIRST_PERTURBED_JOINT :] += noise
+    # Scan files store float32: pose with exactly the values a reader will load.
+    return FramePoses(
+        motion_frames=idx,
+        poses=poses.astype(np.float32).astype(np.float64),
+        transl=motion.transl[idx].astype(np.float32).astype(np.float64),
+    )
