@@ -1,0 +1,266 @@
+"""Typed configuration of stage two's networks and losses, with named presets.
+
+:class:`AvatarNetConfig` holds the sizes of the pose encoder (one U-Net per view,
+:class:`UNetConfig`), the shape decoder D (:class:`DecoderConfig`), the template corrector C
+(:class:`CorrectorConfig`) and the per-outfit geometric features. :class:`LossConfig` holds the
+weights of paper Eq. 10-13 and the schedule of the normal term. Presets: ``paper`` (the
+reference's sizes: 256² maps, 7 down-sampling levels, ~2.6M parameters per U-Net, D 4 x 256) and
+``cpu`` (128² maps, a narrower U-Net and decoder, chosen by measuring forward + backward on 2 CPU
+cores: see ``bench/bench_avatar_nets.py``). All values are plain numbers, strings and tuples so a
+config round-trips through JSON (:meth:`AvatarNetConfig.to_dict` / :meth:`AvatarNetConfig.from_dict`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+from fite_core.errors import InvalidInputError
+
+NUM_VIEWS = 4
+BOTTLENECK_SIZE = 2  # the U-Net halves the maps until they are 2 x 2 (256² -> 7 levels, 128² -> 6)
+
+REFERENCE_RESIDUAL_SCALE = 0.01  # metres per unit of the residual head
+REFERENCE_CORRECTION_SCALE = 0.005  # metres per unit of the corrector's output
+REFERENCE_GEOM_INIT_STD = 0.01
+REFERENCE_EPOCHS = 401
+REFERENCE_NORMAL_START_EPOCH = 250
+
+
+def _positive(name: str, value: float, what: str = "a positive number") -> None:
+    if isinstance(value, bool) or not value > 0:
+        raise InvalidInputError(f"{name} = {value!r}", what)
+
+
+def _non_negative(name: str, value: float) -> None:
+    if isinstance(value, bool) or not value >= 0:
+        raise InvalidInputError(f"{name} = {value!r}", "a number >= 0")
+
+
+def _positive_widths(name: str, widths: tuple[int, ...], count: int | None = None) -> None:
+    if not widths or any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in widths):
+        raise InvalidInputError(f"{name} = {widths!r}", "a non-empty tuple of positive integers")
+    if count is not None and len(widths) != count:
+        raise InvalidInputError(f"{name} has {len(widths)} entries", f"{count} entries")
+
+
+def levels_for_resolution(resolution: int) -> int:
+    """Down-sampling levels that bring a ``resolution``² map to 2 x 2 (256 -> 7, 128 -> 6)."""
+    levels = math.log2(resolution / BOTTLENECK_SIZE)
+    if resolution < 2 * BOTTLENECK_SIZE or levels != int(levels):
+        raise InvalidInputError(f"position-map resolution {resolution}", "a power of two >= 4")
+    return int(levels)
+
+
+@dataclass(frozen=True)
+class UNetConfig:
+    """One U-Net per view: position map (3 channels) -> feature map (``out_channels``) of the same size.
+
+    Attributes:
+        resolution: map size H = W in pixels; the depth follows it (:func:`levels_for_resolution`).
+        widths: channels after each down-sampling level, one entry per level (shallow first).
+        out_channels: feature channels per view (C_pose = ``NUM_VIEWS`` x this).
+        leaky_slope: negative slope of the encoder's LeakyReLU.
+    """
+
+    resolution: int = 256
+    widths: tuple[int, ...] = (32, 64, 128, 128, 128, 128, 160)
+    out_channels: int = 16
+    leaky_slope: float = 0.2
+
+    def __post_init__(self) -> None:
+        _positive_widths("unet.widths", self.widths, levels_for_resolution(self.resolution))
+        _positive("unet.out_channels", self.out_channels)
+        _non_negative("unet.leaky_slope", self.leaky_slope)
+
+    @property
+    def levels(self) -> int:
+        return levels_for_resolution(self.resolution)
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    """Shape decoder D: per-point MLP on [pose feature, g_k, canonical xyz].
+
+    Attributes:
+        trunk_widths: widths of the layers before the skip (the paper: 4 x 256).
+        head_widths: hidden widths of each head (residual, normal); each ends with a 3-wide layer.
+            The first head layer takes ``[trunk output, decoder input]`` (the skip).
+        softplus_beta: sharpness of the Softplus activations (after BatchNorm).
+    """
+
+    trunk_widths: tuple[int, ...] = (256, 256, 256, 256)
+    head_widths: tuple[int, ...] = (256, 256)
+    softplus_beta: float = 1.0
+
+    def __post_init__(self) -> None:
+        _positive_widths("decoder.trunk_widths", self.trunk_widths)
+        _positive_widths("decoder.head_widths", self.head_widths)
+        _positive("decoder.softplus_beta", self.softplus_beta)
+
+
+@dataclass(frozen=True)
+class CorrectorConfig:
+    """Template corrector C: MLP on g_k only -> 3D correction (x ``scale``) added before LBS.
+
+    Attributes:
+        hidden_widths: hidden layers (the paper: 3 x 64, plus the 3-wide output layer = 4 layers).
+        scale: metres per unit of output (the reference: 0.005).
+        softplus_beta: sharpness of the Softplus activations.
+    """
+
+    hidden_widths: tuple[int, ...] = (64, 64, 64)
+    scale: float = REFERENCE_CORRECTION_SCALE
+    softplus_beta: float = 1.0
+
+    def __post_init__(self) -> None:
+        _positive_widths("corrector.hidden_widths", self.hidden_widths)
+        _positive("corrector.scale", self.scale, "a positive scale in metres")
+        _positive("corrector.softplus_beta", self.softplus_beta)
+
+
+_SECTIONS: dict[str, type] = {"unet": UNetConfig, "decoder": DecoderConfig, "corrector": CorrectorConfig}
+
+
+@dataclass(frozen=True)
+class AvatarNetConfig:
+    """Stage two's networks.
+
+    Attributes:
+        unet, decoder, corrector: the sections above.
+        num_views: views of the position maps (one U-Net each; the reference: 4).
+        geom_dim: C_geom, size of the per-point geometric feature g_k.
+        geom_init_std: g_k is initialised N(0, geom_init_std²).
+        residual_scale: metres per unit of the residual head (the reference: 0.01).
+        zero_init_outputs: zero the last layer of the residual head and of C, so that with g = 0
+            the avatar starts exactly at the LBS-posed template.
+        device: torch device of the parameters.
+    """
+
+    unet: UNetConfig = field(default_factory=UNetConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    corrector: CorrectorConfig = field(default_factory=CorrectorConfig)
+    num_views: int = NUM_VIEWS
+    geom_dim: int = 64
+    geom_init_std: float = REFERENCE_GEOM_INIT_STD
+    residual_scale: float = REFERENCE_RESIDUAL_SCALE
+    zero_init_outputs: bool = True
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        _positive("num_views", self.num_views)
+        _positive("geom_dim", self.geom_dim)
+        _non_negative("geom_init_std", self.geom_init_std)
+        _positive("residual_scale", self.residual_scale, "a positive scale in metres")
+
+    @property
+    def pose_dim(self) -> int:
+        """C_pose: concatenated pixel-aligned features of all views."""
+        return self.num_views * self.unet.out_channels
+
+    @property
+    def resolution(self) -> int:
+        return self.unet.resolution
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> AvatarNetConfig:
+        """A named preset (``paper`` | ``cpu``) with top-level fields replaced by keyword."""
+        if name not in AVATAR_NET_PRESETS:
+            raise InvalidInputError(f"unknown avatar network preset {name!r}", " | ".join(AVATAR_NET_PRESETS))
+        return replace(AVATAR_NET_PRESETS[name], **overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able values."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> AvatarNetConfig:
+        """Inverse of :meth:`to_dict`; unknown keys raise :class:`InvalidInputError`."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise InvalidInputError(f"unknown avatar network config keys {unknown}", ", ".join(sorted(known)))
+        kwargs: dict[str, Any] = {}
+        for key, value in d.items():
+            section = _SECTIONS.get(key)
+            if section is None:
+                kwargs[key] = value
+                continue
+            section_fields = {f.name for f in fields(section)}
+            bad = sorted(set(value) - section_fields)
+            if bad:
+                raise InvalidInputError(f"unknown {key} config keys {bad}", ", ".join(sorted(section_fields)))
+            kwargs[key] = section(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
+        return cls(**kwargs)
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights of paper Eq. 10-13 (the reference's values) and the schedule of the normal term.
+
+    Attributes:
+        point_to_plane: weight of the pred -> GT point-to-plane Chamfer term (squared, metres²).
+        point_to_point: weight of the GT -> pred point-to-point Chamfer term (squared, metres²).
+        normal: weight of the normal L1 term once it is switched on.
+        normal_warmup: weight of the normal term before it is switched on ("held at ~0").
+        normal_start_fraction: fraction of training after which the normal term gets ``normal``
+            (the reference: epoch 250 of 401).
+        residual: weight of the L2 regulariser of the residuals r_k (metres²).
+        correction: weight of the L2 regulariser of the template corrections c_k (metres²).
+        geom: weight of the L2 regulariser of the geometric features g_k.
+    """
+
+    point_to_plane: float = 1e4
+    point_to_point: float = 1e4
+    normal: float = 1.0
+    normal_warmup: float = 0.0
+    normal_start_fraction: float = REFERENCE_NORMAL_START_EPOCH / REFERENCE_EPOCHS
+    residual: float = 2e3
+    correction: float = 4e2
+    geom: float = 1.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            _non_negative(f.name, getattr(self, f.name))
+        if self.normal_start_fraction > 1:
+            raise InvalidInputError(f"normal_start_fraction = {self.normal_start_fraction}", "a fraction in [0, 1]")
+
+    def normal_weight_at(self, epoch: int, num_epochs: int) -> float:
+        """The normal term's weight in ``epoch`` (0-based) of ``num_epochs``.
+
+        ``normal`` from epoch ``round(normal_start_fraction x num_epochs)`` on (250 of 401 with the
+        reference's values), ``normal_warmup`` before.
+        """
+        if num_epochs < 1 or epoch < 0:
+            raise InvalidInputError(f"epoch {epoch} of {num_epochs}", "0 <= epoch and num_epochs >= 1")
+        return self.normal if epoch >= self.normal_start_epoch(num_epochs) else self.normal_warmup
+
+    def normal_start_epoch(self, num_epochs: int) -> int:
+        """First epoch with the full normal weight."""
+        return int(round(self.normal_start_fraction * num_epochs))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> LossConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise InvalidInputError(f"unknown loss config keys {unknown}", ", ".join(sorted(known)))
+        return cls(**d)
+
+
+# The cpu networks (128² maps, 6 levels), chosen by forward + backward time of 4 poses x 4 views on
+# 2 (loaded) cores: the full-resolution levels dominate the U-Net's cost, so the first widths are
+# small (8, 16) and the deep ones nearly free; ~0.34M parameters per U-Net. Figures:
+# bench/bench_avatar_nets.py (about 0.55 s per batch for the 4 U-Nets, 1.7 s for D at 10k points,
+# 1 thread).
+CPU_UNET = UNetConfig(resolution=128, widths=(8, 16, 32, 64, 64, 64), out_channels=16)
+CPU_DECODER = DecoderConfig(trunk_widths=(128, 128, 128, 128), head_widths=(128, 128))
+
+AVATAR_NET_PRESETS: dict[str, AvatarNetConfig] = {
+    "paper": AvatarNetConfig(),
+    "cpu": AvatarNetConfig(unet=CPU_UNET, decoder=CPU_DECODER),
+}
