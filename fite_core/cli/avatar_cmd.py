@@ -1,0 +1,163 @@
+"""``fite avatar train``, ``fite animate`` and ``fite fit-scan``: stage two from the command line.
+
+Every output is written atomically and only at the end, after all inputs were checked.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from fite_core.cli.common import fail, library_errors, print_json, progress_bar
+
+app = typer.Typer(help="Stage two: point avatars (training).", no_args_is_help=True)
+
+METHODS = ("fite", "lbs")
+
+
+@app.command("train")
+def train(
+    outfit_dirs: Annotated[list[Path], typer.Argument(help="outfit folders from `fite synth` (OUTFIT/train/*.npz)")],
+    out: Annotated[Path, typer.Option("--out", help="avatar file to write (.pt)")],
+    templates: Annotated[
+        list[Path] | None, typer.Option("--templates", help="one stage-one template .npz per outfit folder, in order")
+    ] = None,
+    preset: Annotated[str, typer.Option("--preset", help="training preset: cpu | paper")] = "cpu",
+    steps: Annotated[int | None, typer.Option("--steps", help="optimizer steps (default: the preset's)")] = None,
+    baseline: Annotated[
+        str | None, typer.Option("--baseline", help="'body': train on the bare minimal body (no templates needed)")
+    ] = None,
+    body: Annotated[
+        str | None, typer.Option("--body", help="body model (default: the first folder's body.npz, else built-in)")
+    ] = None,
+    checkpoint: Annotated[Path | None, typer.Option("--checkpoint", help="checkpoint file (default: OUT.ckpt)")] = None,
+    resume: Annotated[Path | None, typer.Option("--resume", help="resume from this checkpoint")] = None,
+    threads: Annotated[int | None, typer.Option("--threads", help="torch threads (default: the preset's)")] = None,
+    show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show a progress bar")] = True,
+    as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
+) -> None:
+    """Train stage two on several outfits of one subject at once and write one avatar file."""
+    from fite_core.avatar.baselines import train_body_baseline
+    from fite_core.avatar.train import AvatarTrainConfig, load_outfit_scans, train_avatar
+    from fite_core.body.loaders import load_body
+    from fite_core.template.artefact import load_template
+
+    templates = templates or []
+    if baseline not in (None, "body"):
+        fail(f"unknown baseline {baseline!r}; accepted: body")
+    if baseline is None and len(templates) != len(outfit_dirs):
+        fail(f"{len(outfit_dirs)} outfit folders but {len(templates)} templates; accepted: one --templates per folder")
+    overrides: dict[str, object] = {}
+    if steps is not None:
+        overrides["steps"] = steps
+    if threads is not None:
+        overrides["num_threads"] = threads
+    with library_errors():
+        config = AvatarTrainConfig.preset(preset, **overrides)
+        tpls = [load_template(t) for t in templates]
+        scans = [load_outfit_scans(d) for d in outfit_dirs]
+        if body is not None:
+            model = load_body(body)
+        elif scans[0].body_path is not None:
+            model = load_body(scans[0].body_path)
+        else:
+            model = load_body("default")
+        ckpt = checkpoint or out.with_suffix(out.suffix + ".ckpt")
+        with progress_bar(show_progress and not as_json) as progress:
+            if baseline == "body":
+                result = train_body_baseline(
+                    scans, config, model, progress=progress, checkpoint_path=ckpt, resume_from=resume
+                )
+            else:
+                result = train_avatar(scans, tpls, config, model, progress, checkpoint_path=ckpt, resume_from=resume)
+        result.avatar.save(out)
+    summary = {
+        "out": str(out),
+        "checkpoint": str(ckpt),
+        "outfits": result.avatar.outfit_names,
+        "steps": result.train.steps_done,
+        "final_loss": result.train.final_loss,
+        "seconds": result.train.seconds,
+        "baseline": baseline,
+    }
+    if as_json:
+        print_json(summary)
+    else:
+        typer.echo(f"avatar with outfits {', '.join(summary['outfits'])} written to {out} ({summary['steps']} steps)")
+
+
+def animate(
+    avatar: Annotated[Path, typer.Argument(help="avatar file (.pt) from `fite avatar train`")],
+    outfit: Annotated[str, typer.Option("--outfit", help="outfit name in the avatar")],
+    poses: Annotated[Path, typer.Option("--poses", help="pose sequence (any format of `fite data`; AMASS npz too)")],
+    out: Annotated[Path, typer.Option("--out", help="folder for frame_0000.ply ...")],
+    method: Annotated[str, typer.Option("--method", help="fite (the avatar) | lbs (template by LBS only)")] = "fite",
+    batch_size: Annotated[int, typer.Option("--batch-size", help="frames per forward pass")] = 8,
+    show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show a progress bar")] = True,
+    as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
+) -> None:
+    """Animate an outfit of an avatar with a pose sequence: one binary PLY (x y z nx ny nz) per frame."""
+    from fite_core.avatar.animate import animate as run_animate
+    from fite_core.avatar.animate import write_animation
+    from fite_core.avatar.artefact import load_avatar
+    from fite_core.avatar.baselines import animate_lbs
+    from fite_core.data import load_pose_sequence
+
+    if method not in METHODS:
+        fail(f"unknown method {method!r}; accepted: {' | '.join(METHODS)}")
+    with library_errors():
+        model = load_avatar(avatar)
+        model.outfit(outfit)
+        seq = load_pose_sequence(poses)
+        with progress_bar(show_progress and not as_json) as progress:
+            if method == "lbs":
+                frames = animate_lbs(model, outfit, seq.poses, seq.transl, batch_size=batch_size, progress=progress)
+            else:
+                frames = run_animate(model, outfit, seq.poses, seq.transl, batch_size, progress)
+            write_animation(out, frames, progress)
+    summary = {"out": str(out), "frames": frames.num_frames, "points": int(frames.points.shape[1]), "method": method}
+    if as_json:
+        print_json(summary)
+    else:
+        typer.echo(f"{summary['frames']} frames of {summary['points']} points written to {out}")
+
+
+def fit_scan(
+    avatar: Annotated[Path, typer.Argument(help="avatar file (.pt)")],
+    scan: Annotated[Path, typer.Argument(help="scan npz (pose, transl, scan_v, scan_f, scan_pc, scan_n)")],
+    outfit: Annotated[str, typer.Option("--outfit", help="existing outfit whose template is used")],
+    out: Annotated[Path, typer.Option("--out", help="avatar file to write, with the new outfit")],
+    name: Annotated[
+        str | None, typer.Option("--name", help="name of the new outfit (default: the scan's stem)")
+    ] = None,
+    steps: Annotated[int | None, typer.Option("--steps", help="optimizer steps (default 300)")] = None,
+    show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show a progress bar")] = True,
+    as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
+) -> None:
+    """Fit a new scan on an outfit's template, networks frozen (paper 4.4); writes a new avatar file."""
+    from fite_core.avatar.artefact import load_avatar
+    from fite_core.avatar.fit_scan import FitScanConfig
+    from fite_core.avatar.fit_scan import fit_scan as run_fit
+    from fite_core.data import load_scan
+
+    with library_errors():
+        model = load_avatar(avatar)
+        model.outfit(outfit)
+        data = load_scan(scan)
+        config = FitScanConfig() if steps is None else FitScanConfig(steps=steps)
+        with progress_bar(show_progress and not as_json) as progress:
+            result = run_fit(model, data, outfit, name or scan.stem, config, progress)
+        result.avatar.save(out)
+    summary = {
+        "out": str(out),
+        "outfit": result.name,
+        "initial_loss": result.initial_loss,
+        "final_loss": result.final_loss,
+        "outfits": result.avatar.outfit_names,
+    }
+    if as_json:
+        print_json(summary)
+    else:
+        typer.echo(f"outfit {result.name} fitted (loss {result.initial_loss:.4g} -> {result.final_loss:.4g}), {out}")

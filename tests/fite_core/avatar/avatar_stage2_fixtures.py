@@ -1,0 +1,104 @@
+"""Shared inputs of the stage-two training / animation tests.
+
+STAND-IN TEMPLATES: stage one is not run here. A template is built from a synthetic outfit's
+ground-truth canonical mesh (gt_canonical.ply): its mesh, points spread evenly on it and
+nearest-body-point skinning weights. Good enough to exercise stage two, not a learned template.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from fite_core.avatar.config import AvatarNetConfig, CorrectorConfig, DecoderConfig, UNetConfig
+from fite_core.avatar.render import RenderConfig
+from fite_core.avatar.train import AvatarTrainConfig, AvatarTrainResult, OutfitScans, load_outfit_scans, train_avatar
+from fite_core.body.canonical import canonical_pose
+from fite_core.body.loaders import load_body
+from fite_core.body.model import BodyModel
+from fite_core.data.synthetic import generate
+from fite_core.skinning.reference import nearest_point_skinning
+from fite_core.skinning.surface import pose_canonical
+from fite_core.template.artefact import Template
+from fite_core.template.extract import even_surface_points
+from tests.fite_core.avatar.avatar_fixtures import single_thread
+
+STANDIN_POINTS = 600
+TINY_RES = 16
+
+TINY_NET = AvatarNetConfig(
+    unet=UNetConfig(resolution=TINY_RES, widths=(4, 8, 8), out_channels=4),
+    decoder=DecoderConfig(trunk_widths=(32, 32), head_widths=(32,)),
+    corrector=CorrectorConfig(hidden_widths=(16, 16)),
+    geom_dim=8,
+)
+
+TINY_TRAIN = AvatarTrainConfig(
+    net=TINY_NET,
+    render=RenderConfig(resolution=TINY_RES, backend="reference"),
+    steps=4,
+    batch_size=2,
+    points_per_step=300,
+    gt_points_per_step=300,
+    num_threads=1,
+)
+
+
+def standin_template(outfit_dir: Path, body: BodyModel, num_points: int = STANDIN_POINTS, seed: int = 0) -> Template:
+    """A stand-in template from the outfit's ground-truth canonical mesh (see the module docstring)."""
+    mesh = trimesh.load(outfit_dir / "gt_canonical.ply", process=False)
+    canon = pose_canonical(body, canonical_pose())
+    points, normals = even_surface_points(mesh, num_points, seed)
+    verts = np.asarray(mesh.vertices, np.float64)
+    return Template(
+        vertices=verts,
+        faces=np.asarray(mesh.faces, np.int64),
+        vertex_weights=nearest_point_skinning(canon, verts),
+        points=points,
+        normals=normals,
+        point_weights=nearest_point_skinning(canon, points),
+        body_vertices=canon.vertices,
+        template_pose=np.zeros(72),
+        meta={"outfit": outfit_dir.name, "body_fingerprint": body.fingerprint(), "skinning_fingerprint": "nearest"},
+    )
+
+
+def with_steps(config: AvatarTrainConfig, steps: int) -> AvatarTrainConfig:
+    return replace(config, steps=steps)
+
+
+@dataclass(frozen=True)
+class Stage2Data:
+    """Two synthetic outfits (test preset), their body, stand-in templates and training scans."""
+
+    root: Path
+    dirs: list[Path]
+    body: BodyModel
+    templates: list[Template]
+    scans: list[OutfitScans]
+
+
+@pytest.fixture(scope="session")
+def stage2_data(tmp_path_factory: pytest.TempPathFactory) -> Stage2Data:
+    root = tmp_path_factory.mktemp("stage2")
+    generate(root / "synth", outfits=("tight", "skirt"), frames=6, seed=0, config="test")
+    dirs = [root / "synth" / "tight", root / "synth" / "skirt"]
+    body = load_body(dirs[0] / "body.npz")
+    return Stage2Data(
+        root=root,
+        dirs=dirs,
+        body=body,
+        templates=[standin_template(d, body) for d in dirs],
+        scans=[load_outfit_scans(d) for d in dirs],
+    )
+
+
+@pytest.fixture(scope="session")
+def trained(stage2_data: Stage2Data) -> AvatarTrainResult:
+    """A tiny avatar trained a few steps on both outfits."""
+    with single_thread():
+        return train_avatar(stage2_data.scans, stage2_data.templates, with_steps(TINY_TRAIN, 6), stage2_data.body)
