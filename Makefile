@@ -11,11 +11,17 @@ export PYOPENGL_PLATFORM := osmesa
 
 install: $(STAMP)
 
-# Debian packages the project needs at run time (OSMesa for off-screen float rendering).
+# Debian packages the project needs at run time: OSMesa for off-screen float rendering;
+# libGL and libOpenGL, which pymeshlab loads at import.
+SYSTEM_LIBS := libOSMesa.so.8:libosmesa6 libGL.so.1:libgl1 libOpenGL.so.0:libopengl0
 system-deps:
-	@if ! ldconfig -p | grep -q 'libOSMesa\.so'; then \
-	  echo "installing libosmesa6 (apt-get)"; \
-	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends libosmesa6; \
+	@missing=""; for pair in $(SYSTEM_LIBS); do \
+	  lib=$${pair%%:*}; pkg=$${pair##*:}; \
+	  ldconfig -p | grep -q "$$lib" || missing="$$missing $$pkg"; \
+	done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing$$missing (apt-get)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
 	fi
 
 # torch==2.13.0 first: it resolves to the local CPU build (an unpinned torch pulls CUDA).
