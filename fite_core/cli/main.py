@@ -6,7 +6,7 @@ import logging
 
 import typer
 
-from fite_core.cli import body_cmd, data_cmd, synth_cmd
+from fite_core.cli import avatar_cmd, body_cmd, data_cmd, skinning_cmd, synth_cmd, template_cmd
 
 app = typer.Typer(
     name="fite",
@@ -18,6 +18,11 @@ app.add_typer(body_cmd.app, name="body")
 app.add_typer(data_cmd.app, name="data")
 # Sub-commands register below, one line each.
 app.command("synth")(synth_cmd.synth)
+app.command("skinning")(skinning_cmd.skinning)
+app.add_typer(avatar_cmd.app, name="avatar")
+app.command("animate")(avatar_cmd.animate)
+app.command("fit-scan")(avatar_cmd.fit_scan)
+app.command("template")(template_cmd.template)
 
 
 def main() -> None:

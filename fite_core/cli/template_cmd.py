@@ -1,0 +1,71 @@
+"""``fite template``: stage one on one outfit (implicit template with the fixed skinning field)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from fite_core.cli.common import library_errors, print_json, progress_bar
+
+
+def template(
+    outfit_dir: Annotated[Path, typer.Argument(help="folder of FITE scan npz files (or a `fite synth` outfit)")],
+    out: Annotated[Path, typer.Option("--out", help="template artefact to write (.npz)")],
+    skinning: Annotated[Path, typer.Option("--skinning", help="skinning field of the body (`fite skinning`)")],
+    body: Annotated[str, typer.Option("--body", help="'default' or a .npz/.pkl body model")] = "default",
+    preset: Annotated[str, typer.Option("--preset", help="cpu | paper")] = "cpu",
+    steps: Annotated[int | None, typer.Option("--steps", help="optimizer steps (default: the preset's)")] = None,
+    mode: Annotated[
+        str | None, typer.Option("--mode", help="correspondences: cached | recompute (default: cached)")
+    ] = None,
+    resume: Annotated[Path | None, typer.Option("--resume", help="checkpoint to resume from")] = None,
+    checkpoint: Annotated[
+        Path | None, typer.Option("--checkpoint", help="checkpoint file (default: OUT with .ckpt.pt)")
+    ] = None,
+    show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show a progress bar")] = True,
+    as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
+) -> None:
+    """Learn the outfit's implicit template (stage one) and extract it as a mesh plus points."""
+    from dataclasses import replace
+
+    from fite_core.body import load_body
+    from fite_core.skinning import load_skinning_field
+    from fite_core.template.inputs import load_outfit_scans
+    from fite_core.template.train import StageOneConfig, train_template
+
+    with library_errors():
+        config = StageOneConfig.preset(preset)
+        if steps is not None:
+            config = config.with_steps(steps)
+        if mode is not None:
+            corr = replace(config.model.correspondence, mode=mode)
+            config = replace(config, model=replace(config.model, correspondence=corr))
+        model = load_body(body)
+        field = load_skinning_field(skinning)
+        field.check_body(model)
+        scans = load_outfit_scans(outfit_dir, model)
+        ckpt = checkpoint or out.with_suffix(".ckpt.pt")
+        with progress_bar(show_progress and not as_json) as progress:
+            result = train_template(scans, model, field, config, progress, checkpoint_path=ckpt, resume_from=resume)
+        result.template.save(out)
+    summary = {
+        "out": str(out),
+        "outfit": scans.name,
+        "scans": len(scans),
+        "steps": result.train.steps_done,
+        "stopped_early": result.train.stopped_early,
+        "sample_iou": round(result.sample_iou, 4),
+        "train_seconds": round(result.train.seconds, 1),
+        "search_seconds": round(result.search_seconds, 1),
+        "mesh_vertices": int(result.template.vertices.shape[0]),
+        "points": int(result.template.points.shape[0]),
+        "watertight": result.template.meta.get("watertight"),
+        "checkpoint": str(ckpt),
+    }
+    if as_json:
+        print_json(summary)
+    else:
+        for key, value in summary.items():
+            typer.echo(f"{key:>16}: {value}")

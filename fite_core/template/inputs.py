@@ -1,0 +1,132 @@
+"""The inputs of stage one: an outfit's posed scans, checked against the body and the field.
+
+Every refusal names the file and says why: too few scans, a scan that is not watertight, a fit
+that does not match the body (most scan points far from the posed body), a skinning field made
+for another body.
+
+Dimension legend: S scans, N points per scan.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+from jaxtyping import Float
+from scipy.spatial import cKDTree
+
+from fite_core.body.model import BodyModel
+from fite_core.data.scan import Scan, load_scan
+from fite_core.errors import IncompatibleArtefactError, InvalidInputError
+
+log = logging.getLogger(__name__)
+
+MIN_SCANS = 2
+TRAIN_SUBDIR = "train"
+
+
+@dataclass(frozen=True)
+class FitCheckConfig:
+    """When a scan's fit is refused as not matching the body.
+
+    A scan is refused when more than ``max_far_fraction`` of ``sample_points`` of its surface
+    points lie farther than ``far_distance`` (metres) from the body posed by its fit.
+    """
+
+    far_distance: float = 0.20
+    max_far_fraction: float = 0.5
+    sample_points: int = 2000
+    seed: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class OutfitScans:
+    """The checked training scans of one outfit."""
+
+    name: str
+    paths: tuple[Path, ...]
+    scans: tuple[Scan, ...]
+
+    @property
+    def poses(self) -> Float[np.ndarray, "S 72"]:
+        return np.stack([s.pose for s in self.scans])
+
+    @property
+    def transl(self) -> Float[np.ndarray, "S 3"]:
+        return np.stack([s.transl for s in self.scans])
+
+    def __len__(self) -> int:
+        return len(self.scans)
+
+
+def scan_files(outfit_dir: str | Path) -> list[Path]:
+    """The scan npz files of an outfit folder: its ``train/`` subfolder if present, else itself."""
+    root = Path(outfit_dir)
+    if not root.is_dir():
+        raise InvalidInputError(f"outfit folder {str(root)!r} does not exist", "a folder of FITE scan npz files")
+    folder = root / TRAIN_SUBDIR if (root / TRAIN_SUBDIR).is_dir() else root
+    return sorted(folder.glob("*.npz"))
+
+
+def far_fraction(body: BodyModel, scan: Scan, config: FitCheckConfig) -> float:
+    """Fraction of (a sample of) the scan's points farther than ``far_distance`` from the posed body."""
+    with torch.no_grad():
+        posed = body.pose(scan.pose[None], scan.transl[None], dtype=torch.float64).vertices[0].numpy()
+    rng = np.random.default_rng(config.seed)
+    count = min(config.sample_points, len(scan.points))
+    pts = scan.points[rng.choice(len(scan.points), size=count, replace=False)]
+    dist, _ = cKDTree(posed).query(pts)
+    return float((dist > config.far_distance).mean())
+
+
+def check_scan(body: BodyModel, scan: Scan, source: str, config: FitCheckConfig) -> None:
+    """Refuse a scan that is not watertight or whose fit does not match ``body``."""
+    mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+    if not mesh.is_watertight:
+        raise InvalidInputError(
+            "scan mesh is not watertight (it has open boundaries or non-manifold edges)",
+            "closed scan meshes (repair the scan, e.g. with `fite data check`)",
+            source=source,
+        )
+    frac = far_fraction(body, scan, config)
+    if frac > config.max_far_fraction:
+        raise InvalidInputError(
+            f"{frac:.0%} of the scan points lie more than {config.far_distance * 100:.0f} cm from the body posed "
+            "by the scan's fit: the fit does not match this body (wrong pose, translation, units or body model?)",
+            f"scans whose fit puts at most {config.max_far_fraction:.0%} of the points that far",
+            source=source,
+        )
+
+
+def load_outfit_scans(
+    outfit_dir: str | Path, body: BodyModel, config: FitCheckConfig | None = None, name: str | None = None
+) -> OutfitScans:
+    """Load and check the training scans of an outfit folder."""
+    config = config or FitCheckConfig()
+    files = scan_files(outfit_dir)
+    if len(files) < MIN_SCANS:
+        raise InvalidInputError(
+            f"found {len(files)} scan file(s) in {str(outfit_dir)!r}",
+            f"at least {MIN_SCANS} FITE scan npz files (in the folder or its {TRAIN_SUBDIR}/ subfolder)",
+        )
+    scans = []
+    for path in files:
+        scan = load_scan(path)
+        check_scan(body, scan, str(path), config)
+        scans.append(scan)
+    log.info("loaded %d scans from %s", len(scans), outfit_dir)
+    return OutfitScans(name=name or Path(outfit_dir).name, paths=tuple(files), scans=tuple(scans))
+
+
+def check_field_body(field_fingerprint: str, body: BodyModel, source: str) -> None:
+    """Refuse a skinning field made for another body."""
+    if field_fingerprint != body.fingerprint():
+        raise IncompatibleArtefactError(
+            f"skinning field was computed for body {field_fingerprint}, not for {body.name!r} ({body.fingerprint()})",
+            "a field made by `fite skinning` for the same body",
+            source=source,
+        )

@@ -1,0 +1,308 @@
+"""Stage one end to end: train the occupancy network on an outfit's scans, extract the template.
+
+The skinning field is fixed, so the canonical correspondences of a posed sample set never change:
+in ``cached`` mode they are searched once per sample set (a new set every
+``correspondence.resample_every`` steps) and training runs on the cache; ``recompute`` searches
+at every step, as the reference does. Both go through :func:`fite_core.train.run_training`.
+
+Dimension legend: S scans, B batch (scans), N points per scan, I candidates, J joints.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fite_core.body.model import BodyModel
+from fite_core.errors import InvalidInputError
+from fite_core.progress import NULL_PROGRESS, Progress
+from fite_core.skinning.field import SkinningField
+from fite_core.template.aggregation import evaluation_logits, masked_bce, training_occupancy
+from fite_core.template.artefact import Template
+from fite_core.template.config import TemplateConfig
+from fite_core.template.correspondence import (
+    CorrespondenceProvider,
+    CorrespondenceSearch,
+    make_correspondence_provider,
+    pose_transforms,
+)
+from fite_core.template.extract import (
+    Cube,
+    ExtractionConfig,
+    even_surface_points,
+    evaluate_grid,
+    mesh_level_set,
+    query_weights,
+    template_pose_index,
+)
+from fite_core.template.inputs import OutfitScans
+from fite_core.template.network import OccupancyNetwork
+from fite_core.template.sampling import TrainingSamples, sample_training_set
+from fite_core.train import LossOutput, PeriodicStop, TrainLoopConfig, TrainResult, run_training
+
+log = logging.getLogger(__name__)
+
+TASK_NAME = "template"
+
+
+@dataclass(frozen=True)
+class TemplateTrainConfig:
+    """The optimisation of stage one (the reference: Adam 1e-3, clip 0.1, batch 8, 8001 steps).
+
+    Attributes:
+        steps: optimizer steps at most.
+        batch_scans: scans per step.
+        lr: Adam learning rate.
+        grad_clip_norm: gradient-norm clip.
+        check_every: how often (steps) the coarse-shape stop condition is evaluated.
+        stop_sample_iou: stop once the posed-space IoU of the network's occupancy against the
+            labels of the current sample set reaches this ("as soon as a coarse shape is
+            available"); ``None``: run all ``steps``.
+        checkpoint_every: checkpoint period in steps (0: at the end and on cancellation only).
+    """
+
+    steps: int = 8001
+    batch_scans: int = 8
+    lr: float = 1e-3
+    grad_clip_norm: float = 0.1
+    check_every: int = 100
+    stop_sample_iou: float | None = None
+    checkpoint_every: int = 500
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_scans < 1 or self.check_every < 1:
+            raise InvalidInputError(
+                f"steps={self.steps}, batch_scans={self.batch_scans}, check_every={self.check_every}",
+                "positive integers",
+            )
+
+
+@dataclass(frozen=True)
+class StageOneConfig:
+    """Everything stage one needs: model/sampling/search, optimisation, extraction."""
+
+    model: TemplateConfig
+    train: TemplateTrainConfig
+    extraction: ExtractionConfig
+
+    @classmethod
+    def preset(cls, name: str) -> StageOneConfig:
+        if name not in STAGE_ONE_PRESETS:
+            raise InvalidInputError(f"unknown stage-one preset {name!r}", " | ".join(STAGE_ONE_PRESETS))
+        return STAGE_ONE_PRESETS[name]
+
+    def with_steps(self, steps: int) -> StageOneConfig:
+        return replace(self, train=replace(self.train, steps=steps))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"model": self.model.to_dict(), "train": asdict(self.train), "extraction": asdict(self.extraction)}
+
+
+STAGE_ONE_PRESETS: dict[str, StageOneConfig] = {
+    "paper": StageOneConfig(
+        TemplateConfig.preset("paper"),
+        TemplateTrainConfig(),
+        ExtractionConfig(resolution=256, num_points=50_000),
+    ),
+    "cpu": StageOneConfig(
+        TemplateConfig.preset("cpu"),
+        TemplateTrainConfig(steps=2000, stop_sample_iou=0.97, check_every=100),
+        ExtractionConfig(resolution=128, num_points=20_000),
+    ),
+}
+
+
+def sample_iou(prob_inside: torch.Tensor, labels: torch.Tensor) -> float:
+    """IoU of predicted-inside (prob > 0.5) and labelled-inside points."""
+    pred = prob_inside > 0.5
+    lab = labels > 0.5
+    union = (pred | lab).sum()
+    return float((pred & lab).sum() / union) if union > 0 else 1.0
+
+
+class TemplateTask:
+    """Stage one as a :class:`fite_core.train.TrainTask`."""
+
+    name = TASK_NAME
+
+    def __init__(
+        self,
+        outfit: OutfitScans,
+        body: BodyModel,
+        field: SkinningField,
+        config: StageOneConfig,
+        progress: Progress = NULL_PROGRESS,
+    ) -> None:
+        field.check_body(body)
+        self.outfit = outfit
+        self.config = config
+        self.progress = progress
+        mcfg = config.model
+        self.device = torch.device(mcfg.device)
+        torch.manual_seed(mcfg.seed)
+        self.network = OccupancyNetwork(mcfg.network).to(self.device)
+        self.modules = {"network": self.network}
+        self.optimizer = torch.optim.Adam(self.network.parameters(), lr=config.train.lr)
+        corner = torch.as_tensor(field.cube.corner, dtype=torch.float32)
+        bounds = torch.stack([corner, corner + field.cube.side]).to(self.device)
+        search = CorrespondenceSearch(field.query, mcfg.correspondence, bounds)
+        transforms = pose_transforms(body, outfit.poses, field.canonical_pose).to(self.device)
+        self.provider: CorrespondenceProvider = make_correspondence_provider(search, transforms)
+        self.poses = torch.as_tensor(outfit.poses, dtype=torch.float32, device=self.device)
+        self.sample_set_index = -1
+        self.samples: TrainingSamples | None = None
+        self.search_seconds = 0.0
+        self.last_iou = float("nan")
+
+    # ------------------------------------------------------------------ samples
+    def _draw(self, set_index: int) -> None:
+        rng = np.random.default_rng([self.config.model.seed, set_index])
+        t0 = time.perf_counter()
+        samples = sample_training_set(self.outfit.scans, self.config.model.sampling, rng, device=self.device)
+        self.samples = self.provider.prepare(samples)
+        self.search_seconds += time.perf_counter() - t0
+        self.sample_set_index = set_index
+
+    def _ensure_samples(self, step: int) -> TrainingSamples:
+        set_index = step // self.config.model.correspondence.resample_every
+        if set_index != self.sample_set_index or self.samples is None:
+            self._draw(set_index)
+        assert self.samples is not None
+        return self.samples
+
+    def _batch_rows(self, step: int) -> torch.Tensor:
+        num = len(self.outfit)
+        size = min(self.config.train.batch_scans, num)
+        gen = torch.Generator().manual_seed(self.config.model.seed * 1_000_003 + step)
+        return torch.randperm(num, generator=gen)[:size]
+
+    # ------------------------------------------------------------------ TrainTask
+    def compute_loss(self, step: int) -> LossOutput:
+        samples = self._ensure_samples(step)
+        batch = samples.select(self._batch_rows(step))
+        t0 = time.perf_counter()
+        corr = self.provider.get(batch)
+        self.search_seconds += time.perf_counter() - t0
+        pose = self.poses[batch.scan_index]
+        occ = training_occupancy(self.network, corr.candidates, corr.valid, pose, self.config.model.aggregation)
+        loss = masked_bce(occ.value, batch.labels, occ.has_candidate)
+        covered = float(occ.has_candidate.float().mean())
+        return LossOutput(loss, {"bce": float(loss.detach()), "covered": covered})
+
+    @torch.no_grad()
+    def current_sample_iou(self) -> float:
+        """Posed-space IoU of the evaluation occupancy (max over candidates) on the current set."""
+        samples = self.samples
+        if samples is None:
+            return 0.0
+        self.network.eval()
+        try:
+            corr = self.provider.get(samples)
+            logits = evaluation_logits(self.network, corr.candidates, corr.valid, self.poses[samples.scan_index])
+            iou = sample_iou(torch.sigmoid(logits.value), samples.labels)
+        finally:
+            self.network.train()
+        self.last_iou = iou
+        return iou
+
+    def extra_state(self) -> dict[str, Any]:
+        return {"sample_set_index": self.sample_set_index}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        # The sample set is redrawn deterministically from its index on the next step.
+        self.sample_set_index = -1
+        self.samples = None
+
+
+@dataclass(frozen=True)
+class StageOneResult:
+    """Outcome of :func:`train_template`."""
+
+    template: Template
+    train: TrainResult
+    sample_iou: float
+    search_seconds: float
+
+
+def extract_from_task(task: TemplateTask, body: BodyModel, field: SkinningField) -> Template:
+    """Extract the template of the trained network (paper Eq. 7) with the field's weights."""
+    cfg = task.config.extraction
+    idx = template_pose_index(task.outfit.poses)
+    pose = task.poses[idx : idx + 1]
+    network = task.network.eval()
+    code = network.embed_pose(pose)
+
+    def logit_fn(points: torch.Tensor) -> torch.Tensor:
+        return network.decode(points, code.expand(points.shape[0], -1))
+
+    cube = Cube(centre=np.asarray(field.cube.centre), side=float(field.cube.side))
+    grid = evaluate_grid(logit_fn, cube, cfg.resolution, cfg.chunk, task.device, task.progress)
+    surface = mesh_level_set(grid, cube, cfg.level)
+    mesh = surface.mesh
+    points, normals = even_surface_points(mesh, cfg.num_points, seed=task.config.model.seed)
+    with torch.no_grad():
+        body_canonical = body.pose(field.canonical_pose, use_pose_blendshapes=False).vertices[0].numpy()
+    meta = {
+        "outfit": task.outfit.name,
+        "body_fingerprint": body.fingerprint(),
+        "skinning_fingerprint": field.fingerprint(),
+        "config": task.config.to_dict(),
+        "template_scan": str(task.outfit.paths[idx]),
+        "dropped_components": surface.dropped_components,
+        "watertight": bool(mesh.is_watertight),
+    }
+    return Template(
+        vertices=np.asarray(mesh.vertices),
+        faces=np.asarray(mesh.faces),
+        vertex_weights=query_weights(field.query, np.asarray(mesh.vertices), cfg.chunk, task.device),
+        points=points,
+        normals=normals,
+        point_weights=query_weights(field.query, points, cfg.chunk, task.device),
+        body_vertices=body_canonical,
+        template_pose=task.outfit.poses[idx],
+        meta=meta,
+    )
+
+
+def train_template(
+    outfit: OutfitScans,
+    body: BodyModel,
+    field: SkinningField,
+    config: StageOneConfig,
+    progress: Progress = NULL_PROGRESS,
+    checkpoint_path: str | Path | None = None,
+    resume_from: str | Path | None = None,
+) -> StageOneResult:
+    """Train stage one on ``outfit`` and extract its template."""
+    task = TemplateTask(outfit, body, field, config, progress)
+    tcfg = config.train
+    callbacks = []
+    if tcfg.stop_sample_iou is not None:
+        target = tcfg.stop_sample_iou
+        callbacks.append(PeriodicStop(tcfg.check_every, lambda step: task.current_sample_iou() >= target))
+    loop = TrainLoopConfig(
+        max_steps=tcfg.steps,
+        grad_clip_norm=tcfg.grad_clip_norm,
+        checkpoint_every=tcfg.checkpoint_every,
+        report_every=1,
+    )
+    result = run_training(
+        task,
+        loop,
+        progress,
+        callbacks,
+        checkpoint_path=checkpoint_path,
+        resume_from=resume_from,
+        meta={"config": config.to_dict(), "outfit": outfit.name},
+    )
+    iou = task.current_sample_iou()
+    progress.check_cancelled()
+    template = extract_from_task(task, body, field)
+    log.info("stage one %s: %d steps, sample IoU %.3f", outfit.name, result.steps_done, iou)
+    return StageOneResult(template=template, train=result, sample_iou=iou, search_seconds=task.search_seconds)

@@ -1,0 +1,124 @@
+"""Stage one end to end on small synthetic data, and its input checks."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import trimesh
+from typer.testing import CliRunner
+
+from fite_core.data.scan import load_scan, save_scan
+from fite_core.errors import IncompatibleArtefactError, InvalidInputError
+from fite_core.template.artefact import load_template
+from fite_core.template.inputs import load_outfit_scans
+from fite_core.template.train import StageOneConfig, train_template
+from tests.fite_core.template import stage_one_fixtures as fx
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return fx.synth_data(tmp_path_factory.mktemp("synth"))
+
+
+def _copy_outfit(data, tmp_path, outfit="skirt"):
+    dst = tmp_path / outfit
+    shutil.copytree(data / outfit / "train", dst)
+    return dst
+
+
+def test_too_few_scans_is_refused(data, tmp_path):
+    folder = _copy_outfit(data, tmp_path)
+    for extra in sorted(folder.glob("*.npz"))[1:]:
+        extra.unlink()
+    with pytest.raises(InvalidInputError, match=r"found 1 scan file.*at least 2"):
+        load_outfit_scans(folder, fx.body())
+
+
+def test_scan_not_matching_the_body_names_the_file(data, tmp_path):
+    folder = _copy_outfit(data, tmp_path)
+    path = sorted(folder.glob("*.npz"))[0]
+    scan = load_scan(path)
+    moved = scan.__class__(
+        pose=scan.pose,
+        transl=scan.transl,
+        vertices=scan.vertices + [0.0, 0.0, 1.0],
+        faces=scan.faces,
+        points=scan.points + [0.0, 0.0, 1.0],
+        normals=scan.normals,
+    )
+    save_scan(path, moved)
+    with pytest.raises(InvalidInputError, match=r"frame_0000\.npz.*more than 20 cm from the body posed"):
+        load_outfit_scans(folder, fx.body())
+
+
+def test_open_scan_is_refused(data, tmp_path):
+    folder = _copy_outfit(data, tmp_path)
+    path = sorted(folder.glob("*.npz"))[0]
+    scan = load_scan(path)
+    save_scan(path, scan.__class__(scan.pose, scan.transl, scan.vertices, scan.faces[:-10], scan.points, scan.normals))
+    with pytest.raises(InvalidInputError, match=r"frame_0000\.npz.*not watertight"):
+        load_outfit_scans(folder, fx.body())
+
+
+def test_field_of_another_body_is_refused():
+    other = fx.body().__class__(
+        vertices=fx.body().vertices * 1.01,
+        faces=fx.body().faces,
+        weights=fx.body().weights,
+        joints=fx.body().joints,
+        parents=fx.body().parents,
+    )
+    with pytest.raises(IncompatibleArtefactError, match="computed for body"):
+        fx.coarse_field().check_body(other)
+
+
+@pytest.mark.slow
+def test_tiny_stage_one_learns_a_closed_template(data, tmp_path):
+    scans = load_outfit_scans(data / "skirt", fx.body())
+    config = StageOneConfig.preset("cpu").with_steps(60)
+    from dataclasses import replace
+
+    config = replace(
+        config,
+        train=replace(config.train, stop_sample_iou=None, checkpoint_every=30),
+        extraction=replace(config.extraction, resolution=48, num_points=2000),
+    )
+    result = train_template(scans, fx.body(), fx.coarse_field(), config, checkpoint_path=tmp_path / "c.pt")
+    history = result.train.history
+    assert np.mean([h["bce"] for h in history[-10:]]) < 0.7 * np.mean([h["bce"] for h in history[:10]])
+    t = result.template
+    assert trimesh.Trimesh(t.vertices, t.faces).is_watertight
+    assert t.points.shape == (2000, 3) and t.point_weights.shape == (2000, 24)
+    np.testing.assert_allclose(t.point_weights.sum(1), 1.0, atol=1e-3)
+    assert t.meta["body_fingerprint"] == fx.body().fingerprint()
+    assert t.meta["skinning_fingerprint"] == fx.coarse_field().fingerprint()
+    saved = load_template(t.save(tmp_path / "t.npz"))
+    assert saved.outfit == "skirt"
+
+
+def test_template_cli_refuses_a_field_of_another_body(data, tmp_path):
+    from fite_core.cli.main import app
+
+    field = fx.coarse_field()
+    field.body_fingerprint = "0000000000000000"
+    try:
+        field.save(tmp_path / "f.npz", float16=True)
+    finally:
+        fx.coarse_field.cache_clear()
+    result = CliRunner().invoke(
+        app,
+        ["template", str(data / "skirt"), "--skinning", str(tmp_path / "f.npz"), "--out", str(tmp_path / "t.npz")],
+    )
+    assert result.exit_code == 2, result.output
+    assert "computed for body 0000000000000000" in result.stderr
+    assert not (tmp_path / "t.npz").exists()
+
+
+def test_stage_one_presets_round_trip_to_json():
+    for name in ("cpu", "paper"):
+        json.dumps(StageOneConfig.preset(name).to_dict())
+    with pytest.raises(InvalidInputError, match="unknown stage-one preset"):
+        StageOneConfig.preset("gpu")
