@@ -35,8 +35,8 @@ from fite_core.template.correspondence import (
 from fite_core.template.extract import (
     Cube,
     ExtractionConfig,
-    even_surface_points,
     evaluate_grid,
+    even_surface_points,
     mesh_level_set,
     query_weights,
     template_pose_index,
