@@ -112,8 +112,11 @@ STAGE_ONE_PRESETS: dict[str, StageOneConfig] = {
     ),
     "cpu": StageOneConfig(
         TemplateConfig.preset("cpu"),
-        TemplateTrainConfig(steps=2000, stop_sample_iou=0.97, check_every=100),
-        ExtractionConfig(resolution=128, num_points=20_000),
+        # lr 5e-3 and clip 1.0 instead of the reference's 1e-3 / 0.1: measured on `fite synth`
+        # data, the reference settings need thousands of steps for a coarse shape.
+        TemplateTrainConfig(steps=1500, lr=5e-3, grad_clip_norm=1.0, stop_sample_iou=0.85, check_every=100),
+        # 6000 template points keep stage-two animation above 5 frames/s on 2 cores.
+        ExtractionConfig(resolution=128, num_points=6_000),
     ),
 }
 

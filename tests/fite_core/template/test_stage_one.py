@@ -14,6 +14,7 @@ from fite_core.data.scan import load_scan, save_scan
 from fite_core.errors import IncompatibleArtefactError, InvalidInputError
 from fite_core.template.artefact import load_template
 from fite_core.template.inputs import load_outfit_scans
+from fite_core.template.quality import volumetric_iou
 from fite_core.template.train import StageOneConfig, train_template
 from tests.fite_core.template import stage_one_fixtures as fx
 
@@ -76,27 +77,31 @@ def test_field_of_another_body_is_refused():
 
 
 @pytest.mark.slow
-def test_tiny_stage_one_learns_a_closed_template(data, tmp_path):
-    scans = load_outfit_scans(data / "skirt", fx.body())
-    config = StageOneConfig.preset("cpu").with_steps(60)
+def test_tiny_stage_one_learns_the_tight_outfit(data, tmp_path):
+    """150 cpu-preset steps on 3 small scans: a closed template that overlaps the true shape."""
     from dataclasses import replace
 
+    scans = load_outfit_scans(data / "tight", fx.body())
+    config = StageOneConfig.preset("cpu").with_steps(150)
     config = replace(
         config,
-        train=replace(config.train, stop_sample_iou=None, checkpoint_every=30),
-        extraction=replace(config.extraction, resolution=48, num_points=2000),
+        train=replace(config.train, stop_sample_iou=None, checkpoint_every=50),
+        extraction=replace(config.extraction, resolution=64, num_points=2000),
     )
     result = train_template(scans, fx.body(), fx.coarse_field(), config, checkpoint_path=tmp_path / "c.pt")
     history = result.train.history
     assert np.mean([h["bce"] for h in history[-10:]]) < 0.7 * np.mean([h["bce"] for h in history[:10]])
     t = result.template
-    assert trimesh.Trimesh(t.vertices, t.faces).is_watertight
+    mesh = trimesh.Trimesh(t.vertices, t.faces)
+    assert mesh.is_watertight and len(mesh.split(only_watertight=False)) == 1
+    gt = trimesh.load(data / "tight" / "gt_canonical.ply")
+    score = volumetric_iou(t.vertices, t.faces, np.asarray(gt.vertices), np.asarray(gt.faces), num_points=50_000)
+    assert score.iou > 0.6, score
     assert t.points.shape == (2000, 3) and t.point_weights.shape == (2000, 24)
     np.testing.assert_allclose(t.point_weights.sum(1), 1.0, atol=1e-3)
     assert t.meta["body_fingerprint"] == fx.body().fingerprint()
     assert t.meta["skinning_fingerprint"] == fx.coarse_field().fingerprint()
-    saved = load_template(t.save(tmp_path / "t.npz"))
-    assert saved.outfit == "skirt"
+    assert load_template(t.save(tmp_path / "t.npz")).outfit == "tight"
 
 
 def test_template_cli_refuses_a_field_of_another_body(data, tmp_path):
