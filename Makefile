@@ -44,8 +44,22 @@ test-quick: install
 bench: install
 	$(PY) -m bench
 
+# The main job end to end on the built-in body and data, with short cpu-preset runs (~10 min
+# on 2 cores): synthetic skirt scans -> diffused skinning -> stage one (template) -> stage two
+# (avatar) -> the built-in dance animated as PLY point clouds in out/demo/dance/.
+FITE := $(VENV)/bin/fite
+DEMO := out/demo
+DEMO_STEPS ?= 300
+DANCE := fite_core/data/assets/motions/dance_127f.npz
 demo: install
-	$(PY) -m fite_core.cli.main synth out/demo --outfits tight,skirt,dress --frames 24 --seed 0
+	$(FITE) synth $(DEMO)/data --outfits skirt --frames 24 --seed 0
+	$(FITE) skinning default $(DEMO)/skinning.npz --res 64 --float16
+	$(FITE) template $(DEMO)/data/skirt --skinning $(DEMO)/skinning.npz --preset cpu --steps $(DEMO_STEPS) \
+	  --out $(DEMO)/skirt_template.npz
+	$(FITE) avatar train $(DEMO)/data/skirt --templates $(DEMO)/skirt_template.npz --preset cpu \
+	  --steps $(DEMO_STEPS) --out $(DEMO)/avatar.pt
+	$(FITE) animate $(DEMO)/avatar.pt --outfit skirt --poses $(DANCE) --out $(DEMO)/dance
+	@echo "demo done: $(DEMO)/dance/frame_*.ply (127 frames, x y z nx ny nz)"
 
 lint: install
 	$(VENV)/bin/ruff check .
