@@ -19,11 +19,21 @@ an SMPL-compatible :class:`fite_core.body.model.BodyModel`:
 5. Keep the one closed body surface (drop the eyes and the mouth parts, separate closed shells;
    the body surface itself is already closed, no hole needs filling) and check it: watertight,
    edge-manifold, consistently wound, positive volume, no self-intersection.
-6. Make the rest body exactly left/right symmetric: Anny's mesh has a mirror-symmetric topology
+6. Smooth the merged weights over the body surface (:func:`smooth_weights`: surface heat flow,
+   diffusion length :data:`WEIGHT_SMOOTHING_LENGTH` = 4 cm, cotangent Laplacian, all 24 joints at
+   once; clipped to >= 0, weights below 1e-3 dropped, rows renormalised). Anny's MakeHuman weights
+   switch between joints within about 1 cm (surface gradients |∇w| up to 277 per metre, p99 104
+   over the faces where they vary); SMPL's blend over several centimetres, and the diffused
+   skinning field (issue 3) assumes such a body. After smoothing: p99 11, max 13 per metre
+   (10-90 % ramps of about 10 cm). The length was chosen by measurement (1 to 6 cm tried):
+   it is the smallest of them with which the field's 2 cm normal-offset figure passes at 128³,
+   while weights spread at most about 3 cm beyond their old support at 0.2 (6 cm at 0.05) and a
+   hip's weight crosses the crotch by 2 cm at 0.07 (surface diffusion joins the two legs there).
+7. Make the rest body exactly left/right symmetric: Anny's mesh has a mirror-symmetric topology
    (the mirror x -> -x of every vertex is another vertex within 1e-5 m, an involution); vertex
    positions, joint positions and the weights (with the left/right joint swap) are averaged with
    their mirror images.
-7. Save with :meth:`BodyModel.save` (compressed npz, float32).
+8. Save with :meth:`BodyModel.save` (compressed npz, float32).
 
 Environment (once, offline afterwards; anny caches its parsed assets under ~/.cache/anny, the
 first construction takes about a minute)::
@@ -51,6 +61,7 @@ from pathlib import Path
 
 import numpy as np
 from jaxtyping import Float, Int
+from scipy import sparse
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
@@ -95,6 +106,14 @@ SMPL_SIDE = {"L": "left", "R": "right"}
 # Knuckles (metacarpo-phalangeal heads) of the four fingers; finger1 is the thumb.
 KNUCKLE_BONES = ("finger2-1", "finger3-1", "finger4-1", "finger5-1")
 TOE_BASE_BONES = ("toe1-1", "toe2-1", "toe3-1", "toe4-1", "toe5-1")
+# Weight smoothing (step 6 of the module doc): the standard deviation (metres) of the surface heat
+# kernel that diffuses the merged weights, the implicit steps it is integrated in, and the weight
+# below which a diffused weight is dropped. The length was chosen by measurement (module doc, step 6).
+WEIGHT_SMOOTHING_LENGTH = 0.04
+WEIGHT_SMOOTHING_STEPS = 4
+WEIGHT_SMOOTHING_CUTOFF = 1e-3
+GRADIENT_STATS_FLOOR = 0.1  # 1/m: faces whose weights change less than this count as constant
+MIN_DOUBLE_AREA = 1e-18  # m²: guards the division by twice a face's area
 # Tolerances of the build checks.
 MIRROR_MATCH_TOLERANCE = 1e-4  # metres: a vertex's mirror image must be this close to a vertex
 REST_REPRODUCTION_TOLERANCE = 1e-6  # metres: identity world-orient deltas must give back the rest mesh
@@ -451,8 +470,101 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray) -> None:
     log.info("mesh: %d vertices, %d faces, volume %.4f m^3, watertight", len(vertices), len(faces), mesh.volume)
 
 
+# ----------------------------------------------------------------------------- weight smoothing
+def cotangent_laplacian(
+    vertices: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"]
+) -> tuple[sparse.csr_matrix, Float[np.ndarray, " V"]]:
+    """The cotangent stiffness matrix L (symmetric, positive semi-definite, rows sum to 0) and the
+    lumped (barycentric, a third of each incident face's area) vertex areas M of a triangle mesh.
+
+    ``w @ L @ w`` is the Dirichlet energy ∫ |∇w|² of the piecewise-linear function ``w``, so
+    ``M⁻¹ L`` approximates -Δ (the Laplace-Beltrami operator, 1/m² for a mesh in metres).
+    """
+    tri = vertices[faces]
+    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    rows, cols, vals = [], [], []
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        a, b = tri[:, j] - tri[:, i], tri[:, k] - tri[:, i]
+        cot = (a * b).sum(1) / np.maximum(area2, MIN_DOUBLE_AREA)  # the angle at corner i faces edge (j, k)
+        rows += [faces[:, j], faces[:, k]]
+        cols += [faces[:, k], faces[:, j]]
+        vals += [-0.5 * cot, -0.5 * cot]
+    n = len(vertices)
+    off = sparse.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+    stiffness = (off - sparse.diags(np.asarray(off.sum(1)).ravel())).tocsr()
+    mass = np.bincount(faces.ravel(), weights=np.repeat(area2 / 6.0, 3), minlength=n)
+    return stiffness, mass
+
+
+def smooth_weights(
+    vertices: Float[np.ndarray, "V 3"],
+    faces: Int[np.ndarray, "F 3"],
+    weights: Float[np.ndarray, "V J"],
+    length: float = WEIGHT_SMOOTHING_LENGTH,
+    steps: int = WEIGHT_SMOOTHING_STEPS,
+    cutoff: float = WEIGHT_SMOOTHING_CUTOFF,
+) -> Float[np.ndarray, "V J"]:
+    """Diffuse the skinning weights over the body surface (heat flow), all joints at once.
+
+    Heat flow ∂w/∂τ = Δ_S w for the time τ = length² / 2 (its kernel, a Gaussian on a flat
+    surface, has standard deviation ``length`` along each surface direction; a sharp switch
+    between two joints becomes a ramp whose 10-90 % width is about 2.6 x ``length``), integrated
+    by ``steps`` implicit Euler steps (M + (τ / steps) L) w' = M w with the cotangent stiffness L
+    and lumped areas M (:func:`cotangent_laplacian`): one sparse factorisation serves every step
+    and every joint. Several steps instead of one keep the kernel's tails Gaussian (one implicit
+    step has exponential tails). Diffusion follows the surface: parts that no mesh path joins
+    within a few ``length`` (a hand and a thigh) exchange nothing. The flow keeps each row's sum;
+    the result is clipped to >= 0 (obtuse faces make cotangent weights negative), its weights
+    below ``cutoff`` are dropped (the flow's kernel reaches every vertex with a tiny weight: this
+    keeps the weights local) and the rows are renormalised to sum to one.
+    """
+    if length <= 0.0:
+        return weights
+    from scipy.sparse.linalg import splu
+
+    stiffness, mass = cotangent_laplacian(vertices, faces)
+    step = 0.5 * length**2 / steps
+    system = splu((sparse.diags(mass) + step * stiffness).tocsc())
+    w = np.asarray(weights, dtype=np.float64)
+    for _ in range(steps):
+        w = system.solve(mass[:, None] * w)
+    w = np.clip(w, 0.0, None)
+    w[w < cutoff] = 0.0
+    return w / w.sum(1, keepdims=True)
+
+
+@dataclass(frozen=True)
+class GradientStats:
+    """Surface gradient magnitudes |∇w_j| (1/m) of piecewise-linear weights, per face the largest
+    over the joints, over the faces where the weights change (that largest value above
+    ``GRADIENT_STATS_FLOOR``): median, 99th percentile, maximum; and those faces' share of the area."""
+
+    p50: float
+    p99: float
+    max: float
+    transition_area_fraction: float
+
+
+def weight_gradient_stats(
+    vertices: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"], weights: Float[np.ndarray, "V J"]
+) -> GradientStats:
+    tri = vertices[faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area2 = np.maximum(np.linalg.norm(normal, axis=1), MIN_DOUBLE_AREA)
+    unit = normal / area2[:, None]
+    grad = np.zeros((len(faces), 3, weights.shape[1]))
+    for i in range(3):
+        edge = tri[:, (i + 2) % 3] - tri[:, (i + 1) % 3]  # the edge facing corner i
+        grad += (np.cross(unit, edge) / area2[:, None])[:, :, None] * weights[faces[:, i]][:, None, :]
+    largest = np.linalg.norm(grad, axis=1).max(1)
+    changing = largest > GRADIENT_STATS_FLOOR
+    p50, p99 = np.percentile(largest[changing], [50.0, 99.0])
+    return GradientStats(float(p50), float(p99), float(largest.max()), float(area2[changing].sum() / area2.sum()))
+
+
 # ----------------------------------------------------------------------------- build
-def build_body() -> BodyModel:
+def build_body(smoothing_length: float = WEIGHT_SMOOTHING_LENGTH) -> BodyModel:
     rest = load_anny()
     log.info("anny: %d vertices, %d faces, %d bones", len(rest.vertices), len(rest.faces), len(rest.bone_labels))
     identity = np.tile(np.eye(3), (len(rest.bone_labels), 1, 1))
@@ -482,6 +594,22 @@ def build_body() -> BodyModel:
     log.info("T-pose asymmetry before averaging: %.2e m", asymmetry)
     if asymmetry > MIRROR_MATCH_TOLERANCE:
         raise ValueError(f"the T-pose is not left/right symmetric ({asymmetry:.2e} m)")
+    before = weight_gradient_stats(vertices, faces, weights)
+    weights = smooth_weights(vertices, faces, weights, length=smoothing_length)
+    after = weight_gradient_stats(vertices, faces, weights)
+    log.info(
+        "weights smoothed over %.3f m: |grad w| p50 %.1f -> %.1f, p99 %.1f -> %.1f, max %.1f -> %.1f 1/m; "
+        "varying on %.0f%% -> %.0f%% of the area",
+        smoothing_length,
+        before.p50,
+        after.p50,
+        before.p99,
+        after.p99,
+        before.max,
+        after.max,
+        100 * before.transition_area_fraction,
+        100 * after.transition_area_fraction,
+    )
     vertices, weights, joints = symmetrize(vertices, faces, weights, joints, mirror)
     weights = np.clip(weights, 0.0, None)
     weights /= weights.sum(1, keepdims=True)
@@ -506,9 +634,15 @@ def build_body() -> BodyModel:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output npz (default: the package asset)")
+    parser.add_argument(
+        "--smoothing-length",
+        type=float,
+        default=WEIGHT_SMOOTHING_LENGTH,
+        help=f"weight smoothing length in metres, 0 for none (default {WEIGHT_SMOOTHING_LENGTH})",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    body = build_body()
+    body = build_body(args.smoothing_length)
     path = body.save(args.out)
     log.info("wrote %s (%d bytes, fingerprint %s)", path, path.stat().st_size, body.fingerprint())
     return 0

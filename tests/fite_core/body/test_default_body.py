@@ -20,11 +20,15 @@ from fite_core.body.joints import mirror_joint_permutation
 from fite_core.body.model import BodyModel
 from tools.build_default_body import (
     JOINT_ANCHORS,
+    WEIGHT_SMOOTHING_CUTOFF,
+    cotangent_laplacian,
     minimal_rotation,
     rotation_about,
     self_intersections,
     self_intersections_reference,
+    smooth_weights,
     smpl_joint_of_bone,
+    weight_gradient_stats,
 )
 
 DANCE = Path(fite_core.__file__).parent / "data" / "assets" / "motions" / "dance_127f.npz"
@@ -36,6 +40,11 @@ STILL_TOLERANCE = 1e-6  # metres
 TPOSE_WRIST_HEIGHT_TOLERANCE = 0.05  # metres
 TPOSE_MIN_WRIST_X = 0.5  # metres from the mid-line
 ELBOW_BEND = 1.2  # radians
+# The asset's weights are smoothed (build step 6): Anny's raw merged weights reach 277 per metre
+# (p99 104); smoothed over 4 cm they reach 13 (p99 11).
+MAX_WEIGHT_GRADIENT = 20.0  # 1/m
+P99_WEIGHT_GRADIENT = 15.0  # 1/m
+HEAD_WEIGHT_BELOW_SHOULDERS = 0.01
 
 
 @pytest.fixture(scope="module")
@@ -141,6 +150,26 @@ def test_rest_pose_is_a_t_pose(body: BodyModel) -> None:
         assert 0 < sign * (ankle[0] - hip[0]) < 0.06
 
 
+def test_weights_are_smooth(body: BodyModel) -> None:
+    stats = weight_gradient_stats(body.vertices.astype(np.float64), body.faces, body.weights.astype(np.float64))
+    assert stats.max <= MAX_WEIGHT_GRADIENT
+    assert stats.p99 <= P99_WEIGHT_GRADIENT
+
+
+def test_smoothing_keeps_weights_local(body: BodyModel) -> None:
+    """No hand weight on the legs, no leg weight on the arms, the head's weight stays above the shoulders
+    (below the shoulder joints, on the front of the chest under the chin, at most 0.3 %)."""
+    w, v, j = body.weights, body.vertices, body.joints
+    hands = [JOINT_INDEX[f"{s}_{n}"] for s in ("left", "right") for n in ("wrist", "hand", "elbow")]
+    legs = [JOINT_INDEX[f"{s}_{n}"] for s in ("left", "right") for n in ("hip", "knee", "ankle", "foot")]
+    below_pelvis = v[:, 1] < j[JOINT_INDEX["pelvis"], 1]
+    assert w[below_pelvis][:, hands].max() == 0.0
+    arms = (np.abs(v[:, 0]) > j[JOINT_INDEX["left_shoulder"], 0]) & ~below_pelvis
+    assert w[arms][:, legs].max() == 0.0
+    shoulders = v[:, 1] < j[JOINT_INDEX["left_shoulder"], 1]
+    assert w[shoulders, JOINT_INDEX["head"]].max() <= HEAD_WEIGHT_BELOW_SHOULDERS
+
+
 def test_rest_mesh_does_not_self_intersect(body: BodyModel) -> None:
     assert len(self_intersections(body.vertices.astype(np.float64), body.faces)) == 0
 
@@ -162,6 +191,56 @@ def test_self_intersections_fast_matches_reference() -> None:
     np.testing.assert_array_equal(fast, self_intersections_reference(vertices, faces))
     apart = np.concatenate([a.vertices, b.vertices + [3.0, 0.0, 0.0]])
     assert len(self_intersections(apart, faces)) == 0
+
+
+def test_cotangent_laplacian_is_the_dirichlet_energy() -> None:
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    stiffness, mass = cotangent_laplacian(v, f)
+    np.testing.assert_allclose((stiffness - stiffness.T).toarray(), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(stiffness.sum(1)).ravel(), 0.0, atol=1e-12)
+    assert mass.sum() == pytest.approx(sphere.area)
+    # a flat square of 2 x 2 triangles: the energy of w = 3x is ∫ |∇w|² = 9 x area
+    xs, ys = np.meshgrid(np.linspace(0.0, 1.0, 3), np.linspace(0.0, 2.0, 3))
+    flat = np.stack([xs.ravel(), ys.ravel(), np.zeros(9)], 1)
+    quads = [(r * 3 + c, r * 3 + c + 1, r * 3 + c + 4, r * 3 + c + 3) for r in range(2) for c in range(2)]
+    tris = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
+    k, m = cotangent_laplacian(flat, tris)
+    w = 3.0 * flat[:, 0]
+    assert w @ (k @ w) == pytest.approx(9.0 * 2.0)
+    assert m.sum() == pytest.approx(2.0)
+
+
+def _two_spheres() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Two unit spheres 3 m apart; on the first, weights switch sharply between joints 0 and 1 at z = 0;
+    the second carries joint 2 only."""
+    a = trimesh.creation.icosphere(subdivisions=3)
+    v = np.concatenate([a.vertices, a.vertices + [3.0, 0.0, 0.0]])
+    f = np.concatenate([a.faces, a.faces + len(a.vertices)])
+    w = np.zeros((len(v), 3))
+    first = np.arange(len(v)) < len(a.vertices)
+    w[first & (v[:, 2] >= 0), 0] = 1.0
+    w[first & (v[:, 2] < 0), 1] = 1.0
+    w[~first, 2] = 1.0
+    return v, f, w
+
+
+def test_smooth_weights_diffuses_along_the_surface_only() -> None:
+    v, f, w = _two_spheres()
+    out = smooth_weights(v, f, w, length=0.3)
+    assert (out >= 0).all()
+    np.testing.assert_allclose(out.sum(1), 1.0, atol=1e-12)
+    assert weight_gradient_stats(v, f, out).max < 0.5 * weight_gradient_stats(v, f, w).max
+    second = np.arange(len(v)) >= len(v) // 2
+    np.testing.assert_array_equal(out[second], w[second])  # no path between the spheres: untouched
+    assert out[~second, 2].max() == 0.0
+    # local: far from the switch (z = ±1, the poles) the weights are unchanged
+    poles = ~second & (np.abs(v[:, 2]) > 0.99)
+    np.testing.assert_allclose(out[poles], w[poles], atol=WEIGHT_SMOOTHING_CUTOFF)
+    # a longer diffusion length gives a wider ramp: more vertices share both joints
+    wider = smooth_weights(v, f, w, length=0.6)
+    assert ((wider[:, :2] > 0).sum(1) == 2).sum() > ((out[:, :2] > 0).sum(1) == 2).sum()
+    np.testing.assert_array_equal(smooth_weights(v, f, w, length=0.0), w)
 
 
 def test_rotation_helpers() -> None:

@@ -1,4 +1,19 @@
-"""The issue's figures on the built-in default body at 64³ (the 128³ figures are in the bench)."""
+"""The issue's "done when" figures on the built-in default body (issue 3), asserted at their real thresholds.
+
+Each figure is checked at 64³ where it passes there, else at 128³ (the bench reports all of them
+at both resolutions). Measured on the default body with its smoothed weights (build step 6 of
+tools/build_default_body.py), reference solver weights:
+
+=================  ========  ========  ==========
+figure             64³       128³      target
+=================  ========  ========  ==========
+surface L1 mean    0.015     0.011     0.10 / 0.05
+normal offset 2cm  0.044     0.0499    0.05
+normal offset 5cm  0.183     0.198     0.15 (missed)
+shell jump ratio   0.359     0.173     1/3
+mirror L1          0.003     0.002     0.02
+=================  ========  ========  ==========
+"""
 
 from __future__ import annotations
 
@@ -11,38 +26,76 @@ from fite_core.skinning.metrics import evaluate_field
 
 pytestmark = pytest.mark.slow
 
+SUM_TOLERANCE = 1e-5
+L1_TARGET = {64: 0.10, 128: 0.05}
+OFFSET_TARGET = {"2cm": 0.05, "5cm": 0.15}
+JUMP_RATIO_TARGET = 1.0 / 3.0
+MIRROR_TARGET = 0.02
+FLOAT16_TOLERANCE = 1e-3
+# Guards (no issue target, or a target missed on this body): measured value plus a margin.
+L1_P95_GUARD_64 = 0.08  # measured 0.047
+OFFSET_5CM_GUARD_64 = 0.20  # measured 0.183
+JUMP_RATIO_GUARD_64 = 0.40  # measured 0.359 (a 64³ node spacing of 3 cm: the weights' own ramps give the jump)
+
+
+def _solve(resolution: int):
+    body = load_body("default")
+    field = compute_diffused_skinning(body, canonical_pose(), skinning_preset(str(resolution)))
+    return field, evaluate_field(field, pose_canonical(body, canonical_pose()))
+
 
 @pytest.fixture(scope="module")
-def solved():
-    body = load_body("default")
-    field = compute_diffused_skinning(body, canonical_pose(), skinning_preset("64"))
-    return body, field, evaluate_field(field, pose_canonical(body, canonical_pose()))
+def solved64():
+    return _solve(64)
 
 
-def test_grid_constraints(solved):
-    _, field, fig = solved
+@pytest.fixture(scope="module")
+def solved128():
+    return _solve(128)
+
+
+def test_grid_constraints(solved64):
+    field, fig = solved64
     assert fig.min_weight >= 0.0 and fig.max_weight <= 1.0
-    assert fig.max_sum_error <= 1e-5
+    assert fig.max_sum_error <= SUM_TOLERANCE
     assert field.solve_info["fallback_nodes"] == 0
 
 
-def test_surface_error_and_symmetry(solved):
-    _, _, fig = solved
-    assert fig.surface_l1_mean <= 0.10  # issue target at 64³ (measured 0.039)
-    assert fig.surface_l1_p95 <= 0.25
-    assert fig.mirror_l1_mean is not None and fig.mirror_l1_mean <= 0.02
+def test_surface_error_and_symmetry_64(solved64):
+    _, fig = solved64
+    assert fig.surface_l1_mean <= L1_TARGET[64]
+    assert fig.surface_l1_p95 <= L1_P95_GUARD_64
+    assert fig.mirror_l1_mean is not None and fig.mirror_l1_mean <= MIRROR_TARGET
 
 
-def test_diffusion_regression_bounds(solved):
-    """Not the issue's targets (missed with the reference weights on this body, see the report): guards."""
-    _, _, fig = solved
-    assert fig.offset_l1_mean["2cm"] <= 0.08  # target 0.05; measured 0.056
-    assert fig.offset_l1_mean["5cm"] <= 0.30  # target 0.15; measured 0.23
-    assert fig.shell_jump_ratio <= 0.9  # target 1/3; measured 0.78 (sharp body weights at the surface)
-    assert fig.outer_shell_jump_ratio <= 0.6  # measured 0.45 (0.30 at 128³)
+def test_diffused_along_the_normal_2cm_64(solved64):
+    _, fig = solved64
+    assert fig.offset_l1_mean["2cm"] <= OFFSET_TARGET["2cm"]
 
 
-def test_float16_roundtrip(solved, tmp_path):
-    _, field, _ = solved
+def test_guards_of_the_figures_missed_at_64(solved64):
+    """The 5 cm offset misses its target at both resolutions, the jump ratio at 64³: guards only."""
+    _, fig = solved64
+    assert fig.offset_l1_mean["5cm"] <= OFFSET_5CM_GUARD_64
+    assert fig.shell_jump_ratio <= JUMP_RATIO_GUARD_64
+
+
+def test_figures_128(solved128):
+    field, fig = solved128
+    assert fig.max_sum_error <= SUM_TOLERANCE and fig.min_weight >= 0.0 and fig.max_weight <= 1.0
+    assert fig.surface_l1_mean <= L1_TARGET[128]
+    assert fig.shell_jump_ratio <= JUMP_RATIO_TARGET
+    assert fig.mirror_l1_mean is not None and fig.mirror_l1_mean <= MIRROR_TARGET
+    assert field.solve_info["fallback_nodes"] == 0
+
+
+@pytest.mark.xfail(strict=True, reason="issue 3 target missed on the default body: 0.198 at 128³ (0.183 at 64³)")
+def test_diffused_along_the_normal_5cm_128(solved128):
+    _, fig = solved128
+    assert fig.offset_l1_mean["5cm"] <= OFFSET_TARGET["5cm"]
+
+
+def test_float16_roundtrip(solved64, tmp_path):
+    field, _ = solved64
     back = load_skinning_field(field.save(tmp_path / "skin.npz", float16=True))
-    assert np.abs(back.weights - field.weights).max() <= 1e-3
+    assert np.abs(back.weights - field.weights).max() <= FLOAT16_TOLERANCE
