@@ -16,6 +16,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from fite_core.config_io import config_from_dict
 from fite_core.errors import InvalidInputError
 
 NUM_VIEWS = 4
@@ -177,22 +178,7 @@ class AvatarNetConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> AvatarNetConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise :class:`InvalidInputError`."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise InvalidInputError(f"unknown avatar network config keys {unknown}", ", ".join(sorted(known)))
-        kwargs: dict[str, Any] = {}
-        for key, value in d.items():
-            section = _SECTIONS.get(key)
-            if section is None:
-                kwargs[key] = value
-                continue
-            section_fields = {f.name for f in fields(section)}
-            bad = sorted(set(value) - section_fields)
-            if bad:
-                raise InvalidInputError(f"unknown {key} config keys {bad}", ", ".join(sorted(section_fields)))
-            kwargs[key] = section(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
-        return cls(**kwargs)
+        return config_from_dict(cls, d, _SECTIONS, "avatar network")
 
 
 @dataclass(frozen=True)

@@ -10,9 +10,10 @@ All values are plain numbers, strings and tuples so a config round-trips through
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
+from fite_core.config_io import config_from_dict
 from fite_core.errors import InvalidInputError
 
 # SMPL joints the Broyden search starts from (pelvis, hips, knees, shoulders, elbows): FITE/SNARF's 9 bones.
@@ -229,22 +230,7 @@ class TemplateConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TemplateConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise :class:`InvalidInputError`."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise InvalidInputError(f"unknown template config keys {unknown}", ", ".join(sorted(known)))
-        kwargs: dict[str, Any] = {}
-        for key, value in d.items():
-            section = _SECTIONS.get(key)
-            if section is None:
-                kwargs[key] = value
-                continue
-            section_fields = {f.name for f in fields(section)}
-            bad = sorted(set(value) - section_fields)
-            if bad:
-                raise InvalidInputError(f"unknown {key} config keys {bad}", ", ".join(sorted(section_fields)))
-            kwargs[key] = section(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
-        return cls(**kwargs)
+        return config_from_dict(cls, d, _SECTIONS, "template")
 
 
 # The cpu network: 5 hidden layers x 128 (skip at 3): see the measurements in bench/bench_template.py.
