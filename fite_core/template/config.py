@@ -234,12 +234,14 @@ class TemplateConfig:
 
 
 # The cpu network: 5 hidden layers x 128 (skip at 3): see the measurements in bench/bench_template.py.
-# init_logit_scale 30: a sharper start that, with the cpu training settings of
-# fite_core.template.train, reached a canonical IoU of 0.88 on the synthetic `tight` outfit in
+CPU_NETWORK = NetworkConfig(hidden_layers=5, width=128, skip_layer=3)
+
+# The cpu preset starts sharper (init_logit_scale 30): with the cpu training settings of
+# fite_core.template.train it reached a canonical IoU of 0.88 on the synthetic `tight` outfit in
 # 300 steps (12 scans, 64³ field), where the reference's scale 1 had not left 0.6.
-CPU_NETWORK = NetworkConfig(hidden_layers=5, width=128, skip_layer=3, init_logit_scale=30.0)
+CPU_INIT_LOGIT_SCALE = 30.0
 
 TEMPLATE_PRESETS: dict[str, TemplateConfig] = {
     "paper": TemplateConfig(),
-    "cpu": TemplateConfig(network=CPU_NETWORK),
+    "cpu": TemplateConfig(network=replace(CPU_NETWORK, init_logit_scale=CPU_INIT_LOGIT_SCALE)),
 }
