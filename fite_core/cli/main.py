@@ -6,7 +6,7 @@ import logging
 
 import typer
 
-from fite_core.cli import avatar_cmd, body_cmd, data_cmd, skinning_cmd, synth_cmd, template_cmd
+from fite_core.cli import avatar_cmd, body_cmd, data_cmd, eval_cmd, skinning_cmd, synth_cmd, template_cmd
 
 app = typer.Typer(
     name="fite",
@@ -23,6 +23,7 @@ app.add_typer(avatar_cmd.app, name="avatar")
 app.command("animate")(avatar_cmd.animate)
 app.command("fit-scan")(avatar_cmd.fit_scan)
 app.command("template")(template_cmd.template)
+app.command("eval")(eval_cmd.evaluate)
 
 
 def main() -> None:

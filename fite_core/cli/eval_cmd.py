@@ -1,0 +1,80 @@
+"""``fite eval``: a Table-1-style evaluation of an avatar (and its baselines) on held-out scans.
+
+Thin wrapper around :func:`fite_core.eval.run.evaluate_avatar`. Every input is checked before
+anything is animated; ``OUT_PREFIX.md`` and ``OUT_PREFIX.json`` are written atomically, at the end.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from fite_core.cli.common import err_console, fail, library_errors, print_json, progress_bar
+
+METHOD_SEPARATOR = ","
+
+
+def _parse_methods(text: str | None, has_body: bool) -> list[str]:
+    from fite_core.eval.run import DEFAULT_METHODS, EVAL_METHODS
+
+    if text is None:
+        return [*DEFAULT_METHODS, *(["body"] if has_body else [])]
+    methods = [m.strip() for m in text.split(METHOD_SEPARATOR) if m.strip()]
+    unknown = [m for m in methods if m not in EVAL_METHODS]
+    if not methods or unknown:
+        fail(f"unknown methods {unknown or [text]}; accepted: a comma-separated list of {', '.join(EVAL_METHODS)}")
+    if "body" in methods and not has_body:
+        fail(
+            "method 'body' needs --body-baseline BODY_AVATAR.pt "
+            "(an avatar from `fite avatar train ... --baseline body`); accepted: give it, or leave out body"
+        )
+    return methods
+
+
+def evaluate(
+    avatar: Annotated[Path, typer.Argument(help="avatar file (.pt) from `fite avatar train`")],
+    outfit_dirs: Annotated[
+        list[Path], typer.Argument(help="outfit folders from `fite synth` (outfit name = folder name)")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="output prefix: writes OUT.md and OUT.json")],
+    body_baseline: Annotated[
+        Path | None, typer.Option("--body-baseline", help="body-baseline avatar (`fite avatar train --baseline body`)")
+    ] = None,
+    methods: Annotated[
+        str | None,
+        typer.Option("--methods", help="comma-separated: fite,lbs,body (default: fite,lbs, plus body if given)"),
+    ] = None,
+    preset: Annotated[str, typer.Option("--preset", help="evaluation preset: paper | fast | points")] = "paper",
+    split: Annotated[str, typer.Option("--split", help="scan folder inside each outfit folder")] = "test",
+    max_frames: Annotated[
+        int | None, typer.Option("--max-frames", help="evaluate only the first N scans of each outfit")
+    ] = None,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="frames per forward pass")] = 8,
+    show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show a progress bar")] = True,
+    as_json: Annotated[bool, typer.Option("--json", help="print the results as JSON instead of the table")] = False,
+) -> None:
+    """Score the avatar (fite), its template by LBS only (lbs) and a body baseline (body) on held-out scans."""
+    from fite_core.avatar.artefact import load_avatar
+    from fite_core.eval.config import EvalConfig
+    from fite_core.eval.run import eval_output_paths, evaluate_avatar, load_test_set
+
+    chosen = _parse_methods(methods, body_baseline is not None)
+    md_path, json_path = eval_output_paths(out)
+    with library_errors():
+        config = EvalConfig.preset(preset)
+        model = load_avatar(avatar)
+        for d in outfit_dirs:
+            model.outfit(d.name)  # unknown outfit: the error lists the avatar's outfits
+        body_model = load_avatar(body_baseline) if body_baseline is not None and "body" in chosen else None
+        tests = [load_test_set(d, split, max_frames) for d in outfit_dirs]
+        with progress_bar(show_progress and not as_json) as progress:
+            table = evaluate_avatar(model, tests, chosen, body_model, config, batch_size, progress)
+        table.write_markdown(md_path)
+        table.write_json(json_path)
+    if as_json:
+        print_json({"markdown": str(md_path), "json": str(json_path), **table.to_dict()})
+    else:
+        typer.echo(table.to_markdown(), nl=False)
+        err_console.print(f"written to {md_path} and {json_path}", highlight=False)

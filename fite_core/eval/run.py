@@ -1,0 +1,177 @@
+"""Evaluate a trained avatar on held-out scans: the glue behind ``fite eval``.
+
+:func:`load_test_set` reads the scans of one split of a ``fite synth`` outfit folder
+(``OUTFIT/<split>/*.npz``, sorted by name): their poses / translations (the motion to animate) and
+their closed meshes (the ground truth). :func:`evaluate_avatar` animates every requested method at
+those poses and scores it with :func:`~fite_core.eval.evaluate.evaluate_predictions`:
+
+- ``fite``: the avatar itself (:func:`~fite_core.avatar.animate.animate`);
+- ``lbs``: the avatar's learned template posed by LBS only (:func:`~fite_core.avatar.baselines.animate_lbs`);
+- ``body``: a separately trained body-baseline avatar (``fite avatar train ... --baseline body``).
+
+Every input is checked (methods, outfit names in each avatar, bodies) before anything is animated.
+
+Dimension legend: T test frames, V scan mesh vertices, F scan mesh faces.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from jaxtyping import Float, Int
+
+from fite_core.avatar.animate import DEFAULT_BATCH, AnimationFrames, animate
+from fite_core.avatar.artefact import Avatar
+from fite_core.avatar.baselines import animate_lbs
+from fite_core.data.scan import load_scan
+from fite_core.errors import InvalidInputError
+from fite_core.eval.config import EvalConfig
+from fite_core.eval.evaluate import GTFrame, PredFrame, evaluate_predictions
+from fite_core.eval.table import EvalTable
+from fite_core.progress import NULL_PROGRESS, Progress
+
+logger = logging.getLogger(__name__)
+
+EVAL_METHODS: tuple[str, ...] = ("fite", "lbs", "body")
+DEFAULT_METHODS: tuple[str, ...] = ("fite", "lbs")
+DEFAULT_SPLIT = "test"
+SCAN_GLOB = "*.npz"
+
+
+@dataclass(frozen=True, eq=False)
+class OutfitTestSet:
+    """The held-out scans of one outfit.
+
+    Attributes:
+        name: outfit name (the folder's name).
+        poses, transl: each scan's body fit, in file order.
+        meshes: each scan's closed mesh ``(vertices, faces)``, the ground truth.
+        files: the scan files, in the same order.
+    """
+
+    name: str
+    poses: Float[np.ndarray, "T 72"]
+    transl: Float[np.ndarray, "T 3"]
+    meshes: list[tuple[Float[np.ndarray, "V 3"], Int[np.ndarray, "F 3"]]]
+    files: list[Path]
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.poses.shape[0])
+
+
+def _check_max_frames(max_frames: object) -> None:
+    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
+        raise InvalidInputError(f"max_frames = {max_frames!r}", "a positive integer, or None for every scan")
+
+
+def load_test_set(
+    directory: str | Path, split: str = DEFAULT_SPLIT, max_frames: int | None = None, name: str | None = None
+) -> OutfitTestSet:
+    """The scans ``DIRECTORY/<split>/*.npz`` (sorted; the first ``max_frames`` when given)."""
+    _check_max_frames(max_frames)
+    if not isinstance(split, str) or not split or Path(split).name != split or split in (".", ".."):
+        raise InvalidInputError(f"split {split!r}", "the name of a split folder inside the outfit folder, e.g. test")
+    d = Path(directory)
+    files = sorted((d / split).glob(SCAN_GLOB)) if d.is_dir() else []
+    if not files:
+        raise InvalidInputError(
+            f"{str(d)!r} has no {split!r} scans", f"an outfit folder with {split}/*.npz scans (from `fite synth`)"
+        )
+    files = files[:max_frames] if max_frames is not None else files
+    scans = [load_scan(f) for f in files]
+    return OutfitTestSet(
+        name=name or d.name,
+        poses=np.stack([s.pose for s in scans]),
+        transl=np.stack([s.transl for s in scans]),
+        meshes=[(s.vertices, s.faces) for s in scans],
+        files=files,
+    )
+
+
+def check_methods(methods: Sequence[str], body_avatar: Avatar | None) -> tuple[str, ...]:
+    """Known, distinct, non-empty; ``body`` only with a body-baseline avatar."""
+    methods = tuple(methods)
+    if not methods:
+        raise InvalidInputError("no methods", f"one or more of {', '.join(EVAL_METHODS)}")
+    unknown = [m for m in methods if m not in EVAL_METHODS]
+    if unknown:
+        raise InvalidInputError(f"unknown methods {unknown}", f"one or more of {', '.join(EVAL_METHODS)}")
+    if len(set(methods)) != len(methods):
+        raise InvalidInputError(f"repeated methods in {list(methods)}", "each method once")
+    if "body" in methods and body_avatar is None:
+        raise InvalidInputError(
+            "method 'body' needs the body-baseline avatar",
+            "a body-baseline avatar (`fite avatar train ... --baseline body`; CLI: --body-baseline), or leave out body",
+        )
+    return methods
+
+
+def _check_outfits(
+    avatar: Avatar, outfits: Sequence[OutfitTestSet], methods: tuple[str, ...], body_avatar: Avatar | None
+) -> None:
+    if not outfits:
+        raise InvalidInputError("no outfits to evaluate", "one or more outfit folders")
+    names = [o.name for o in outfits]
+    if len(set(names)) != len(names):
+        raise InvalidInputError(f"outfit names {names} repeat", "distinct outfit folders")
+    for o in outfits:
+        avatar.outfit(o.name)  # raises, listing the avatar's outfits
+    if "body" in methods and body_avatar is not None:
+        if body_avatar.body_fingerprint is not None:
+            avatar.check_body(body_avatar.body_fingerprint, source="body-baseline avatar")
+        for o in outfits:
+            if o.name not in body_avatar.outfits:
+                raise InvalidInputError(
+                    f"the body-baseline avatar has no outfit {o.name!r}",
+                    f"one of its outfits: {', '.join(body_avatar.outfit_names)}",
+                    source="body-baseline avatar",
+                )
+
+
+def _as_frames(frames: AnimationFrames) -> list[PredFrame]:
+    return [(frames.points[k], frames.normals[k]) for k in range(frames.num_frames)]
+
+
+def evaluate_avatar(
+    avatar: Avatar,
+    outfits: Sequence[OutfitTestSet],
+    methods: Sequence[str] = DEFAULT_METHODS,
+    body_avatar: Avatar | None = None,
+    config: EvalConfig | str = "paper",
+    batch_size: int = DEFAULT_BATCH,
+    progress: Progress = NULL_PROGRESS,
+    device: str = "cpu",
+) -> EvalTable:
+    """Animate each method at every test scan's pose and score it against the scans' meshes.
+
+    Returns the table methods x outfits (see :mod:`fite_core.eval.table`). Raises
+    :class:`InvalidInputError` for an unknown or repeated method, ``body`` without ``body_avatar``,
+    an outfit an avatar does not have (the message lists its outfits), before animating anything.
+    """
+    methods = check_methods(methods, body_avatar)
+    _check_outfits(avatar, outfits, methods, body_avatar)
+    networks = {"fite": avatar} | ({"body": body_avatar} if body_avatar is not None else {})
+    pred: dict[str, dict[str, list[PredFrame]]] = {m: {} for m in methods}
+    gt: dict[str, list[GTFrame]] = {}
+    for o in outfits:
+        gt[o.name] = list(o.meshes)
+        for method in methods:
+            progress.check_cancelled()
+            logger.info("animating %s / %s: %d frames", method, o.name, o.num_frames)
+            if method == "lbs":
+                frames = animate_lbs(avatar, o.name, o.poses, o.transl, batch_size=batch_size, progress=progress)
+            else:
+                frames = animate(networks[method], o.name, o.poses, o.transl, batch_size, progress, device=device)
+            pred[method][o.name] = _as_frames(frames)
+    return evaluate_predictions(pred, gt, config, progress)
+
+
+def eval_output_paths(prefix: str | Path) -> tuple[Path, Path]:
+    """``PREFIX.md`` and ``PREFIX.json``."""
+    p = str(prefix)
+    return Path(p + ".md"), Path(p + ".json")

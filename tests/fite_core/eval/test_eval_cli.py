@@ -1,0 +1,90 @@
+# ruff: noqa: F811 (pytest fixtures imported from avatar_stage2_fixtures)
+"""`fite eval` on a tiny avatar (STAND-IN templates, `fite synth` test preset, fast preset, 1 frame)."""
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from fite_core.avatar.train import train_avatar
+from fite_core.cli.main import app
+from tests.fite_core.avatar.avatar_fixtures import single_thread
+from tests.fite_core.avatar.avatar_stage2_fixtures import TINY_TRAIN, stage2_data, with_steps  # noqa: F401
+
+runner = CliRunner()
+TRAIN_STEPS = 2
+
+
+def _text(res) -> str:
+    """The output with rich's line wrapping undone."""
+    return " ".join(res.output.split())
+
+
+@pytest.fixture(scope="module")
+def tiny_avatar(stage2_data, tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval_cli")
+    with single_thread():
+        result = train_avatar(
+            stage2_data.scans, stage2_data.templates, with_steps(TINY_TRAIN, TRAIN_STEPS), stage2_data.body
+        )
+    return root, result.avatar.save(root / "avatar.pt")
+
+
+def test_eval_writes_table(tiny_avatar, stage2_data):
+    root, avatar = tiny_avatar
+    tight = stage2_data.dirs[0]
+    prefix = root / "out" / "table"
+    args = ["eval", str(avatar), str(tight), "--methods", "fite,lbs", "--preset", "fast", "--max-frames", "1"]
+    with single_thread():
+        res = runner.invoke(app, [*args, "--out", str(prefix), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    md, js = prefix.with_suffix(".md"), prefix.with_suffix(".json")
+    assert md.is_file() and js.is_file()
+    lines = md.read_text().splitlines()
+    assert lines[0].split("|")[1:-1] == [" Method ", " tight "]
+    rows = {line.split("|")[1].strip(): line.split("|")[2].strip() for line in lines[2:]}
+    assert list(rows) == ["fite", "lbs"]
+    assert all(cell != "n/a" for cell in rows.values())
+    assert md.read_text() in res.stdout
+    data = json.loads(js.read_text())
+    assert data["methods"] == ["fite", "lbs"] and data["outfits"] == ["tight"]
+    for method in ("fite", "lbs"):
+        cell = data["results"][method]["tight"]
+        assert cell["num_frames"] == 1 and cell["chamfer"] > 0 and 0 <= cell["cosine"] <= 1
+    assert data["config"]["mode"] == "protocol"
+
+
+def test_eval_bad_inputs_write_nothing(tiny_avatar, stage2_data, tmp_path):
+    _, avatar = tiny_avatar
+    prefix = tmp_path / "bad" / "table"
+    coat = tmp_path / "coat"
+    (coat / "test").mkdir(parents=True)
+    res = runner.invoke(app, ["eval", str(avatar), str(coat), "--out", str(prefix), "--preset", "fast"])
+    assert res.exit_code == 2
+    assert "no outfit 'coat'" in _text(res) and "tight, skirt" in _text(res)
+    tight = str(stage2_data.dirs[0])
+    res = runner.invoke(app, ["eval", str(avatar), tight, "--methods", "body", "--out", str(prefix)])
+    assert res.exit_code == 2 and "needs --body-baseline" in _text(res)
+    res = runner.invoke(app, ["eval", str(avatar), tight, "--methods", "fite,pop", "--out", str(prefix)])
+    assert res.exit_code == 2 and "unknown methods ['pop']" in _text(res)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_evaluate_avatar_body_method(tiny_avatar, stage2_data):
+    """The library path of `body` (the tiny avatar stands in for a body-baseline avatar) and its checks."""
+    from fite_core.avatar.artefact import load_avatar
+    from fite_core.errors import InvalidInputError
+    from fite_core.eval.run import evaluate_avatar, load_test_set
+
+    model = load_avatar(tiny_avatar[1])
+    tests = [load_test_set(d, max_frames=1) for d in stage2_data.dirs]
+    with single_thread():
+        table = evaluate_avatar(model, tests, ("lbs", "body"), body_avatar=model, config="points")
+    assert table.methods == ("lbs", "body") and table.outfits == ("tight", "skirt")
+    assert table.cell("body", "skirt") is not None
+    with pytest.raises(InvalidInputError, match="needs the body-baseline avatar"):
+        evaluate_avatar(model, tests, ("body",))
+    with pytest.raises(InvalidInputError, match="unknown methods"):
+        evaluate_avatar(model, tests, ("fite", "pop"))
+    with pytest.raises(InvalidInputError, match="max_frames"):
+        load_test_set(stage2_data.dirs[0], max_frames=0)
