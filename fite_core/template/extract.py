@@ -21,6 +21,7 @@ from jaxtyping import Float
 from skimage.measure import marching_cubes
 from torch import Tensor
 
+from fite_core.data.sampling import sample_surface
 from fite_core.errors import InvalidInputError
 from fite_core.progress import NULL_PROGRESS, Progress
 
@@ -154,16 +155,10 @@ def even_surface_points(
     """
     rng = np.random.default_rng(seed)
     n_candidates = count * EVEN_SAMPLING_OVERSAMPLE
-    area = mesh.area_faces
-    face = rng.choice(len(area), size=n_candidates, p=area / area.sum())
-    r1, r2 = rng.random(n_candidates), rng.random(n_candidates)
-    s1 = np.sqrt(r1)
-    bary = np.stack([1 - s1, s1 * (1 - r2), s1 * r2], 1)
-    tri = mesh.triangles[face]
-    pts = (bary[:, :, None] * tri).sum(1)
-    normals = mesh.face_normals[face]
+    samples = sample_surface(np.asarray(mesh.vertices), np.asarray(mesh.faces), n_candidates, seed=seed)
+    pts, normals = samples.points, samples.normals
     # cell size: start from the spacing of `count` points on this area, shrink until enough cells
-    cell = np.sqrt(area.sum() / count)
+    cell = np.sqrt(mesh.area / count)
     for _ in range(30):
         keys = np.floor(pts / cell).astype(np.int64)
         _, first = np.unique(keys, axis=0, return_index=True)
