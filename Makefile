@@ -44,7 +44,7 @@ test-quick: install
 bench: install
 	$(PY) -m bench
 
-# The main job end to end on the built-in body and data, with short cpu-preset runs (~10 min
+# The main job end to end on the built-in body and data, with short cpu-preset runs (10-20 min
 # on 2 cores): synthetic skirt scans -> diffused skinning -> stage one (template) -> stage two
 # (avatar) -> the built-in dance animated as PLY point clouds in out/demo/dance/.
 FITE := $(VENV)/bin/fite
