@@ -18,18 +18,15 @@ import fite_core
 from fite_core.body import JOINT_INDEX, SMPL_JOINT_NAMES, SMPL_PARENTS, load_body
 from fite_core.body.joints import mirror_joint_permutation
 from fite_core.body.model import BodyModel
-from tools.build_default_body import (
-    JOINT_ANCHORS,
+from tools.body_mesh_ops import (
     WEIGHT_SMOOTHING_CUTOFF,
     cotangent_laplacian,
-    minimal_rotation,
-    rotation_about,
     self_intersections,
     self_intersections_reference,
     smooth_weights,
-    smpl_joint_of_bone,
     weight_gradient_stats,
 )
+from tools.build_default_body import JOINT_ANCHORS, minimal_rotation, rotation_about, smpl_joint_of_bone
 
 DANCE = Path(fite_core.__file__).parent / "data" / "assets" / "motions" / "dance_127f.npz"
 MIRROR = np.array([-1.0, 1.0, 1.0])
