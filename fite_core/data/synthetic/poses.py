@@ -6,25 +6,18 @@ Dimension legend: T motion frames, N chosen frames.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 from jaxtyping import Float, Int
 
 from fite_core.body import POSE_DIM
-from fite_core.data.npz import read_npz
+from fite_core.data.poses import builtin_motion, load_pose_sequence
 from fite_core.errors import InvalidInputError
 
 MIN_FRAMES = 2  # at least one training and one test frame
-MOTION_ACCEPTED = "an npz with poses (T x 72, Y-up SMPL axis-angle) and trans (T x 3, metres)"
 # Joint 0 is the global orientation: it is kept as captured; joints 1..23 are perturbed.
 FIRST_PERTURBED_JOINT = 1
-
-
-def default_motion_path() -> Path:
-    """The built-in real dance motion (127 frames, AIST++ annotations, CC BY 4.0)."""
-    return Path(str(resources.files("fite_core.data") / "assets" / "motions" / "dance_127f.npz"))
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,18 +34,10 @@ class Motion:
 
 
 def load_motion(path: str | Path | None = None) -> Motion:
-    """Read a motion npz (``poses``, ``trans``); the built-in dance when ``path`` is ``None``."""
-    path = Path(path) if path is not None else default_motion_path()
-    contents = read_npz(path, MOTION_ACCEPTED, keys=("poses", "trans"))
-    if "poses" not in contents.arrays or "trans" not in contents.arrays:
-        raise InvalidInputError("missing poses or trans", MOTION_ACCEPTED, source=str(path))
-    poses = np.asarray(contents.arrays["poses"], np.float64)
-    transl = np.asarray(contents.arrays["trans"], np.float64)
-    if poses.ndim != 2 or poses.shape[1] != POSE_DIM or transl.shape != (poses.shape[0], 3):
-        raise InvalidInputError(f"poses {poses.shape}, trans {transl.shape}", MOTION_ACCEPTED, source=str(path))
-    if not (np.isfinite(poses).all() and np.isfinite(transl).all()):
-        raise InvalidInputError("poses or trans contain NaN or Inf", MOTION_ACCEPTED, source=str(path))
-    return Motion(poses=poses, transl=transl, name=path.name)
+    """A motion from any pose-sequence file of :mod:`fite_core.data.poses`; the built-in dance when ``None``."""
+    seq = builtin_motion("dance") if path is None else load_pose_sequence(path)
+    name = Path(seq.source).name if seq.source else ("dance_127f.npz" if path is None else Path(path).name)
+    return Motion(poses=np.asarray(seq.poses, np.float64), transl=np.asarray(seq.transl, np.float64), name=name)
 
 
 def check_frame_count(frames: int, motion: Motion) -> None:
