@@ -20,6 +20,13 @@ unit cube) and why they do not depend on the grid spacing:
   weight (∝ 1/h); the surface terms' per-sample weights stay the same. All three terms thus
   approximate resolution-independent integrals, and the same λ give consistent fields at 64³ and
   128³ (and on the coarse levels of the multigrid solver, which rediscretise the same energy).
+* Normal offsets (beyond the paper, off in ``paper``-like configs with ``normal_offsets_m=()``):
+  the gradient term makes the normal derivative vanish on the surface only; far from it the
+  bi-Laplacian alone decides, and 5 cm out the weights drift by ~0.18 (L1) on the built-in body.
+  Copies of the surface samples moved d along the normal, with the same targets and weight
+  ``normal_offset_weight`` times the surface samples', ask for constancy along the normal off the
+  surface too (kept only where no other body part is nearer: see
+  :func:`fite_core.skinning.surface.normal_offset_samples`).
 * Boundary: the Laplacian replicates the border nodes (zero normal difference at the cube faces),
   a natural, free-like boundary: nothing is imposed at the faces but flatness, matching the
   border-value query outside the cube.
@@ -39,6 +46,8 @@ REFERENCE_GRADIENT_WEIGHT = 0.05
 REFERENCE_BILAPLACIAN_WEIGHT = 1.0
 SMPL_VERTEX_COUNT = 6890
 MIN_RESOLUTION = 16
+DEFAULT_NORMAL_OFFSETS_M: tuple[float, ...] = (0.02, 0.04, 0.06)
+DEFAULT_NORMAL_OFFSET_WEIGHT = 0.03
 BYTES_PER_GIB = 1024**3
 
 
@@ -93,6 +102,10 @@ class SkinningConfig:
         reference_sample_count: N_ref, the total weight of the surface terms (see module doc).
         num_surface_samples: random area-uniform surface samples (the body's vertices are added).
         include_vertices: also use every body vertex as a sample (weights exact there).
+        normal_offsets_m: distances (metres) of the normal-offset sample layers; () for none.
+        normal_offset_weight: factor on an offset layer's terms relative to the surface samples'.
+        normal_offset_tolerance: an offset sample at distance d is dropped when the body is
+            nearer than (1 - tolerance)·d (another part of the body is in the way).
         seed: seed of the surface sampling.
         num_threads: compute threads (``None``: all the machine offers).
         max_memory_gb: refuse a solve whose estimated peak memory exceeds this.
@@ -109,6 +122,9 @@ class SkinningConfig:
     reference_sample_count: int = SMPL_VERTEX_COUNT
     num_surface_samples: int = 200_000
     include_vertices: bool = True
+    normal_offsets_m: tuple[float, ...] = DEFAULT_NORMAL_OFFSETS_M
+    normal_offset_weight: float = DEFAULT_NORMAL_OFFSET_WEIGHT
+    normal_offset_tolerance: float = 0.1
     seed: int = 0
     num_threads: int | None = None
     max_memory_gb: float = 6.0
@@ -116,9 +132,14 @@ class SkinningConfig:
     solver: SolverSettings = field(default_factory=SolverSettings)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "normal_offsets_m", tuple(float(d) for d in self.normal_offsets_m))
+        if any(not d > 0.0 for d in self.normal_offsets_m):
+            raise InvalidInputError(f"normal_offsets_m = {self.normal_offsets_m}", "positive distances in metres")
+        if not 0.0 <= self.normal_offset_tolerance < 1.0:
+            raise InvalidInputError(f"normal_offset_tolerance = {self.normal_offset_tolerance}", "a fraction in [0, 1)")
         if not self.margin >= 1.0:
             raise InvalidInputError(f"margin {self.margin}", "a cube margin >= 1.0 (1.1 by default)")
-        for name in ("value_weight", "gradient_weight", "bilaplacian_weight"):
+        for name in ("value_weight", "gradient_weight", "bilaplacian_weight", "normal_offset_weight"):
             if not getattr(self, name) >= 0.0:
                 raise InvalidInputError(f"{name} = {getattr(self, name)}", "a weight >= 0")
         if self.bilaplacian_weight <= 0.0:

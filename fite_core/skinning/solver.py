@@ -42,7 +42,14 @@ from fite_core.skinning.multigrid import (
     level_resolutions,
 )
 from fite_core.skinning.reference import nearest_point_skinning
-from fite_core.skinning.surface import CanonicalBody, check_body, pose_canonical, sample_surface
+from fite_core.skinning.surface import (
+    CanonicalBody,
+    SurfaceSamples,
+    check_body,
+    normal_offset_samples,
+    pose_canonical,
+    sample_surface,
+)
 from fite_core.skinning.system import LevelSystem, build_level, coarse_frame, crop_level
 
 log = logging.getLogger(__name__)
@@ -134,10 +141,22 @@ class Hierarchy:
     samples: int
 
 
-def build_hierarchy(mesh: CanonicalBody, config: SkinningConfig) -> Hierarchy:
-    """Sample the surface and assemble the systems of every level."""
+def solver_samples(mesh: CanonicalBody, config: SkinningConfig) -> SurfaceSamples:
+    """The samples of the energy's data terms: surface samples, then the normal-offset layers (if any)."""
     rng = np.random.default_rng(config.seed)
     samples = sample_surface(mesh, config.num_surface_samples, config.include_vertices, rng)
+    if config.normal_offsets_m and config.normal_offset_weight > 0.0:
+        samples = samples.concat(
+            normal_offset_samples(
+                mesh, samples, config.normal_offsets_m, config.normal_offset_weight, config.normal_offset_tolerance
+            )
+        )
+    return samples
+
+
+def build_hierarchy(mesh: CanonicalBody, config: SkinningConfig) -> Hierarchy:
+    """Sample the surface and assemble the systems of every level."""
+    samples = solver_samples(mesh, config)
     cube = cube_around(mesh.vertices, config.margin, config.resolution)
     resolutions = level_resolutions(cube.resolution, config.solver)
     margin = config.solver.refine_margin
@@ -254,6 +273,7 @@ def compute_diffused_skinning(
     t0 = time.perf_counter()
     check_body(body)
     num_samples = config.num_surface_samples + (body.num_vertices if config.include_vertices else 0)
+    num_samples *= 1 + len(config.normal_offsets_m)
     check_resources(config, body.num_joints, num_samples)
     mesh = pose_canonical(body, canonical_pose)
     with kernels.KERNEL_LOCK:  # the compiled kernels' thread pool serves one solve at a time

@@ -5,7 +5,7 @@ Dimension legend: V vertices, F faces, J joints, M samples.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import scipy.sparse as sp
@@ -144,8 +144,12 @@ class SurfaceSamples:
         weights: skinning weights (barycentric interpolation of the vertex weights).
         gradients: tangential weight gradients, metres⁻¹ (interpolated vertex gradients,
             projected onto the tangent plane).
-        areas: surface area each sample stands for (sums to the surface area).
+        areas: surface area each sample stands for (the on-surface samples' areas sum to the
+            surface area).
         faces: the face each sample lies on (-1 for vertex samples).
+        offsets: distance off the surface along the normal, metres (0 for surface samples; see
+            :func:`normal_offset_samples`).
+        scales: extra factor on the sample's terms (1 for surface samples).
     """
 
     points: Float[np.ndarray, "M 3"]
@@ -154,10 +158,22 @@ class SurfaceSamples:
     gradients: Float[np.ndarray, "M 3 J"]
     areas: Float[np.ndarray, " M"]
     faces: Int[np.ndarray, " M"]
+    offsets: Float[np.ndarray, " M"]
+    scales: Float[np.ndarray, " M"]
 
     @property
     def count(self) -> int:
         return int(self.points.shape[0])
+
+    @property
+    def surface_area(self) -> float:
+        """Total area of the on-surface samples (the surface area of the body)."""
+        return float(self.areas[self.offsets == 0.0].sum())
+
+    def concat(self, other: SurfaceSamples) -> SurfaceSamples:
+        return SurfaceSamples(
+            *(np.concatenate([getattr(self, f.name), getattr(other, f.name)], axis=0) for f in fields(self))
+        )
 
 
 def random_surface_points(
@@ -203,7 +219,8 @@ def sample_surface(
         incidence_normal = np.zeros_like(v)
         np.add.at(incidence_normal, f.reshape(-1), np.repeat(normal * area[:, None], 3, axis=0))
         vn = incidence_normal / np.maximum(np.linalg.norm(incidence_normal, axis=1), _TINY)[:, None]
-        parts.append((v, vn, w, grads, vertex_areas(mesh) * n_vert / n_all, np.full(n_vert, -1, dtype=np.int64)))
+        va = vertex_areas(mesh) * n_vert / n_all
+        parts.append((v, vn, w, grads, va, np.full(n_vert, -1, dtype=np.int64), np.zeros(n_vert), np.ones(n_vert)))
     if num_random > 0:
         face, bary = random_surface_points(mesh, num_random, rng)
         interp = barycentric_matrix(f[face], bary, v.shape[0])
@@ -212,6 +229,49 @@ def sample_surface(
         n = normal[face]
         g -= n[:, :, None] * np.einsum("mc,mcj->mj", n, g)[:, None, :]
         areas = np.full(num_random, total_area / n_all)
-        parts.append((pts, n, wts, g, areas, face))
+        parts.append((pts, n, wts, g, areas, face, np.zeros(num_random), np.ones(num_random)))
     cols = list(zip(*parts, strict=True))
     return SurfaceSamples(*(np.concatenate(c, axis=0) for c in cols))
+
+
+def normal_offset_samples(
+    mesh: CanonicalBody,
+    surface: SurfaceSamples,
+    offsets_m: tuple[float, ...],
+    scale: float,
+    distance_tolerance: float,
+) -> SurfaceSamples:
+    """Copies of the on-surface samples moved outward along their normals, keeping their targets.
+
+    "Diffused along the normal" (FITE) means the weights do not change along the surface normal.
+    The gradient term asks that of the field only on the surface; these samples ask it at the
+    given distances off the surface: sample p + d·n gets p's weights and tangential gradients as
+    targets, with its terms multiplied by ``scale``. A moved point is kept only where that target
+    is right: outside the body (winding number < 0.5) and with no other part of the body nearer
+    than ``(1 - distance_tolerance)·d`` (between the legs, under the arms, the normal ray soon
+    meets another body part, whose weights should win there).
+    """
+    import igl
+
+    base = surface.offsets == 0.0
+    v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    src = SurfaceSamples(*(getattr(surface, fld.name)[base] for fld in fields(surface)))
+    keeps = []
+    for d in offsets_m:
+        pts = src.points + d * src.normals
+        inside = igl.fast_winding_number(v, f, pts) >= 0.5
+        sq, _, _ = igl.point_mesh_squared_distance(pts, v, f)
+        keeps.append(np.flatnonzero(~inside & (np.sqrt(sq) >= (1.0 - distance_tolerance) * d)))
+    idx = np.concatenate(keeps)
+    dist = np.concatenate([np.full(k.size, float(d)) for k, d in zip(keeps, offsets_m, strict=True)])
+    return SurfaceSamples(
+        points=src.points[idx] + dist[:, None] * src.normals[idx],
+        normals=src.normals[idx],
+        weights=src.weights[idx],
+        gradients=src.gradients[idx],
+        areas=src.areas[idx],
+        faces=src.faces[idx],
+        offsets=dist,
+        scales=np.full(idx.size, float(scale)),
+    )

@@ -235,8 +235,12 @@ def sample_cells(cube: GridCube, points: Float[np.ndarray, "M 3"]) -> SampleCell
 
 
 def sample_factors(samples: SurfaceSamples, config: SkinningConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Per-sample weights of the value and gradient terms: λ_p α_s and λ_g α_s (α_s sums to N_ref)."""
-    alpha = config.reference_sample_count * samples.areas / float(samples.areas.sum())
+    """Per-sample weights of the value and gradient terms: λ_p α_s and λ_g α_s.
+
+    α_s = N_ref · a_s / A · scale_s: the on-surface samples' α sum to N_ref; normal-offset samples
+    add their own share, scaled (see :func:`fite_core.skinning.surface.normal_offset_samples`).
+    """
+    alpha = config.reference_sample_count * samples.areas * samples.scales / samples.surface_area
     return config.value_weight * alpha, config.gradient_weight * alpha
 
 

@@ -2,16 +2,17 @@
 
 Each figure is checked at 64³ where it passes there, else at 128³ (the bench reports all of them
 at both resolutions). Measured on the default body with its smoothed weights (build step 6 of
-tools/build_default_body.py), reference solver weights:
+tools/build_default_body.py), reference solver weights plus the normal-offset layers of the
+presets (2/4/6 cm, weight 0.03; without them the 5 cm figure was 0.183 / 0.198):
 
 =================  ========  ========  ==========
 figure             64³       128³      target
 =================  ========  ========  ==========
-surface L1 mean    0.015     0.011     0.10 / 0.05
-normal offset 2cm  0.044     0.0499    0.05
-normal offset 5cm  0.183     0.198     0.15 (missed)
-shell jump ratio   0.359     0.173     1/3
-mirror L1          0.003     0.002     0.02
+surface L1 mean    0.013     0.0099    0.10 / 0.05
+normal offset 2cm  0.027     0.027     0.05
+normal offset 5cm  0.110     0.111     0.15
+shell jump ratio   0.379     0.180     1/3 (64³: guard)
+mirror L1          0.003     0.003     0.02
 =================  ========  ========  ==========
 """
 
@@ -33,9 +34,8 @@ JUMP_RATIO_TARGET = 1.0 / 3.0
 MIRROR_TARGET = 0.02
 FLOAT16_TOLERANCE = 1e-3
 # Guards (no issue target, or a target missed on this body): measured value plus a margin.
-L1_P95_GUARD_64 = 0.08  # measured 0.047
-OFFSET_5CM_GUARD_64 = 0.20  # measured 0.183
-JUMP_RATIO_GUARD_64 = 0.40  # measured 0.359 (a 64³ node spacing of 3 cm: the weights' own ramps give the jump)
+L1_P95_GUARD_64 = 0.08  # measured 0.043
+JUMP_RATIO_GUARD_64 = 0.42  # measured 0.379 (a 64³ node spacing of 3 cm: the weights' own ramps give the jump)
 
 
 def _solve(resolution: int):
@@ -68,15 +68,15 @@ def test_surface_error_and_symmetry_64(solved64):
     assert fig.mirror_l1_mean is not None and fig.mirror_l1_mean <= MIRROR_TARGET
 
 
-def test_diffused_along_the_normal_2cm_64(solved64):
+def test_diffused_along_the_normal_64(solved64):
     _, fig = solved64
     assert fig.offset_l1_mean["2cm"] <= OFFSET_TARGET["2cm"]
+    assert fig.offset_l1_mean["5cm"] <= OFFSET_TARGET["5cm"]
 
 
-def test_guards_of_the_figures_missed_at_64(solved64):
-    """The 5 cm offset misses its target at both resolutions, the jump ratio at 64³: guards only."""
+def test_jump_ratio_guard_at_64(solved64):
+    """The jump ratio passes at 128³ (test_figures_128); at 64³ it is guarded only."""
     _, fig = solved64
-    assert fig.offset_l1_mean["5cm"] <= OFFSET_5CM_GUARD_64
     assert fig.shell_jump_ratio <= JUMP_RATIO_GUARD_64
 
 
@@ -89,9 +89,9 @@ def test_figures_128(solved128):
     assert field.solve_info["fallback_nodes"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="issue 3 target missed on the default body: 0.198 at 128³ (0.183 at 64³)")
-def test_diffused_along_the_normal_5cm_128(solved128):
+def test_diffused_along_the_normal_128(solved128):
     _, fig = solved128
+    assert fig.offset_l1_mean["2cm"] <= OFFSET_TARGET["2cm"]
     assert fig.offset_l1_mean["5cm"] <= OFFSET_TARGET["5cm"]
 
 

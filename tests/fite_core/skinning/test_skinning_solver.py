@@ -12,8 +12,8 @@ from fite_core.progress import Progress
 from fite_core.skinning import SkinningConfig, compute_diffused_skinning, nearest_point_skinning, pose_canonical
 from fite_core.skinning.metrics import evaluate_field, mirror_error
 from fite_core.skinning.reference import solve_direct
-from fite_core.skinning.solver import build_hierarchy, solve_grid
-from fite_core.skinning.surface import sample_surface
+from fite_core.skinning.solver import build_hierarchy, solve_grid, solver_samples
+from fite_core.skinning.surface import normal_offset_samples, sample_surface
 from fite_core.skinning.system import build_level
 from tests.fite_core.skinning.skinning_fixtures import make_body
 
@@ -76,7 +76,8 @@ def test_multigrid_matches_direct_solve(mesh):
     )
     sol = solve_grid(mesh, cfg)
     assert sol.levels == (16, 8)
-    samples = sample_surface(mesh, cfg.num_surface_samples, True, np.random.default_rng(cfg.seed))
+    samples = solver_samples(mesh, cfg)
+    assert (samples.offsets > 0).any()  # the normal-offset layers are part of the system
     ref = solve_direct(build_level(samples, sol.cube, cfg, dtype=np.dtype(np.float64)))
     err = np.abs(sol.values - ref).max()
     assert err < 1e-3 * np.abs(ref).max()
@@ -178,3 +179,36 @@ def test_rejects_resolution_that_cannot_be_coarsened(body):
 def test_rejects_bad_pose(body):
     with pytest.raises(InvalidInputError, match="canonical pose"):
         compute_diffused_skinning(body, np.zeros(69), SMALL)
+
+
+def test_normal_offset_samples_keep_targets_outside_and_clear_of_other_parts(mesh):
+    import igl
+
+    cfg = SkinningConfig(resolution=16, num_surface_samples=3000, include_vertices=False)
+    surface = sample_surface(mesh, cfg.num_surface_samples, False, np.random.default_rng(0))
+    moved = normal_offset_samples(mesh, surface, (0.02, 0.06), 0.5, 0.1)
+    assert set(np.unique(moved.offsets)) == {0.02, 0.06}
+    assert np.all(moved.scales == 0.5)
+    # every kept sample is its source moved along the normal, with the source's targets
+    src = {tuple(np.round(p, 9)): i for i, p in enumerate(surface.points)}
+    back = moved.points - moved.offsets[:, None] * moved.normals
+    ids = np.array([src[tuple(np.round(p, 9))] for p in back])
+    np.testing.assert_array_equal(moved.weights, surface.weights[ids])
+    np.testing.assert_array_equal(moved.gradients, surface.gradients[ids])
+    v, f = mesh.vertices.astype(np.float64), mesh.faces.astype(np.int64)
+    assert np.all(igl.fast_winding_number(v, f, moved.points) < 0.5)
+    dist = np.sqrt(igl.point_mesh_squared_distance(moved.points, v, f)[0])
+    assert np.all(dist >= 0.9 * moved.offsets - 1e-9)
+    # between the legs and under the arms some 6 cm samples are dropped, fewer at 2 cm
+    kept = {d: (moved.offsets == d).sum() / surface.count for d in (0.02, 0.06)}
+    assert 0.5 < kept[0.06] < kept[0.02] <= 1.0
+    combined = surface.concat(moved)
+    assert combined.surface_area == pytest.approx(surface.areas.sum())
+
+
+def test_normal_offsets_make_the_field_flatter_along_the_normal(mesh):
+    body = make_body()
+    plain = compute_diffused_skinning(body, canonical_pose(), SMALL.replace(normal_offsets_m=()))
+    fig_plain = evaluate_field(plain, mesh, num_points=4000)
+    fig_off = evaluate_field(compute_diffused_skinning(body, canonical_pose(), SMALL), mesh, num_points=4000)
+    assert fig_off.offset_l1_mean["5cm"] < 0.8 * fig_plain.offset_l1_mean["5cm"]
