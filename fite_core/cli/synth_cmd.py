@@ -33,6 +33,14 @@ def synth(
     motion: Annotated[
         Path | None, typer.Option("--motion", help="motion npz (poses T x 72, trans T x 3); default: built-in dance")
     ] = None,
+    skirt_model: Annotated[
+        str | None,
+        typer.Option(
+            "--skirt-model",
+            help="how skirts and dresses move: 'diffused' (the body's diffused skinning, FITE's model; "
+            "default) or 'blended' (hanging from the hips, outside FITE's model)",
+        ),
+    ] = None,
     show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show a progress bar")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
 ) -> None:
@@ -49,6 +57,8 @@ def synth(
         overrides["resolution"] = resolution
     if motion is not None:
         overrides["motion"] = str(motion)
+    if skirt_model is not None:
+        overrides["skirt_model"] = skirt_model
     with library_errors():
         config = SynthConfig.from_preset(preset, **overrides)
         with progress_bar(show_progress and not as_json) as progress:

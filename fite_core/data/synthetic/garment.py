@@ -21,7 +21,7 @@ from fite_core.data.sampling import vertex_normals
 from fite_core.data.synthetic.canonical_body import POSE_DTYPE, CanonicalBody
 from fite_core.data.synthetic.deformation import hem_swing_offsets, wrinkle_offsets
 from fite_core.data.synthetic.extract import ClosedMesh, extract_closed_mesh
-from fite_core.data.synthetic.garment_skinning import GarmentSkinning, garment_skinning
+from fite_core.data.synthetic.garment_skinning import GarmentSkinning, WeightsFn, garment_skinning
 from fite_core.data.synthetic.layers import max_thickness
 from fite_core.data.synthetic.outfits import Outfit
 from fite_core.data.synthetic.sdf import BodySDF, Grid, body_sdf, closest_point_weights
@@ -95,8 +95,11 @@ class CanonicalOutfit:
         return self.mesh.faces
 
 
-def build_canonical_outfit(canon: CanonicalBody, shape_grid: ShapeGrid, outfit: Outfit) -> CanonicalOutfit:
-    """Build the closed canonical clothed mesh of ``outfit`` and its skinning."""
+def build_canonical_outfit(
+    canon: CanonicalBody, shape_grid: ShapeGrid, outfit: Outfit, skirt_weights_fn: WeightsFn | None = None
+) -> CanonicalOutfit:
+    """Build the closed canonical clothed mesh of ``outfit`` and its skinning (``skirt_weights_fn``:
+    see :func:`fite_core.data.synthetic.garment_skinning.garment_skinning`)."""
     skirt = fit_skirt(canon, outfit.skirt) if outfit.skirt is not None else None
     blend = outfit.skirt.blend_m if outfit.skirt is not None else 0.0
     values = clothed_field(
@@ -104,7 +107,7 @@ def build_canonical_outfit(canon: CanonicalBody, shape_grid: ShapeGrid, outfit: 
     ).reshape(shape_grid.grid.shape)
     mesh = extract_closed_mesh(values, shape_grid.grid, what=f"outfit {outfit.name!r}")
     skinning = garment_skinning(
-        mesh.vertices, canon, outfit.layers, skirt.region if skirt else None, outfit.skirt_skinning
+        mesh.vertices, canon, outfit.layers, skirt.region if skirt else None, outfit.skirt_skinning, skirt_weights_fn
     )
     return CanonicalOutfit(
         outfit=outfit,

@@ -1,13 +1,29 @@
-"""Skinning weights of synthetic garments (the ground-truth deformation, not FITE's diffused field).
+"""Skinning weights of synthetic garments: the ground-truth deformation of the generator.
 
 - Everywhere, the starting point is the body's weights at the closest canonical body point
   (barycentric): a thin layer moves with the skin under it.
-- In a skirt or dress, the weights are a smooth function of position mixing the pelvis, both hips
-  and (lightly, below the knees) both knees, so the cloth spans the gap between the legs without
-  tearing: with depth ``s`` (0 at the top, 1 at the hem), left share ``λ = sigmoid((x - c) / width)``,
-  leg share ``L = leg_share · smoothstep(s)`` and knee share ``κ = knee_share · smoothstep((y_knee -
-  y) / knee_blend)``: pelvis ``1 - L``, hip ``L λ (1 - κ)``, knee ``L λ κ`` (``1 - λ`` on the right).
-- The two are mixed by ``m = smoothstep((y_top - y) / top_blend) · smoothstep(d / body_blend)``
+- In a skirt or dress, away from the skin, the weights come from one of two models
+  (:data:`SKIRT_MODELS`):
+
+  ``"diffused"`` (default): the body's diffused skinning field (FITE's own model of how clothing
+  moves: the weights of the nearest body parts, spread smoothly into space), queried at the
+  vertex. FITE's canonical space is defined by this field, so the garment's skinning is the one
+  FITE assumes; what is left for FITE to learn is the pose-dependent deformation (hem swing,
+  wrinkles). Measured on the dress and skirt of ``fite synth`` (24 frames): the canonical
+  occupancy of ``gt_canonical.ply`` at the field's correspondences of posed training samples
+  explains their labels with IoU 0.76 / 0.89 (0.58 / 0.82 with ``"blended"``); the rest is the
+  hem swing, which a pose-conditioned template can learn and a fixed canonical shape cannot.
+
+  ``"blended"``: a smooth function of position mixing the pelvis, both hips and (lightly, below
+  the knees) both knees, so the cloth hangs from the hips instead of following the legs. More
+  like a real dress, but outside FITE's model: no canonical shape explains the posed scans under
+  the diffused field, so the ground-truth
+  canonical mesh is not a target FITE can reach; kept to test robustness. With depth ``s`` (0 at
+  the top, 1 at the hem), left share ``λ = sigmoid((x - c) / width)``, leg share
+  ``L = leg_share · smoothstep(s)`` and knee share ``κ = knee_share · smoothstep((y_knee - y) /
+  knee_blend)``: pelvis ``1 - L``, hip ``L λ (1 - κ)``, knee ``L λ κ`` (``1 - λ`` on the right).
+- The skin and skirt weights are mixed by
+  ``m = smoothstep((y_top - y) / top_blend) · smoothstep(d / body_blend)``
   where d is the distance to the body: the skirt takes over below its top and away from the skin,
   while its rim around the legs (and everything on the skin) keeps the body's weights. ``m`` is
   continuous, so the weights are too, except where the closest body point jumps (only far from the
@@ -19,6 +35,7 @@ Dimension legend: M garment vertices, J joints, V body vertices.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import igl
@@ -85,6 +102,13 @@ class GarmentSkinning:
 
 _J = {name: i for i, name in enumerate(SMPL_JOINT_NAMES)}
 
+SKIRT_DIFFUSED = "diffused"
+SKIRT_BLENDED = "blended"
+SKIRT_MODELS = (SKIRT_DIFFUSED, SKIRT_BLENDED)
+
+WeightsFn = Callable[[Float[np.ndarray, "M 3"]], Float[np.ndarray, "M J"]]
+"""Skinning weights at canonical points (e.g. a diffused field's ``query_numpy``)."""
+
 
 def skirt_fields(
     vertices: Float[np.ndarray, "M 3"], body_distance: Float[np.ndarray, " M"], region: SkirtRegion, sk: SkirtSkinning
@@ -136,8 +160,13 @@ def garment_skinning(
     layers: tuple[LayerSpec, ...],
     region: SkirtRegion | None,
     sk: SkirtSkinning | None,
+    skirt_weights_fn: WeightsFn | None = None,
 ) -> GarmentSkinning:
-    """Weights of a canonical garment mesh (see the module docstring)."""
+    """Weights of a canonical garment mesh (see the module docstring).
+
+    ``skirt_weights_fn`` gives the skirt's weights (the ``"diffused"`` model); ``None`` uses the
+    pelvis/hip blend of :func:`skirt_fields` (``"blended"``).
+    """
     sq, face, closest = igl.point_mesh_squared_distance(
         np.ascontiguousarray(vertices, np.float64), canon.vertices, canon.faces
     )
@@ -149,6 +178,9 @@ def garment_skinning(
     if region is None or sk is None:
         return GarmentSkinning(body_w, distance, cloth, np.zeros(m), np.zeros(m), np.full(m, 0.5))
     skirt_w, skirt, depth, left = skirt_fields(vertices, distance, region, sk)
+    if skirt_weights_fn is not None:
+        skirt_w = np.asarray(skirt_weights_fn(vertices), dtype=np.float64)
+        skirt_w /= skirt_w.sum(1, keepdims=True)
     weights = (1.0 - skirt)[:, None] * body_w + skirt[:, None] * skirt_w
     return GarmentSkinning(
         weights=weights,

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from jaxtyping import Float
 
 from fite_core.body import BodyModel, load_body
 from fite_core.data.mesh_io import save_mesh_ply
@@ -38,10 +39,12 @@ from fite_core.data.synthetic.garment import (
     pose_outfit,
     prepare_grid,
 )
+from fite_core.data.synthetic.garment_skinning import SKIRT_DIFFUSED, SKIRT_MODELS, WeightsFn
 from fite_core.data.synthetic.outfits import OUTFIT_NAMES, OUTFITS, Outfit, resolve_outfits
 from fite_core.data.synthetic.poses import FramePoses, choose_poses, load_motion
 from fite_core.errors import InvalidInputError, ResourceLimitError
 from fite_core.progress import NULL_PROGRESS, Progress
+from fite_core.skinning import SkinningConfig, SkinningField, compute_diffused_skinning
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +70,10 @@ class SynthConfig:
         pose_noise_rad: standard deviation of the gaussian noise added to joint angles 1..23.
         canonical_hip_deg: the canonical pose's hip spread (FITE uses 15 degrees).
         motion: motion npz (poses, trans) the frames are taken from; ``None``: the built-in dance.
+        skirt_model: how skirts and dresses move (see
+            :mod:`fite_core.data.synthetic.garment_skinning`): ``"diffused"`` (the body's diffused
+            skinning field, FITE's model) or ``"blended"`` (hanging from the hips).
+        skinning_resolution: grid of the diffused field the ``"diffused"`` model solves.
     """
 
     preset: str = "default"
@@ -75,6 +82,8 @@ class SynthConfig:
     pose_noise_rad: float = 0.03
     canonical_hip_deg: float = 15.0
     motion: str | None = None
+    skirt_model: str = SKIRT_DIFFUSED
+    skinning_resolution: int = 64
 
     def __post_init__(self) -> None:
         if self.resolution > MAX_RESOLUTION:
@@ -83,6 +92,8 @@ class SynthConfig:
             raise InvalidInputError(f"resolution = {self.resolution}", f"at least {MIN_RESOLUTION} cells")
         if self.points_per_scan < 1:
             raise InvalidInputError(f"points_per_scan = {self.points_per_scan}", "at least 1 point per scan")
+        if self.skirt_model not in SKIRT_MODELS:
+            raise InvalidInputError(f"skirt_model = {self.skirt_model!r}", " | ".join(SKIRT_MODELS))
         if self.pose_noise_rad < 0:
             raise InvalidInputError(f"pose_noise_rad = {self.pose_noise_rad}", "a non-negative angle in radians")
 
@@ -102,7 +113,7 @@ SYNTH_PRESETS: dict[str, SynthConfig] = {
     # The data set of the issue: ~35-60k faces per canonical mesh, 20k samples per scan.
     "default": SynthConfig(preset="default"),
     # Small and fast, for tests: ~5-10k faces, 2k samples.
-    "test": SynthConfig(preset="test", resolution=72, points_per_scan=2000),
+    "test": SynthConfig(preset="test", resolution=72, points_per_scan=2000, skinning_resolution=32),
 }
 
 
@@ -257,6 +268,24 @@ def write_outfit(
     )
 
 
+_FIELD_CACHE: dict[tuple[str, bytes, int], SkinningField] = {}
+_FIELD_CACHE_SIZE = 2
+
+
+def diffused_weights_fn(body: BodyModel, pose: Float[np.ndarray, " 72"], resolution: int) -> WeightsFn:
+    """Weights of the body's diffused skinning field (default solver settings) in ``pose``.
+
+    Solved once per body, pose and resolution in a process (a 64³ solve takes ~10 s).
+    """
+    pose64 = np.asarray(pose, dtype=np.float64)
+    key = (body.fingerprint(), pose64.tobytes(), int(resolution))
+    if key not in _FIELD_CACHE:
+        while len(_FIELD_CACHE) >= _FIELD_CACHE_SIZE:
+            _FIELD_CACHE.pop(next(iter(_FIELD_CACHE)))
+        _FIELD_CACHE[key] = compute_diffused_skinning(body, pose64, SkinningConfig(resolution=int(resolution)))
+    return _FIELD_CACHE[key].query_numpy
+
+
 def canonical_outfits(
     body: BodyModel,
     outfits: tuple[Outfit, ...],
@@ -272,10 +301,15 @@ def canonical_outfits(
     progress.update("synth.body_sdf", 0, 1)
     shape_grid = prepare_grid(canon, tuple(OUTFITS.values()), config.resolution)
     progress.update("synth.body_sdf", 1, 1)
+    weights_fn = None
+    if config.skirt_model == SKIRT_DIFFUSED and any(o.skirt is not None for o in outfits):
+        progress.update("synth.skinning", 0, 1, message="diffused skinning of the body")
+        weights_fn = diffused_weights_fn(body, canon.pose, config.skinning_resolution)
+        progress.update("synth.skinning", 1, 1)
     built = []
     for i, outfit in enumerate(outfits):
         progress.check_cancelled()
-        built.append(build_canonical_outfit(canon, shape_grid, outfit))
+        built.append(build_canonical_outfit(canon, shape_grid, outfit, weights_fn))
         progress.update("synth.canonical", i + 1, len(outfits))
     return canon, shape_grid, tuple(built)
 

@@ -22,8 +22,12 @@ def default_body() -> BodyModel:
 
 
 @functools.cache
-def built(body: str, preset: str) -> tuple[CanonicalBody, ShapeGrid, dict[str, CanonicalOutfit]]:
+def built(
+    body: str, preset: str, skirt_model: str | None = None
+) -> tuple[CanonicalBody, ShapeGrid, dict[str, CanonicalOutfit]]:
     """Canonical outfits of every built-in outfit on ``body`` ("default" or "standin")."""
     model = default_body() if body == "default" else standin()
-    canon, grid, outfits = canonical_outfits(model, tuple(OUTFITS.values()), SynthConfig.from_preset(preset))
+    overrides = {} if skirt_model is None else {"skirt_model": skirt_model}
+    config = SynthConfig.from_preset(preset, **overrides)
+    canon, grid, outfits = canonical_outfits(model, tuple(OUTFITS.values()), config)
     return canon, grid, {co.outfit.name: co for co in outfits}

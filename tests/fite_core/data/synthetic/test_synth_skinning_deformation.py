@@ -17,6 +17,7 @@ from fite_core.data.synthetic.garment_skinning import (
     skirt_fields,
     skirt_weights_reference,
 )
+from fite_core.data.synthetic.generator import SynthConfig, diffused_weights_fn
 from tests.fite_core.data.synthetic.synth_fixtures import built
 
 REGION = SkirtRegion(top_y=-0.1, hem_y=-0.5, centre_x=0.0, knee_y=-0.62)
@@ -62,8 +63,25 @@ def test_garment_weights_are_normalised(name):
         assert sk.skirt.max() == pytest.approx(1.0, abs=1e-6)
 
 
-def test_skirt_interior_weights_are_smooth_across_edges():
-    _, _, outfits = built("default", "default")
+def test_diffused_skirt_interior_takes_the_field_weights():
+    canon, _, outfits = built("default", "test")
+    weights_fn = diffused_weights_fn(canon.body, canon.pose, SynthConfig.from_preset("test").skinning_resolution)
+    for name in ("skirt", "dress"):
+        co = outfits[name]
+        far = co.skinning.skirt == 1.0  # away from the skin and below the skirt's top: the skirt's own weights
+        assert far.sum() > 500
+        np.testing.assert_allclose(co.skinning.weights[far], weights_fn(co.vertices[far]), atol=1e-9)
+        # the dress is skinned to the legs it covers: the hem moves with the knees and shins
+        hem = far & (co.skinning.depth > 0.9)
+        legs = co.skinning.weights[hem][
+            :, [JOINT_INDEX[j] for j in ("left_knee", "right_knee", "left_ankle", "right_ankle")]
+        ]
+        if name == "dress":
+            assert legs.sum(1).mean() > 0.5
+
+
+def test_blended_skirt_interior_weights_are_smooth_across_edges():
+    _, _, outfits = built("default", "default", "blended")
     for name in ("skirt", "dress"):
         co = outfits[name]
         f = co.faces
