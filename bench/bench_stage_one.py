@@ -5,9 +5,12 @@ field. Figures:
 - seconds per training step in ``cached`` and ``recompute`` mode (median over steps that do not
   draw a new sample set), and their ratio (target >= 5x);
 - the share of correspondence search in a ``cached`` run of 200 steps (target <= 10%);
-- wall time of a ``cpu``-preset stage one on the dress until the canonical volumetric IoU against
-  ``gt_canonical.ply`` reaches 0.90 (checked every 100 steps, target <= 15 min), or the best IoU
-  reached within the preset's steps.
+- wall time of a ``cpu``-preset stage one on the dress until the volumetric IoU of the extracted
+  template reaches 0.90 (checked every 100 steps, target <= 15 min), or the best IoU reached
+  within the preset's steps; both IoUs of :func:`fite_core.template.quality.template_quality` are
+  reported at every check (against ``gt_canonical.ply``, and against the ground truth at the
+  template's pose, the shape paper Eq. 7 extracts), the first decides, and the mid-shin slice of
+  the last template (one loop: the dress joins the legs).
 """
 
 from __future__ import annotations
@@ -18,15 +21,13 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import torch
-import trimesh
 
 from fite_core.body import canonical_pose, load_body
 from fite_core.data.synthetic import generate
 from fite_core.skinning import compute_diffused_skinning, skinning_preset
 from fite_core.template.inputs import load_outfit_scans
-from fite_core.template.quality import volumetric_iou
+from fite_core.template.quality import template_quality
 from fite_core.template.train import StageOneConfig, TemplateTask, extract_from_task
 
 OUTFIT = "dress"
@@ -60,7 +61,7 @@ def run() -> list[dict]:
         generate(root, OUTFIT, frames=FRAMES, seed=0, body=body)
         field = compute_diffused_skinning(body, canonical_pose(), skinning_preset("64"))
         scans = load_outfit_scans(root / OUTFIT, body)
-        gt = trimesh.load(root / OUTFIT / "gt_canonical.ply")
+        body_canonical = body.pose(canonical_pose(), use_pose_blendshapes=False).vertices[0].numpy()
         base = StageOneConfig.preset("cpu")
         figures: list[dict] = []
 
@@ -83,6 +84,8 @@ def run() -> list[dict]:
         task = TemplateTask(scans, body, field, base)
         t0 = time.perf_counter()
         best_iou, reached_s, reached_step, check_s = 0.0, None, None, 0.0
+        curve: list[dict] = []
+        quality = None
         for step in range(base.train.steps):
             _step(task, step)
             if step + 1 == SHARE_STEPS:
@@ -94,9 +97,17 @@ def run() -> list[dict]:
                 c0 = time.perf_counter()
                 template = extract_from_task(task, body, field)
                 task.network.train()
-                iou = volumetric_iou(
-                    template.vertices, template.faces, np.asarray(gt.vertices), np.asarray(gt.faces), IOU_POINTS
-                ).iou
+                quality = template_quality(
+                    template.vertices,
+                    template.faces,
+                    root / OUTFIT,
+                    template.meta["template_scan"],
+                    body_canonical,
+                    IOU_POINTS,
+                )
+                iou = quality.canonical.iou
+                at_pose = round(quality.at_template_pose.iou, 4) if quality.at_template_pose else None
+                curve.append({"step": step + 1, "iou": round(iou, 4), "iou_at_template_pose": at_pose})
                 best_iou = max(best_iou, iou)
                 if iou >= IOU_TARGET:  # the time of the last extraction counts, the earlier checks do not
                     reached_s, reached_step = time.perf_counter() - t0 - check_s, step + 1
@@ -110,6 +121,9 @@ def run() -> list[dict]:
                 "steps": reached_step,
                 "best_iou": round(best_iou, 4),
                 "target": "<= 900",
+                "curve": curve,
+                "template_scan": quality.template_scan if quality else None,
+                "mid_shin_loops": quality.mid_shin_loops if quality else None,
             }
         )
     return figures

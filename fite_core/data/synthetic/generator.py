@@ -6,6 +6,10 @@ Output, per outfit, under ``OUT/<outfit>/``::
     train/frame_0000.npz, frame_0002.npz, ...   FITE scan npz files (even frames)
     test/frame_0001.npz, frame_0003.npz, ...    (odd frames: they lie between training frames)
     gt_canonical.ply                            the canonical clothed mesh (canonical pose)
+    gt_canonical_frames.npz                     per frame, that mesh with the frame's pose-dependent
+                                                deformation (hem swing, wrinkles), not skinned:
+                                                ``files`` (N, as in the manifest), ``vertices``
+                                                (N x M x 3 float32); faces as gt_canonical.ply
     body.npz                                    the minimal body (BodyModel.save layout)
     manifest.json                               outfit, seed, frames, split, parameters, body
 
@@ -36,6 +40,7 @@ from fite_core.data.synthetic.garment import (
     CanonicalOutfit,
     ShapeGrid,
     build_canonical_outfit,
+    deformed_canonical,
     pose_outfit,
     prepare_grid,
 )
@@ -57,6 +62,7 @@ SPLITS = ("train", "test")  # frame k goes to SPLITS[k % 2]
 MIN_RESOLUTION = 16
 # Above this the grid (about resolution^3 / 4 samples of 3 float64 and their distances) needs GBs.
 MAX_RESOLUTION = 384
+CANONICAL_FRAMES_FILE = "gt_canonical_frames.npz"
 
 
 @dataclass(frozen=True)
@@ -207,6 +213,10 @@ def _manifest(
             "file": "body.npz",
         },
         "canonical_pose": canon.pose,
+        "canonical_frames": {
+            "file": CANONICAL_FRAMES_FILE,
+            "what": "gt_canonical.ply with each frame's pose-dependent deformation, before skinning",
+        },
         "canonical_mesh": {
             "file": "gt_canonical.ply",
             "vertices": int(co.vertices.shape[0]),
@@ -249,14 +259,19 @@ def write_outfit(
     write_npz_reproducible(directory / "body.npz", canon.body.to_npz_dict(), compress=True)
     frames = poses.poses.shape[0]
     files: list[str] = []
+    deformed = np.empty((frames, co.vertices.shape[0], 3), dtype=np.float32)
     stage = f"synth.{co.outfit.name}.frames"
     for k in range(frames):
         progress.check_cancelled()
         rel = f"{SPLITS[k % 2]}/{FRAME_NAME.format(k)}"
         write_scan(directory / rel, frame_scan(co, canon, poses, k, config, seed))
+        deformed[k] = deformed_canonical(co, canon, poses.poses[k])
         files.append(rel)
         progress.update(stage, k + 1, frames)
     _remove_stale(directory, set(files))
+    write_npz_reproducible(
+        directory / CANONICAL_FRAMES_FILE, {"files": np.array(files), "vertices": deformed}, compress=True
+    )
     write_json(directory / "manifest.json", _manifest(co, canon, poses, files, config, seed, motion_name))
     return OutfitResult(
         name=co.outfit.name,

@@ -127,3 +127,40 @@ def test_stage_one_presets_round_trip_to_json():
         json.dumps(StageOneConfig.preset(name).to_dict())
     with pytest.raises(InvalidInputError, match="unknown stage-one preset"):
         StageOneConfig.preset("gpu")
+
+
+def test_template_quality_against_the_synth_ground_truth(data):
+    """The ground truth of a frame scores 1 at its own pose; the canonical mesh is near it; slices count legs."""
+    from fite_core.data.mesh_io import load_mesh
+    from fite_core.template.quality import template_quality
+
+    folder = data / "skirt"
+    gt = load_mesh(folder / "gt_canonical.ply")
+    with np.load(folder / "gt_canonical_frames.npz") as frames:
+        files = [str(f) for f in frames["files"]]
+        deformed = frames["vertices"]
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert files == [f["file"] for f in manifest["frames"]]
+    assert deformed.shape == (len(files), gt.vertices.shape[0], 3) and deformed.dtype == np.float32
+    # the pose-dependent deformation moves the skirt a little, the rest not at all
+    shift = np.linalg.norm(deformed - gt.vertices[None], axis=2)
+    assert 0.005 < shift.max() < 0.1 and np.median(shift) < 1e-3
+    k = int(np.argmax(shift.max(1)))
+    pose = np.asarray(manifest["canonical_pose"], dtype=np.float32)
+    body_canonical = fx.body().pose(pose, use_pose_blendshapes=False).vertices[0].numpy()
+    q = template_quality(
+        deformed[k].astype(np.float64), gt.faces, folder, folder / files[k], body_canonical, num_points=20_000
+    )
+    assert q.template_scan == files[k]
+    assert q.at_template_pose is not None and q.at_template_pose.iou == pytest.approx(1.0, abs=1e-3)
+    assert 0.8 < q.canonical.iou < 0.999
+    assert q.mid_shin_loops == 2  # a skirt leaves the shins bare
+    plain = template_quality(gt.vertices, gt.faces, folder, num_points=20_000)
+    assert plain.canonical.iou == pytest.approx(1.0) and plain.at_template_pose is None and plain.mid_shin_loops is None
+
+
+def test_template_quality_needs_a_synth_folder(tmp_path):
+    from fite_core.template.quality import template_quality
+
+    with pytest.raises(InvalidInputError, match="no gt_canonical.ply"):
+        template_quality(np.zeros((4, 3)), np.zeros((4, 3), dtype=np.int64), tmp_path)
