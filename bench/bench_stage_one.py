@@ -9,8 +9,9 @@ field. Figures:
   template reaches 0.90 (checked every 100 steps, target <= 15 min), or the best IoU reached
   within the preset's steps; both IoUs of :func:`fite_core.template.quality.template_quality` are
   reported at every check (against ``gt_canonical.ply``, and against the ground truth at the
-  template's pose, the shape paper Eq. 7 extracts), the first decides, and the mid-shin slice of
-  the last template (one loop: the dress joins the legs).
+  template's pose, the shape paper Eq. 7 extracts), each with its own time to 0.90, and the
+  mid-shin slice of the last template (one loop: the dress joins the legs). The run stops when
+  both are reached or after the preset's steps (the cpu preset's early stop is not used here).
 """
 
 from __future__ import annotations
@@ -21,13 +22,15 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from fite_core.body import canonical_pose, load_body
+from fite_core.data.mesh_io import load_mesh
 from fite_core.data.synthetic import generate
 from fite_core.skinning import compute_diffused_skinning, skinning_preset
 from fite_core.template.inputs import load_outfit_scans
-from fite_core.template.quality import template_quality
+from fite_core.template.quality import GT_CANONICAL_FILE, GT_FRAMES_FILE, template_quality, volumetric_iou
 from fite_core.template.train import StageOneConfig, TemplateTask, extract_from_task
 
 OUTFIT = "dress"
@@ -37,6 +40,8 @@ SHARE_STEPS = 200
 IOU_TARGET = 0.90
 CHECK_EVERY = 100
 IOU_POINTS = 200_000
+# against gt_canonical.ply; against the ground truth at the template's pose (what Eq. 7 extracts)
+IOU_MEASURES = ("canonical", "at_template_pose")
 
 
 def _step(task: TemplateTask, step: int) -> float:
@@ -83,7 +88,9 @@ def run() -> list[dict]:
 
         task = TemplateTask(scans, body, field, base)
         t0 = time.perf_counter()
-        best_iou, reached_s, reached_step, check_s = 0.0, None, None, 0.0
+        check_s = 0.0
+        best = {m: 0.0 for m in IOU_MEASURES}
+        reached: dict[str, tuple[float, int] | None] = {m: None for m in IOU_MEASURES}
         curve: list[dict] = []
         quality = None
         for step in range(base.train.steps):
@@ -105,22 +112,44 @@ def run() -> list[dict]:
                     body_canonical,
                     IOU_POINTS,
                 )
-                iou = quality.canonical.iou
-                at_pose = round(quality.at_template_pose.iou, 4) if quality.at_template_pose else None
-                curve.append({"step": step + 1, "iou": round(iou, 4), "iou_at_template_pose": at_pose})
-                best_iou = max(best_iou, iou)
-                if iou >= IOU_TARGET:  # the time of the last extraction counts, the earlier checks do not
-                    reached_s, reached_step = time.perf_counter() - t0 - check_s, step + 1
+                ious = {
+                    "canonical": quality.canonical.iou,
+                    "at_template_pose": quality.at_template_pose.iou if quality.at_template_pose else 0.0,
+                }
+                curve.append({"step": step + 1, **{m: round(v, 4) for m, v in ious.items()}})
+                for m, v in ious.items():
+                    best[m] = max(best[m], v)
+                    if v >= IOU_TARGET and reached[m] is None:  # the last extraction counts, earlier checks do not
+                        reached[m] = (time.perf_counter() - t0 - check_s, step + 1)
+                if all(r is not None for r in reached.values()):
                     break
                 check_s += time.perf_counter() - c0
+        for m in IOU_MEASURES:
+            hit = reached[m]
+            figures.append(
+                {
+                    "name": f"stage_one.{OUTFIT}.seconds_to_iou_{IOU_TARGET}.{m}",
+                    "value": None if hit is None else round(hit[0], 1),
+                    "unit": "s",
+                    "steps": None if hit is None else hit[1],
+                    "best_iou": round(best[m], 4),
+                    "target": "<= 900",
+                }
+            )
+        bound = None
+        if quality is not None and quality.template_scan is not None:
+            # the canonical IoU of a perfect stage one: the ground truth at the template's pose
+            with np.load(root / OUTFIT / GT_FRAMES_FILE) as frames:
+                files = [str(f) for f in frames["files"]]
+                at_pose = frames["vertices"][files.index(quality.template_scan)].astype(np.float64)
+            gt = load_mesh(root / OUTFIT / GT_CANONICAL_FILE)
+            bound = round(volumetric_iou(at_pose, gt.faces, gt.vertices, gt.faces, IOU_POINTS).iou, 4)
         figures.append(
             {
-                "name": f"stage_one.{OUTFIT}.seconds_to_iou_{IOU_TARGET}",
-                "value": None if reached_s is None else round(reached_s, 1),
-                "unit": "s",
-                "steps": reached_step,
-                "best_iou": round(best_iou, 4),
-                "target": "<= 900",
+                "name": f"stage_one.{OUTFIT}.iou_curve",
+                "canonical_iou_of_the_ground_truth_at_the_template_pose": bound,
+                "value": round(best["at_template_pose"], 4),
+                "unit": "",
                 "curve": curve,
                 "template_scan": quality.template_scan if quality else None,
                 "mid_shin_loops": quality.mid_shin_loops if quality else None,

@@ -241,7 +241,16 @@ CPU_NETWORK = NetworkConfig(hidden_layers=5, width=128, skip_layer=3)
 # 300 steps (12 scans, 64³ field), where the reference's scale 1 had not left 0.6.
 CPU_INIT_LOGIT_SCALE = 30.0
 
+# The cpu preset draws a new sample set every 250 steps (the reference redraws every step; the
+# default here is 100): measured on the synthetic dress (12 scans, 64³ field), the search share of
+# the training time fell from 19% to 7% with the same template quality (IoU 0.93 against the
+# ground truth at the template's pose after 600-800 steps either way).
+CPU_RESAMPLE_EVERY = 250
+
 TEMPLATE_PRESETS: dict[str, TemplateConfig] = {
     "paper": TemplateConfig(),
-    "cpu": TemplateConfig(network=replace(CPU_NETWORK, init_logit_scale=CPU_INIT_LOGIT_SCALE)),
+    "cpu": TemplateConfig(
+        network=replace(CPU_NETWORK, init_logit_scale=CPU_INIT_LOGIT_SCALE),
+        correspondence=CorrespondenceConfig(resample_every=CPU_RESAMPLE_EVERY),
+    ),
 }

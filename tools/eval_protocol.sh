@@ -1,0 +1,88 @@
+#!/usr/bin/env bash
+# The whole evaluation protocol on `fite synth` data (issue 5's "done when"), end to end:
+#   data (3 outfits x 48 frames: train on even frames, test on odd ones) -> 64³ skinning field ->
+#   one stage-one template per outfit -> stage two on all outfits together and the `body`
+#   baseline (in parallel, one thread each) -> `fite eval` table (fite, lbs, body) -> the shared
+#   dance animated, checked against the LBS-posed template -> a held-out skirt scan fitted as a
+#   new outfit and scored against the trained model on that scan.
+# Usage: tools/eval_protocol.sh OUT_DIR [FRAMES]      (about 1-1.5 hours on 2 cores)
+# Wall times of every step are appended to OUT_DIR/times.txt; results land in OUT_DIR/eval.md|json,
+# OUT_DIR/dance_check.json and OUT_DIR/fit_scan.md|json.
+set -euo pipefail
+OUT=${1:?usage: tools/eval_protocol.sh OUT_DIR [FRAMES]}
+FRAMES=${2:-48}
+FITE=${FITE:-.venv/bin/fite}
+PY=${PY:-.venv/bin/python}
+DANCE=fite_core/data/assets/motions/dance_127f.npz
+mkdir -p "$OUT"
+TIMES="$OUT/times.txt"
+
+step() { # name, command...
+    local name=$1
+    shift
+    local t0
+    t0=$(date +%s)
+    "$@"
+    echo "$name $(($(date +%s) - t0)) s" | tee -a "$TIMES"
+}
+
+step synth "$FITE" synth "$OUT/data" --outfits tight,skirt,dress --frames "$FRAMES" --seed 0 --no-progress
+step skinning "$FITE" skinning default "$OUT/field64.npz" --res 64 --float16 --no-progress
+for o in tight skirt dress; do
+    step "template.$o" "$FITE" template "$OUT/data/$o" --body default --skinning "$OUT/field64.npz" \
+        --preset cpu --out "$OUT/$o.template.npz" --no-progress
+done
+
+# stage two and the body baseline side by side: the cpu preset trains on one thread
+(step avatar.train "$FITE" avatar train "$OUT/data/tight" "$OUT/data/skirt" "$OUT/data/dress" \
+    --templates "$OUT/tight.template.npz" "$OUT/skirt.template.npz" "$OUT/dress.template.npz" \
+    --preset cpu --out "$OUT/avatar.pt" --no-progress) &
+fite_pid=$!
+(step avatar.train_body_baseline "$FITE" avatar train "$OUT/data/tight" "$OUT/data/skirt" "$OUT/data/dress" \
+    --baseline body --preset cpu --out "$OUT/body.pt" --no-progress) &
+body_pid=$!
+wait "$fite_pid"
+wait "$body_pid"
+
+step eval "$FITE" eval "$OUT/avatar.pt" "$OUT/data/tight" "$OUT/data/skirt" "$OUT/data/dress" \
+    --body-baseline "$OUT/body.pt" --out "$OUT/eval" --no-progress
+
+# the shared dance: finite, and within 10 cm of the LBS-posed template
+for o in tight skirt dress; do
+    step "animate.$o" "$FITE" animate "$OUT/avatar.pt" --outfit "$o" --poses "$DANCE" --out "$OUT/dance/$o" --no-progress
+    "$FITE" animate "$OUT/avatar.pt" --outfit "$o" --poses "$DANCE" --out "$OUT/dance_lbs/$o" --method lbs --no-progress
+done
+"$PY" - "$OUT" <<'EOF'
+import json, sys
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from fite_core.data.mesh_io import load_points_ply
+
+out = Path(sys.argv[1])
+report = {}
+for outfit in ("tight", "skirt", "dress"):
+    frames = sorted((out / "dance" / outfit).glob("frame_*.ply"))
+    worst, finite = 0.0, True
+    for path in frames:
+        cloud = load_points_ply(path)
+        pts, nrm = cloud.points, cloud.normals
+        ref = load_points_ply(out / "dance_lbs" / outfit / path.name).points
+        finite &= bool(np.isfinite(pts).all() and np.isfinite(nrm).all())
+        worst = max(worst, float(cKDTree(ref).query(pts)[0].max()))
+    report[outfit] = {"frames": len(frames), "finite": finite, "max_distance_to_lbs_template_m": worst}
+(out / "dance_check.json").write_text(json.dumps(report, indent=2))
+print(json.dumps(report, indent=2))
+EOF
+
+# novel scan fitting: a held-out skirt scan becomes a new outfit on the skirt's template
+SCAN=$(ls "$OUT/data/skirt/test/"*.npz | head -1)
+mkdir -p "$OUT/fit/skirt/test" "$OUT/fit/skirt_fit/test"
+cp "$SCAN" "$OUT/fit/skirt/test/"
+cp "$SCAN" "$OUT/fit/skirt_fit/test/"
+step fit_scan "$FITE" fit-scan "$OUT/avatar.pt" "$SCAN" --outfit skirt --name skirt_fit --out "$OUT/avatar_fit.pt" --no-progress
+step eval.fit_scan "$FITE" eval "$OUT/avatar_fit.pt" "$OUT/fit/skirt" "$OUT/fit/skirt_fit" --methods fite \
+    --out "$OUT/fit_scan" --no-progress
+cat "$OUT/eval.md" "$OUT/fit_scan.md"
