@@ -13,7 +13,6 @@ OUT=${1:?usage: tools/eval_protocol.sh OUT_DIR [FRAMES]}
 FRAMES=${2:-48}
 FITE=${FITE:-.venv/bin/fite}
 PY=${PY:-.venv/bin/python}
-DANCE=fite_core/data/assets/motions/dance_127f.npz
 mkdir -p "$OUT"
 TIMES="$OUT/times.txt"
 
@@ -49,8 +48,8 @@ step eval "$FITE" eval "$OUT/avatar.pt" "$OUT/data/tight" "$OUT/data/skirt" "$OU
 
 # the shared dance: finite, and within 10 cm of the LBS-posed template
 for o in tight skirt dress; do
-    step "animate.$o" "$FITE" animate "$OUT/avatar.pt" --outfit "$o" --poses "$DANCE" --out "$OUT/dance/$o" --no-progress
-    "$FITE" animate "$OUT/avatar.pt" --outfit "$o" --poses "$DANCE" --out "$OUT/dance_lbs/$o" --method lbs --no-progress
+    step "animate.$o" "$FITE" animate "$OUT/avatar.pt" --outfit "$o" --poses dance --out "$OUT/dance/$o" --no-progress
+    "$FITE" animate "$OUT/avatar.pt" --outfit "$o" --poses dance --out "$OUT/dance_lbs/$o" --method lbs --no-progress
 done
 "$PY" - "$OUT" <<'EOF'
 import json, sys

@@ -88,10 +88,22 @@ def train(
         typer.echo(f"avatar with outfits {', '.join(summary['outfits'])} written to {out} ({summary['steps']} steps)")
 
 
+def _is_builtin_motion(poses: Path) -> bool:
+    """A built-in motion's name (``dance``) that is not also a file or folder here."""
+    from fite_core.data.poses import BUILTIN_MOTIONS
+
+    return str(poses) in BUILTIN_MOTIONS and not poses.exists()
+
+
 def animate(
     avatar: Annotated[Path, typer.Argument(help="avatar file (.pt) from `fite avatar train`")],
     outfit: Annotated[str, typer.Option("--outfit", help="outfit name in the avatar")],
-    poses: Annotated[Path, typer.Option("--poses", help="pose sequence (any format of `fite data`; AMASS npz too)")],
+    poses: Annotated[
+        Path,
+        typer.Option(
+            "--poses", help="pose sequence (any format of `fite data`; AMASS npz too), or 'dance' (the built-in motion)"
+        ),
+    ],
     out: Annotated[Path, typer.Option("--out", help="folder for frame_0000.ply ...")],
     method: Annotated[str, typer.Option("--method", help="fite (the avatar) | lbs (template by LBS only)")] = "fite",
     batch_size: Annotated[int, typer.Option("--batch-size", help="frames per forward pass")] = 8,
@@ -104,13 +116,14 @@ def animate(
     from fite_core.avatar.artefact import load_avatar
     from fite_core.avatar.baselines import animate_lbs
     from fite_core.data import load_pose_sequence
+    from fite_core.data.poses import builtin_motion
 
     if method not in METHODS:
         fail(f"unknown method {method!r}; accepted: {' | '.join(METHODS)}")
     with library_errors():
         model = load_avatar(avatar)
         model.outfit(outfit)
-        seq = load_pose_sequence(poses)
+        seq = builtin_motion(str(poses)) if _is_builtin_motion(poses) else load_pose_sequence(poses)
         with progress_bar(show_progress and not as_json) as progress:
             if method == "lbs":
                 frames = animate_lbs(model, outfit, seq.poses, seq.transl, batch_size=batch_size, progress=progress)

@@ -72,6 +72,17 @@ def test_animate_and_fit_scan(cli_avatar, stage2_data):
     assert json.loads(res.stdout)["outfits"] == ["tight", "skirt", "novel"]
 
 
+def test_animate_takes_the_builtin_dance_by_name(cli_avatar, tmp_path, monkeypatch):
+    _, avatar = cli_avatar
+    monkeypatch.chdir(tmp_path)  # no file called "dance" here
+    res = runner.invoke(
+        app,
+        ["animate", str(avatar), "--outfit", "tight", "--poses", "dance", "--out", "d", "--method", "lbs", "--json"],
+    )
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["frames"] == 127 and len(list((tmp_path / "d").glob("frame_*.ply"))) == 127
+
+
 def test_bad_inputs_write_nothing(cli_avatar, stage2_data):
     root, avatar = cli_avatar
     bad = root / "bad"
