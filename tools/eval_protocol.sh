@@ -6,6 +6,7 @@
 #   dance animated, checked against the LBS-posed template -> a held-out skirt scan fitted as a
 #   new outfit and scored against the trained model on that scan.
 # Usage: tools/eval_protocol.sh OUT_DIR [FRAMES]      (about 1-1.5 hours on 2 cores)
+# Rerunning with the same OUT_DIR skips the steps whose outputs exist.
 # Wall times of every step are appended to OUT_DIR/times.txt; results land in OUT_DIR/eval.md|json,
 # OUT_DIR/dance_check.json and OUT_DIR/fit_scan.md|json.
 set -euo pipefail
@@ -16,40 +17,45 @@ PY=${PY:-.venv/bin/python}
 mkdir -p "$OUT"
 TIMES="$OUT/times.txt"
 
-step() { # name, command...
-    local name=$1
-    shift
+step() { # name, output (skipped when it exists: rerunning resumes), command...
+    local name=$1 output=$2
+    shift 2
+    if [ -e "$output" ]; then
+        echo "$name: $output exists, skipped"
+        return
+    fi
     local t0
     t0=$(date +%s)
     "$@"
     echo "$name $(($(date +%s) - t0)) s" | tee -a "$TIMES"
 }
 
-step synth "$FITE" synth "$OUT/data" --outfits tight,skirt,dress --frames "$FRAMES" --seed 0 --no-progress
-step skinning "$FITE" skinning default "$OUT/field64.npz" --res 64 --float16 --no-progress
+step synth "$OUT/data/dress/manifest.json" "$FITE" synth "$OUT/data" --outfits tight,skirt,dress --frames "$FRAMES" --seed 0 --no-progress
+step skinning "$OUT/field64.npz" "$FITE" skinning default "$OUT/field64.npz" --res 64 --float16 --no-progress
 for o in tight skirt dress; do
-    step "template.$o" "$FITE" template "$OUT/data/$o" --body default --skinning "$OUT/field64.npz" \
+    step "template.$o" "$OUT/$o.template.npz" "$FITE" template "$OUT/data/$o" --body default --skinning "$OUT/field64.npz" \
         --preset cpu --out "$OUT/$o.template.npz" --no-progress
 done
 
 # stage two and the body baseline side by side: the cpu preset trains on one thread
-(step avatar.train "$FITE" avatar train "$OUT/data/tight" "$OUT/data/skirt" "$OUT/data/dress" \
+(step avatar.train "$OUT/avatar.pt" "$FITE" avatar train "$OUT/data/tight" "$OUT/data/skirt" "$OUT/data/dress" \
     --templates "$OUT/tight.template.npz" "$OUT/skirt.template.npz" "$OUT/dress.template.npz" \
     --preset cpu --out "$OUT/avatar.pt" --no-progress) &
 fite_pid=$!
-(step avatar.train_body_baseline "$FITE" avatar train "$OUT/data/tight" "$OUT/data/skirt" "$OUT/data/dress" \
+(step avatar.train_body_baseline "$OUT/body.pt" "$FITE" avatar train "$OUT/data/tight" "$OUT/data/skirt" "$OUT/data/dress" \
     --baseline body --preset cpu --out "$OUT/body.pt" --no-progress) &
 body_pid=$!
 wait "$fite_pid"
 wait "$body_pid"
 
-step eval "$FITE" eval "$OUT/avatar.pt" "$OUT/data/tight" "$OUT/data/skirt" "$OUT/data/dress" \
+step eval "$OUT/eval.json" "$FITE" eval "$OUT/avatar.pt" "$OUT/data/tight" "$OUT/data/skirt" "$OUT/data/dress" \
     --body-baseline "$OUT/body.pt" --out "$OUT/eval" --no-progress
 
 # the shared dance: finite, and within 10 cm of the LBS-posed template
 for o in tight skirt dress; do
-    step "animate.$o" "$FITE" animate "$OUT/avatar.pt" --outfit "$o" --poses dance --out "$OUT/dance/$o" --no-progress
-    "$FITE" animate "$OUT/avatar.pt" --outfit "$o" --poses dance --out "$OUT/dance_lbs/$o" --method lbs --no-progress
+    step "animate.$o" "$OUT/dance/$o/frame_0126.ply" "$FITE" animate "$OUT/avatar.pt" --outfit "$o" --poses dance --out "$OUT/dance/$o" --no-progress
+    step "animate_lbs.$o" "$OUT/dance_lbs/$o/frame_0126.ply" "$FITE" animate "$OUT/avatar.pt" --outfit "$o" \
+        --poses dance --out "$OUT/dance_lbs/$o" --method lbs --no-progress
 done
 "$PY" - "$OUT" <<'EOF'
 import json, sys
@@ -81,7 +87,7 @@ SCAN=$(ls "$OUT/data/skirt/test/"*.npz | head -1)
 mkdir -p "$OUT/fit/skirt/test" "$OUT/fit/skirt_fit/test"
 cp "$SCAN" "$OUT/fit/skirt/test/"
 cp "$SCAN" "$OUT/fit/skirt_fit/test/"
-step fit_scan "$FITE" fit-scan "$OUT/avatar.pt" "$SCAN" --outfit skirt --name skirt_fit --out "$OUT/avatar_fit.pt" --no-progress
-step eval.fit_scan "$FITE" eval "$OUT/avatar_fit.pt" "$OUT/fit/skirt" "$OUT/fit/skirt_fit" --methods fite \
+step fit_scan "$OUT/avatar_fit.pt" "$FITE" fit-scan "$OUT/avatar.pt" "$SCAN" --outfit skirt --name skirt_fit --out "$OUT/avatar_fit.pt" --no-progress
+step eval.fit_scan "$OUT/fit_scan.json" "$FITE" eval "$OUT/avatar_fit.pt" "$OUT/fit/skirt" "$OUT/fit/skirt_fit" --methods fite \
     --out "$OUT/fit_scan" --no-progress
 cat "$OUT/eval.md" "$OUT/fit_scan.md"

@@ -17,12 +17,32 @@ app = typer.Typer(help="Stage two: point avatars (training).", no_args_is_help=T
 METHODS = ("fite", "lbs")
 
 
+def split_folders_and_templates(args: list[Path], templates: list[Path]) -> tuple[list[Path], list[Path]]:
+    """Outfit folders and templates of ``fite avatar train``.
+
+    An option takes one value, so ``--templates A.npz B.npz`` leaves ``B.npz`` among the
+    positional arguments: every positional argument that is a ``.npz`` file (not a folder) is
+    taken as the next template, in order.
+    """
+    folders = [a for a in args if not (a.suffix == ".npz" and not a.is_dir())]
+    extra = [a for a in args if a.suffix == ".npz" and not a.is_dir()]
+    return folders, [*templates, *extra]
+
+
 @app.command("train")
 def train(
-    outfit_dirs: Annotated[list[Path], typer.Argument(help="outfit folders from `fite synth` (OUTFIT/train/*.npz)")],
+    outfit_dirs: Annotated[
+        list[Path],
+        typer.Argument(help="outfit folders from `fite synth` (OUTFIT/train/*.npz), then (optionally) the templates"),
+    ],
     out: Annotated[Path, typer.Option("--out", help="avatar file to write (.pt)")],
     templates: Annotated[
-        list[Path] | None, typer.Option("--templates", help="one stage-one template .npz per outfit folder, in order")
+        list[Path] | None,
+        typer.Option(
+            "--templates",
+            help="one stage-one template .npz per outfit folder, in order: --templates A.npz B.npz ... "
+            "(or --templates A.npz --templates B.npz)",
+        ),
     ] = None,
     preset: Annotated[str, typer.Option("--preset", help="training preset: cpu | paper")] = "cpu",
     steps: Annotated[int | None, typer.Option("--steps", help="optimizer steps (default: the preset's)")] = None,
@@ -44,7 +64,7 @@ def train(
     from fite_core.body.loaders import load_body
     from fite_core.template.artefact import load_template
 
-    templates = templates or []
+    outfit_dirs, templates = split_folders_and_templates(outfit_dirs, templates or [])
     if baseline not in (None, "body"):
         fail(f"unknown baseline {baseline!r}; accepted: body")
     if baseline is None and len(templates) != len(outfit_dirs):

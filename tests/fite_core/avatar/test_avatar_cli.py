@@ -119,3 +119,14 @@ def test_bad_inputs_write_nothing(cli_avatar, stage2_data):
     res = runner.invoke(app, ["avatar", "train", *dirs, *tpls, "--steps", "1", "--out", str(bad / "y.pt")])
     assert res.exit_code == 2 and "made for body 0123" in _text(res)
     assert not bad.exists()
+
+
+def test_templates_after_one_option_are_taken_in_order(tmp_path):
+    from fite_core.cli.avatar_cmd import split_folders_and_templates
+
+    (tmp_path / "tight").mkdir()
+    (tmp_path / "dress").mkdir()
+    args = [tmp_path / "tight", tmp_path / "dress", tmp_path / "d.npz"]
+    folders, templates = split_folders_and_templates(args, [tmp_path / "t.npz"])
+    assert folders == [tmp_path / "tight", tmp_path / "dress"]
+    assert templates == [tmp_path / "t.npz", tmp_path / "d.npz"]
