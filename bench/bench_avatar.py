@@ -37,8 +37,9 @@ from fite_core.body.canonical import canonical_pose  # noqa: E402
 from fite_core.body.loaders import load_body  # noqa: E402
 from fite_core.data import builtin_motion  # noqa: E402
 from fite_core.data.synthetic import generate  # noqa: E402
+from fite_core.template.train import STAGE_ONE_PRESETS  # noqa: E402
 
-TEMPLATE_POINTS = 10_000
+TEMPLATE_POINTS = STAGE_ONE_PRESETS["cpu"].extraction.num_points  # what a cpu-preset template has (6000)
 OUTFITS = ("tight", "skirt")
 FRAMES = 8
 STEP_WARMUP = 2
