@@ -133,7 +133,7 @@ def test_same_seed_same_bytes_other_seed_other_poses(dataset, tmp_path):
     again = tmp_path / "again"
     generate(again, ",".join(OUTFITS), frames=FRAMES, seed=0, body=default_body(), config="test")
     first, second = _files(out), _files(again)
-    assert first.keys() == second.keys() and len(first) == 3 * (FRAMES + 3)
+    assert first.keys() == second.keys() and len(first) == 3 * (FRAMES + 4)  # + body, gt mesh, gt frames, manifest
     assert all(first[k] == second[k] for k in first)
     # an outfit does not depend on the others built with it
     alone = tmp_path / "alone"
