@@ -28,9 +28,10 @@ import torch
 from fite_core.body import canonical_pose, load_body
 from fite_core.data.mesh_io import load_mesh
 from fite_core.data.synthetic import generate
+from fite_core.data.synthetic.generator import CANONICAL_FRAMES_FILE, CANONICAL_MESH_FILE
 from fite_core.skinning import compute_diffused_skinning, skinning_preset
 from fite_core.template.inputs import load_outfit_scans
-from fite_core.template.quality import GT_CANONICAL_FILE, GT_FRAMES_FILE, template_quality, volumetric_iou
+from fite_core.template.quality import template_quality, volumetric_iou
 from fite_core.template.train import StageOneConfig, TemplateTask, extract_from_task
 
 OUTFIT = "dress"
@@ -139,10 +140,10 @@ def run() -> list[dict]:
         bound = None
         if quality is not None and quality.template_scan is not None:
             # the canonical IoU of a perfect stage one: the ground truth at the template's pose
-            with np.load(root / OUTFIT / GT_FRAMES_FILE) as frames:
+            with np.load(root / OUTFIT / CANONICAL_FRAMES_FILE) as frames:
                 files = [str(f) for f in frames["files"]]
                 at_pose = frames["vertices"][files.index(quality.template_scan)].astype(np.float64)
-            gt = load_mesh(root / OUTFIT / GT_CANONICAL_FILE)
+            gt = load_mesh(root / OUTFIT / CANONICAL_MESH_FILE)
             bound = round(volumetric_iou(at_pose, gt.faces, gt.vertices, gt.faces, IOU_POINTS).iou, 4)
         figures.append(
             {

@@ -24,8 +24,9 @@ def split_folders_and_templates(args: list[Path], templates: list[Path]) -> tupl
     positional arguments: every positional argument that is a ``.npz`` file (not a folder) is
     taken as the next template, in order.
     """
-    folders = [a for a in args if not (a.suffix == ".npz" and not a.is_dir())]
-    extra = [a for a in args if a.suffix == ".npz" and not a.is_dir()]
+    is_template = [a.suffix == ".npz" and not a.is_dir() for a in args]
+    folders = [a for a, t in zip(args, is_template, strict=True) if not t]
+    extra = [a for a, t in zip(args, is_template, strict=True) if t]
     return folders, [*templates, *extra]
 
 

@@ -14,12 +14,11 @@ from pathlib import Path
 import numpy as np
 from jaxtyping import Float, Int
 
+from fite_core.data.synthetic.generator import CANONICAL_FRAMES_FILE, CANONICAL_MESH_FILE
 from fite_core.errors import InvalidInputError
 from fite_core.template.sampling import inside_mask
 
 DEFAULT_IOU_POINTS = 200_000
-GT_CANONICAL_FILE = "gt_canonical.ply"
-GT_FRAMES_FILE = "gt_canonical_frames.npz"  # fite_core.data.synthetic.generator.CANONICAL_FRAMES_FILE
 BOX_PADDING_M = 0.05
 MID_SHIN_FRACTION = 0.16
 
@@ -108,9 +107,11 @@ def template_quality(
     from fite_core.data.synthetic.extract import section_loops
 
     root = Path(outfit_dir)
-    gt_path = root / GT_CANONICAL_FILE
+    gt_path = root / CANONICAL_MESH_FILE
     if not gt_path.is_file():
-        raise InvalidInputError(f"no {GT_CANONICAL_FILE} in {str(root)!r}", "an outfit folder written by `fite synth`")
+        raise InvalidInputError(
+            f"no {CANONICAL_MESH_FILE} in {str(root)!r}", "an outfit folder written by `fite synth`"
+        )
     gt = load_mesh(gt_path)
     canonical = volumetric_iou(vertices, faces, gt.vertices, gt.faces, num_points, seed)
     rel = None
@@ -118,7 +119,7 @@ def template_quality(
     if template_scan is not None:
         scan = Path(template_scan)
         rel = f"{scan.parent.name}/{scan.name}"
-        frames_path = root / GT_FRAMES_FILE
+        frames_path = root / CANONICAL_FRAMES_FILE
         if frames_path.is_file():
             with np.load(frames_path, allow_pickle=False) as data:
                 files = [str(f) for f in data["files"]]

@@ -139,10 +139,19 @@ def frame_transforms(
 
 
 def pose_outfit(
-    co: CanonicalOutfit, canon: CanonicalBody, pose: Float[np.ndarray, " 72"], transl: Float[np.ndarray, " 3"]
+    co: CanonicalOutfit,
+    canon: CanonicalBody,
+    pose: Float[np.ndarray, " 72"],
+    transl: Float[np.ndarray, " 3"],
+    deformed: Float[np.ndarray, "M 3"] | None = None,
 ) -> Float[np.ndarray, "M 3"]:
-    """Posed vertices of the clothed mesh for one frame (deformation, then garment LBS)."""
-    points = torch.as_tensor(deformed_canonical(co, canon, pose), dtype=POSE_DTYPE)[None]
+    """Posed vertices of the clothed mesh for one frame (deformation, then garment LBS).
+
+    ``deformed``: :func:`deformed_canonical` of ``pose`` when the caller already has it.
+    """
+    if deformed is None:
+        deformed = deformed_canonical(co, canon, pose)
+    points = torch.as_tensor(deformed, dtype=POSE_DTYPE)[None]
     weights = torch.as_tensor(co.skinning.weights, dtype=POSE_DTYPE)
     rel = torch.as_tensor(frame_transforms(canon, pose, transl), dtype=POSE_DTYPE)[None]
     return skin_points(points, weights, rel)[0].numpy()

@@ -62,6 +62,7 @@ SPLITS = ("train", "test")  # frame k goes to SPLITS[k % 2]
 MIN_RESOLUTION = 16
 # Above this the grid (about resolution^3 / 4 samples of 3 float64 and their distances) needs GBs.
 MAX_RESOLUTION = 384
+CANONICAL_MESH_FILE = "gt_canonical.ply"
 CANONICAL_FRAMES_FILE = "gt_canonical_frames.npz"
 
 
@@ -160,10 +161,17 @@ def _sample_seed(seed: int, outfit: str, frame: int) -> int:
 
 
 def frame_scan(
-    co: CanonicalOutfit, canon: CanonicalBody, poses: FramePoses, k: int, config: SynthConfig, seed: int
+    co: CanonicalOutfit,
+    canon: CanonicalBody,
+    poses: FramePoses,
+    k: int,
+    config: SynthConfig,
+    seed: int,
+    deformed: Float[np.ndarray, "M 3"] | None = None,
 ) -> Scan:
-    """The posed scan of frame ``k`` (mesh and uniform samples with unit normals)."""
-    posed = pose_outfit(co, canon, poses.poses[k], poses.transl[k])
+    """The posed scan of frame ``k`` (mesh and uniform samples with unit normals); ``deformed``: the
+    frame's :func:`~fite_core.data.synthetic.garment.deformed_canonical`, if already computed."""
+    posed = pose_outfit(co, canon, poses.poses[k], poses.transl[k], deformed)
     samples = sample_surface(posed, co.faces, config.points_per_scan, seed=_sample_seed(seed, co.outfit.name, k))
     return Scan(
         pose=poses.poses[k],
@@ -218,7 +226,7 @@ def _manifest(
             "what": "gt_canonical.ply with each frame's pose-dependent deformation, before skinning",
         },
         "canonical_mesh": {
-            "file": "gt_canonical.ply",
+            "file": CANONICAL_MESH_FILE,
             "vertices": int(co.vertices.shape[0]),
             "faces": int(co.faces.shape[0]),
             "volume_m3": co.mesh.volume,
@@ -255,7 +263,7 @@ def write_outfit(
 ) -> OutfitResult:
     """Write one outfit's data set (frames, canonical mesh, body, manifest) under ``out_dir``."""
     directory = out_dir / co.outfit.name
-    save_mesh_ply(directory / "gt_canonical.ply", co.vertices, co.faces)
+    save_mesh_ply(directory / CANONICAL_MESH_FILE, co.vertices, co.faces)
     write_npz_reproducible(directory / "body.npz", canon.body.to_npz_dict(), compress=True)
     frames = poses.poses.shape[0]
     files: list[str] = []
@@ -264,8 +272,9 @@ def write_outfit(
     for k in range(frames):
         progress.check_cancelled()
         rel = f"{SPLITS[k % 2]}/{FRAME_NAME.format(k)}"
-        write_scan(directory / rel, frame_scan(co, canon, poses, k, config, seed))
-        deformed[k] = deformed_canonical(co, canon, poses.poses[k])
+        canonical_k = deformed_canonical(co, canon, poses.poses[k])
+        write_scan(directory / rel, frame_scan(co, canon, poses, k, config, seed, canonical_k))
+        deformed[k] = canonical_k
         files.append(rel)
         progress.update(stage, k + 1, frames)
     _remove_stale(directory, set(files))
