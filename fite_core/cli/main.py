@@ -23,6 +23,7 @@ app.add_typer(avatar_cmd.app, name="avatar")
 app.command("animate")(avatar_cmd.animate)
 app.command("fit-scan")(avatar_cmd.fit_scan)
 app.command("template")(template_cmd.template)
+app.command("template-quality")(template_cmd.template_quality)
 app.command("eval")(eval_cmd.evaluate)
 
 

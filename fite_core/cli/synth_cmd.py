@@ -41,6 +41,13 @@ def synth(
             "default) or 'blended' (hanging from the hips, outside FITE's model)",
         ),
     ] = None,
+    rest_frame: Annotated[
+        bool | None,
+        typer.Option(
+            "--rest-frame/--no-rest-frame",
+            help="frame 0 is a calibration scan in the canonical pose (default) or a motion frame",
+        ),
+    ] = None,
     show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show a progress bar")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
 ) -> None:
@@ -57,6 +64,8 @@ def synth(
         overrides["resolution"] = resolution
     if motion is not None:
         overrides["motion"] = str(motion)
+    if rest_frame is not None:
+        overrides["rest_frame"] = rest_frame
     if skirt_model is not None:
         overrides["skirt_model"] = skirt_model
     with library_errors():

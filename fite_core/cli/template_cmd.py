@@ -69,3 +69,45 @@ def template(
     else:
         for key, value in summary.items():
             typer.echo(f"{key:>16}: {value}")
+
+
+def template_quality(
+    template_file: Annotated[Path, typer.Argument(help="template artefact (`fite template --out`)")],
+    outfit_dir: Annotated[
+        Path, typer.Argument(help="the `fite synth` outfit folder it was trained on (holds gt_canonical.ply)")
+    ],
+    points: Annotated[int, typer.Option("--points", help="uniform points in the box for the IoUs")] = 200_000,
+    seed: Annotated[int, typer.Option("--seed", help="seed of the IoU points")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="print JSON")] = False,
+) -> None:
+    """Score a template against the ground truth of a `fite synth` outfit: volumetric IoU against
+    gt_canonical.ply and against the ground truth at the template's own pose (paper Eq. 7), the
+    number of connected components and the loops of its mid-shin slice."""
+    import trimesh
+
+    from fite_core.template.artefact import load_template
+    from fite_core.template.quality import template_quality as score
+
+    with library_errors():
+        tpl = load_template(template_file)
+        quality = score(
+            tpl.vertices, tpl.faces, outfit_dir, tpl.meta.get("template_scan"), tpl.body_vertices, points, seed
+        )
+    mesh = trimesh.Trimesh(tpl.vertices, tpl.faces, process=False)
+    at_pose = quality.at_template_pose
+    summary = {
+        "template": str(template_file),
+        "outfit_dir": str(outfit_dir),
+        "iou_canonical": round(quality.canonical.iou, 4),
+        "iou_at_template_pose": round(at_pose.iou, 4) if at_pose else None,
+        "template_scan": quality.template_scan,
+        "components": len(mesh.split(only_watertight=False)),
+        "watertight": bool(mesh.is_watertight),
+        "mid_shin_loops": quality.mid_shin_loops,
+        "points": points,
+    }
+    if as_json:
+        print_json(summary)
+    else:
+        for key, value in summary.items():
+            typer.echo(f"{key:>21}: {value}")

@@ -3,7 +3,9 @@ a real motion, written as a FITE data set.
 
 Output, per outfit, under ``OUT/<outfit>/``::
 
-    train/frame_0000.npz, frame_0002.npz, ...   FITE scan npz files (even frames)
+    train/frame_0000.npz, frame_0002.npz, ...   FITE scan npz files (even frames; frame 0 is a
+                                                calibration scan in the canonical pose unless
+                                                ``SynthConfig.rest_frame`` is off)
     test/frame_0001.npz, frame_0003.npz, ...    (odd frames: they lie between training frames)
     gt_canonical.ply                            the canonical clothed mesh (canonical pose)
     gt_canonical_frames.npz                     per frame, that mesh with the frame's pose-dependent
@@ -81,6 +83,9 @@ class SynthConfig:
             :mod:`fite_core.data.synthetic.garment_skinning`): ``"diffused"`` (the body's diffused
             skinning field, FITE's model) or ``"blended"`` (hanging from the hips).
         skinning_resolution: grid of the diffused field the ``"diffused"`` model solves.
+        rest_frame: frame 0 (a training frame) is a calibration scan in the canonical pose, with the
+            usual pose noise, as capture sessions begin with one; paper Eq. 7 then extracts the
+            template near the canonical pose. ``False``: every frame's joints come from the motion.
     """
 
     preset: str = "default"
@@ -91,6 +96,7 @@ class SynthConfig:
     motion: str | None = None
     skirt_model: str = SKIRT_DIFFUSED
     skinning_resolution: int = 64
+    rest_frame: bool = True
 
     def __post_init__(self) -> None:
         if self.resolution > MAX_RESOLUTION:
@@ -203,7 +209,13 @@ def _manifest(
             "loft_semi_axes": loft.semi_axes,
         }
     frames = [
-        {"index": k, "motion_frame": int(poses.motion_frames[k]), "split": SPLITS[k % 2], "file": files[k]}
+        {
+            "index": k,
+            "motion_frame": int(poses.motion_frames[k]),
+            "split": SPLITS[k % 2],
+            "file": files[k],
+            "joints": "canonical pose" if (k == 0 and poses.rest_frame) else "motion",
+        }
         for k in range(len(files))
     ]
     return {
@@ -352,7 +364,8 @@ def generate(
     Args:
         out_dir: output folder (created; one sub-folder per outfit).
         outfits: outfit names (comma-separated or a sequence) out of :data:`OUTFIT_NAMES`.
-        frames: number of frames (>= 2), spread over the motion; even ones train, odd ones test.
+        frames: number of frames (>= 2), spread over the motion; even ones train, odd ones test;
+            frame 0 in the canonical pose when ``config.rest_frame``.
         seed: the seed of every random choice (pose noise, surface samples).
         body: ``"default"`` (the built-in body), a body model file, or a :class:`BodyModel`.
         config: a :class:`SynthConfig` or a preset name (``"default"``, ``"test"``).
@@ -365,9 +378,9 @@ def generate(
     if isinstance(frames, bool) or not isinstance(frames, int | np.integer):
         raise InvalidInputError(f"frames = {frames!r}", "an integer number of frames (at least 2)")
     rng = np.random.default_rng(np.random.SeedSequence([seed, POSE_STREAM]))
-    poses = choose_poses(motion, int(frames), cfg.pose_noise_rad, rng)
     model = body if isinstance(body, BodyModel) else load_body(body)
     canon, _, built = canonical_outfits(model, chosen, cfg, progress)
+    poses = choose_poses(motion, int(frames), cfg.pose_noise_rad, rng, canon.pose if cfg.rest_frame else None)
     out = Path(out_dir)
     results = []
     for co in built:

@@ -61,13 +61,28 @@ class FramePoses:
     motion_frames: Int[np.ndarray, " N"]
     poses: Float[np.ndarray, "N 72"]
     transl: Float[np.ndarray, "N 3"]
+    rest_frame: bool = False  # frame 0 holds the rest pose instead of motion frame 0's joints
 
 
-def choose_poses(motion: Motion, frames: int, noise_rad: float, rng: np.random.Generator) -> FramePoses:
-    """Frames spread over ``motion``, joint angles of joints 1..23 perturbed by N(0, noise_rad²)."""
+def choose_poses(
+    motion: Motion,
+    frames: int,
+    noise_rad: float,
+    rng: np.random.Generator,
+    rest_pose: Float[np.ndarray, " 72"] | None = None,
+) -> FramePoses:
+    """Frames spread over ``motion``, joint angles of joints 1..23 perturbed by N(0, noise_rad²).
+
+    With ``rest_pose``, frame 0 takes that pose's joints 1..23 (the root orientation and the
+    translation stay the motion's): a calibration scan, as capture sessions begin with one. The
+    other frames, and the noise they get, are the same as without it.
+    """
     check_frame_count(frames, motion)
     idx = spread_frames(frames, motion.num_frames)
     poses = motion.poses[idx].copy()
+    if rest_pose is not None:
+        rest = np.asarray(rest_pose, np.float64).reshape(POSE_DIM)
+        poses[0, 3 * FIRST_PERTURBED_JOINT :] = rest[3 * FIRST_PERTURBED_JOINT :]
     noise = noise_rad * rng.standard_normal((frames, POSE_DIM - 3 * FIRST_PERTURBED_JOINT))
     poses[:, 3 * FIRST_PERTURBED_JOINT :] += noise
     # Scan files store float32: pose with exactly the values a reader will load.
@@ -75,4 +90,5 @@ def choose_poses(motion: Motion, frames: int, noise_rad: float, rng: np.random.G
         motion_frames=idx,
         poses=poses.astype(np.float32).astype(np.float64),
         transl=motion.transl[idx].astype(np.float32).astype(np.float64),
+        rest_frame=rest_pose is not None,
     )

@@ -164,3 +164,39 @@ def test_template_quality_needs_a_synth_folder(tmp_path):
 
     with pytest.raises(InvalidInputError, match="no gt_canonical.ply"):
         template_quality(np.zeros((4, 3)), np.zeros((4, 3), dtype=np.int64), tmp_path)
+
+
+def test_template_quality_cli_scores_a_template_file(data, tmp_path):
+    """The ground truth at the template's pose, saved as a template: IoU 1 there, one component."""
+    from fite_core.cli.main import app
+    from fite_core.data.mesh_io import load_mesh
+    from fite_core.template.artefact import Template
+
+    folder = data / "skirt"
+    gt = load_mesh(folder / "gt_canonical.ply")
+    with np.load(folder / "gt_canonical_frames.npz") as frames:
+        vertices = frames["vertices"][0].astype(np.float64)
+        assert str(frames["files"][0]) == "train/frame_0000.npz"
+    body = fx.body()
+    Template(
+        vertices=vertices,
+        faces=gt.faces,
+        vertex_weights=np.full((vertices.shape[0], 24), 1 / 24),
+        points=vertices[:100],
+        normals=np.tile([0.0, 0.0, 1.0], (100, 1)),
+        point_weights=np.full((100, 24), 1 / 24),
+        body_vertices=body.vertices,
+        template_pose=load_scan(folder / "train/frame_0000.npz").pose,
+        meta={"outfit": "skirt", "template_scan": str(folder / "train/frame_0000.npz")},
+    ).save(tmp_path / "t.npz")
+    runner = CliRunner()
+    res = runner.invoke(app, ["template-quality", str(tmp_path / "t.npz"), str(folder), "--points", "20000", "--json"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["iou_at_template_pose"] == pytest.approx(1.0, abs=1e-3)
+    assert 0.8 < summary["iou_canonical"] <= 1.0
+    assert summary["template_scan"] == "train/frame_0000.npz"
+    assert summary["components"] == 1 and summary["watertight"] is True
+    assert summary["mid_shin_loops"] == 2  # a skirt leaves the shins bare
+    bad = runner.invoke(app, ["template-quality", str(tmp_path / "t.npz"), str(tmp_path)])
+    assert bad.exit_code == 2 and "no gt_canonical.ply" in bad.output

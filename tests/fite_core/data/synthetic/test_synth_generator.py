@@ -9,7 +9,7 @@ import pytest
 import trimesh
 from typer.testing import CliRunner
 
-from fite_core.body import load_body
+from fite_core.body import canonical_pose, load_body
 from fite_core.cli.main import app
 from fite_core.data.mesh_io import load_mesh
 from fite_core.data.scan import load_scan
@@ -77,7 +77,8 @@ def test_every_scan_is_closed_with_equal_sample_counts(dataset):
         k = int(path.stem.split("_")[1])
         frame = spread_frames(FRAMES, motion.num_frames)[k]
         np.testing.assert_allclose(scan.transl, motion.transl[frame], atol=1e-6)
-        assert 0 < np.abs(scan.pose - motion.poses[frame]).max() < 0.2  # perturbed, but slightly
+        joints = canonical_pose() if k == 0 else motion.poses[frame]  # frame 0: the calibration scan
+        assert 0 < np.abs(scan.pose[3:] - joints[3:]).max() < 0.2  # perturbed, but slightly
         np.testing.assert_array_equal(scan.pose[:3], motion.poses[frame][:3].astype(np.float32))
     assert counts == {SynthConfig.from_preset("test").points_per_scan}
 
@@ -143,6 +144,33 @@ def test_same_seed_same_bytes_other_seed_other_poses(dataset, tmp_path):
     generate(other, "tight", frames=FRAMES, seed=1, body=default_body(), config="test")
     a, b = load_scan(out / "tight/test/frame_0001.npz"), load_scan(other / "tight/test/frame_0001.npz")
     assert not np.allclose(a.pose, b.pose) and not np.allclose(a.points, b.points)
+
+
+def test_frame_0_is_a_calibration_scan_in_the_canonical_pose(dataset, tmp_path):
+    out, _ = dataset
+    manifest = json.loads((out / "dress" / "manifest.json").read_text())
+    assert [f["joints"] for f in manifest["frames"]] == ["canonical pose"] + ["motion"] * (FRAMES - 1)
+    canonical = np.asarray(manifest["canonical_pose"])
+    first = load_scan(out / "dress/train/frame_0000.npz")
+    # joints 1..23: the canonical pose plus the usual noise (0.03 rad); root and translation: the motion's
+    assert np.abs(first.pose[3:] - canonical[3:]).max() < 0.2
+    motion = load_motion()
+    np.testing.assert_allclose(first.pose[:3], motion.poses[0, :3], atol=1e-6)
+    np.testing.assert_allclose(first.transl, motion.transl[0], atol=1e-6)
+    # Eq. 7 picks it, and there the ground truth is close to gt_canonical.ply (no hem swing)
+    from fite_core.template.extract import template_pose_index
+
+    train = [load_scan(out / "dress" / f) for f in manifest["split"]["train"]]
+    assert template_pose_index(np.stack([s.pose for s in train])) == 0
+    gt_frames = np.load(out / "dress" / "gt_canonical_frames.npz")
+    canon_mesh = load_mesh(out / "dress" / "gt_canonical.ply")
+    assert np.abs(gt_frames["vertices"][0] - canon_mesh.vertices).max() < 0.01
+    # without it, frame 0 is the motion's, and every other frame is unchanged
+    plain = tmp_path / "plain"
+    config = SynthConfig.from_preset("test", rest_frame=False)
+    generate(plain, "dress", frames=FRAMES, seed=0, body=default_body(), config=config)
+    np.testing.assert_allclose(load_scan(plain / "dress/train/frame_0000.npz").pose[3:], motion.poses[0, 3:], atol=0.2)
+    assert (plain / "dress/test/frame_0001.npz").read_bytes() == (out / "dress/test/frame_0001.npz").read_bytes()
 
 
 def test_a_shorter_rerun_leaves_no_stale_frames(tmp_path):
