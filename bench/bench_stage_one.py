@@ -1,10 +1,11 @@
 """Stage one on real (synthetic) scans: cached vs recompute step time, search share, time to IoU.
 
-Data: `fite synth` dress on the built-in body (24 frames: 12 training scans), a 64³ skinning
-field. Figures:
+Data: `fite synth` dress on the built-in body (48 frames: 24 training scans, the first a
+calibration scan in the canonical pose), a 64³ skinning field. Figures:
 - seconds per training step in ``cached`` and ``recompute`` mode (median over steps that do not
   draw a new sample set), and their ratio (target >= 5x);
-- the share of correspondence search in a ``cached`` run of 200 steps (target <= 10%);
+- the share of correspondence search in a ``cached`` run over one resample period of the preset
+  (one search of a sample set, then training on it until the next is drawn; target <= 10%);
 - wall time of a ``cpu``-preset stage one on the dress until the volumetric IoU of the extracted
   template reaches 0.90 (checked every 100 steps, target <= 15 min), or the best IoU reached
   within the preset's steps; both IoUs of :func:`fite_core.template.quality.template_quality` are
@@ -12,6 +13,8 @@ field. Figures:
   template's pose, the shape paper Eq. 7 extracts), each with its own time to 0.90, and the
   mid-shin slice of the last template (one loop: the dress joins the legs). The run stops when
   both are reached or after the preset's steps (the cpu preset's early stop is not used here).
+  Each check also records the ground-truth-free score the cpu preset keeps its best weights by
+  (:func:`fite_core.template.train.template_pose_fidelity`), and the median time of that score.
 """
 
 from __future__ import annotations
@@ -32,12 +35,11 @@ from fite_core.data.synthetic.generator import CANONICAL_FRAMES_FILE, CANONICAL_
 from fite_core.skinning import compute_diffused_skinning, skinning_preset
 from fite_core.template.inputs import load_outfit_scans
 from fite_core.template.quality import template_quality, volumetric_iou
-from fite_core.template.train import StageOneConfig, TemplateTask, extract_from_task
+from fite_core.template.train import StageOneConfig, TemplateTask, extract_from_task, template_pose_fidelity
 
 OUTFIT = "dress"
-FRAMES = 24
+FRAMES = 48  # 24 training scans
 TIMED_STEPS = 6
-SHARE_STEPS = 200
 IOU_TARGET = 0.90
 CHECK_EVERY = 100
 IOU_POINTS = 200_000
@@ -90,19 +92,23 @@ def run() -> list[dict]:
         task = TemplateTask(scans, body, field, base)
         t0 = time.perf_counter()
         check_s = 0.0
+        tcfg = base.train
+        fidelity_s: list[float] = []
         best = {m: 0.0 for m in IOU_MEASURES}
         reached: dict[str, tuple[float, int] | None] = {m: None for m in IOU_MEASURES}
         curve: list[dict] = []
         quality = None
         for step in range(base.train.steps):
             _step(task, step)
-            if step + 1 == SHARE_STEPS:
+            if step + 1 == base.model.correspondence.resample_every:
                 share = task.search_seconds / (time.perf_counter() - t0)
                 figures.append(
                     {"name": "stage_one.cached_search_share", "value": round(share, 3), "unit": "", "target": "<= 0.10"}
                 )
             if (step + 1) % CHECK_EVERY == 0:
                 c0 = time.perf_counter()
+                fidelity = template_pose_fidelity(task, tcfg.fidelity_resolution, tcfg.fidelity_points)
+                fidelity_s.append(time.perf_counter() - c0)
                 template = extract_from_task(task, body, field)
                 task.network.train()
                 quality = template_quality(
@@ -117,7 +123,9 @@ def run() -> list[dict]:
                     "canonical": quality.canonical.iou,
                     "at_template_pose": quality.at_template_pose.iou if quality.at_template_pose else 0.0,
                 }
-                curve.append({"step": step + 1, **{m: round(v, 4) for m, v in ious.items()}})
+                curve.append(
+                    {"step": step + 1, **{m: round(v, 4) for m, v in ious.items()}, "fidelity": round(fidelity, 4)}
+                )
                 for m, v in ious.items():
                     best[m] = max(best[m], v)
                     if v >= IOU_TARGET and reached[m] is None:  # the last extraction counts, earlier checks do not
@@ -125,6 +133,14 @@ def run() -> list[dict]:
                 if all(r is not None for r in reached.values()):
                     break
                 check_s += time.perf_counter() - c0
+        figures.append(
+            {
+                "name": "stage_one.keep_best_check_seconds",
+                "value": round(statistics.median(fidelity_s), 2) if fidelity_s else None,
+                "unit": "s",
+                "every_steps": tcfg.check_every,
+            }
+        )
         for m in IOU_MEASURES:
             hit = reached[m]
             figures.append(

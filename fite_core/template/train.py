@@ -13,12 +13,15 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import asdict, dataclass, replace
+from dataclasses import field as dataclass_field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from jaxtyping import Float, Int
 
+from fite_core.body.lbs import skin_points
 from fite_core.body.model import BodyModel
 from fite_core.errors import InvalidInputError
 from fite_core.progress import NULL_PROGRESS, Progress
@@ -34,6 +37,7 @@ from fite_core.template.correspondence import (
 )
 from fite_core.template.extract import (
     Cube,
+    ExtractedSurface,
     ExtractionConfig,
     evaluate_grid,
     even_surface_points,
@@ -43,6 +47,7 @@ from fite_core.template.extract import (
 )
 from fite_core.template.inputs import OutfitScans
 from fite_core.template.network import OccupancyNetwork
+from fite_core.template.quality import volumetric_iou
 from fite_core.template.sampling import TrainingSamples, sample_training_set
 from fite_core.train import LossOutput, PeriodicStop, TrainLoopConfig, TrainResult, run_training
 
@@ -65,6 +70,11 @@ class TemplateTrainConfig:
             labels of the current sample set reaches this ("as soon as a coarse shape is
             available"); ``None``: run all ``steps``.
         checkpoint_every: checkpoint period in steps (0: at the end and on cancellation only).
+        keep_best: every ``check_every`` steps (and after the last step), score the template the
+            network would give by :func:`template_pose_fidelity` (no ground truth needed) and
+            extract the template of the best-scoring weights, not of the last ones.
+        fidelity_resolution: marching-cubes grid of that score's coarse extraction.
+        fidelity_points: uniform points of that score's volumetric IoU.
     """
 
     steps: int = 8001
@@ -74,12 +84,20 @@ class TemplateTrainConfig:
     check_every: int = 100
     stop_sample_iou: float | None = None
     checkpoint_every: int = 500
+    keep_best: bool = False
+    fidelity_resolution: int = 64
+    fidelity_points: int = 50_000
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_scans < 1 or self.check_every < 1:
             raise InvalidInputError(
                 f"steps={self.steps}, batch_scans={self.batch_scans}, check_every={self.check_every}",
                 "positive integers",
+            )
+        if self.fidelity_resolution < 8 or self.fidelity_points < 1000:
+            raise InvalidInputError(
+                f"fidelity_resolution={self.fidelity_resolution}, fidelity_points={self.fidelity_points}",
+                "a grid of at least 8 and at least 1000 points",
             )
 
 
@@ -114,7 +132,10 @@ STAGE_ONE_PRESETS: dict[str, StageOneConfig] = {
         TemplateConfig.preset("cpu"),
         # lr 5e-3 and clip 1.0 instead of the reference's 1e-3 / 0.1: measured on `fite synth`
         # data, the reference settings need thousands of steps for a coarse shape.
-        TemplateTrainConfig(steps=1500, lr=5e-3, grad_clip_norm=1.0, stop_sample_iou=0.85, check_every=100),
+        # keep_best: the template of the weights that best reproduce the template pose's scan.
+        TemplateTrainConfig(
+            steps=1500, lr=5e-3, grad_clip_norm=1.0, stop_sample_iou=0.85, check_every=100, keep_best=True
+        ),
         # 6000 template points keep stage-two animation above 5 frames/s on 2 cores.
         ExtractionConfig(resolution=128, num_points=6_000),
     ),
@@ -144,6 +165,8 @@ class TemplateTask:
     ) -> None:
         field.check_body(body)
         self.outfit = outfit
+        self.body = body
+        self.field = field
         self.config = config
         self.progress = progress
         mcfg = config.model
@@ -162,6 +185,7 @@ class TemplateTask:
         self.samples: TrainingSamples | None = None
         self.search_seconds = 0.0
         self.last_iou = float("nan")
+        self.best = BestWeights()
 
     # ------------------------------------------------------------------ samples
     def _draw(self, set_index: int) -> None:
@@ -215,26 +239,57 @@ class TemplateTask:
         return iou
 
     def extra_state(self) -> dict[str, Any]:
-        return {"sample_set_index": self.sample_set_index}
+        return {"sample_set_index": self.sample_set_index, "best": asdict(self.best)}
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
         # The sample set is redrawn deterministically from its index on the next step.
         self.sample_set_index = -1
         self.samples = None
+        if "best" in state:
+            self.best = BestWeights(**state["best"])
+
+    def keep_if_best(self, step: int) -> float:
+        """Score the current weights (:func:`template_pose_fidelity`); keep a copy if they are the best so far."""
+        tcfg = self.config.train
+        score = template_pose_fidelity(self, tcfg.fidelity_resolution, tcfg.fidelity_points)
+        self.network.train()
+        self.best.history.append((step, score))
+        if score > self.best.score:
+            self.best.score, self.best.step = score, step
+            self.best.state = {k: v.detach().clone() for k, v in self.network.state_dict().items()}
+        log.info("stage one %s: step %d, fidelity at the template pose %.4f", self.outfit.name, step, score)
+        return score
+
+
+@dataclass
+class BestWeights:
+    """The best network weights seen by :meth:`TemplateTask.keep_if_best` (``state`` None: none yet)."""
+
+    score: float = -1.0
+    step: int = 0
+    state: dict[str, torch.Tensor] | None = None
+    history: list[tuple[int, float]] = dataclass_field(default_factory=list)  # (step, score) of every check
 
 
 @dataclass(frozen=True)
 class StageOneResult:
-    """Outcome of :func:`train_template`."""
+    """Outcome of :func:`train_template`.
+
+    Attributes:
+        fidelity: (step, score) of every :func:`template_pose_fidelity` check (``keep_best``).
+        template_step: the step whose weights the template was extracted from.
+    """
 
     template: Template
     train: TrainResult
     sample_iou: float
     search_seconds: float
+    fidelity: tuple[tuple[int, float], ...] = ()
+    template_step: int = 0
 
 
-def extract_from_task(task: TemplateTask, body: BodyModel, field: SkinningField) -> Template:
-    """Extract the template of the trained network (paper Eq. 7) with the field's weights."""
+def extract_surface(task: TemplateTask, resolution: int) -> ExtractedSurface:
+    """The network's canonical surface conditioned on the template pose (paper Eq. 7), at ``resolution``."""
     cfg = task.config.extraction
     idx = template_pose_index(task.outfit.poses)
     pose = task.poses[idx : idx + 1]
@@ -244,9 +299,51 @@ def extract_from_task(task: TemplateTask, body: BodyModel, field: SkinningField)
     def logit_fn(points: torch.Tensor) -> torch.Tensor:
         return network.decode(points, code.expand(points.shape[0], -1))
 
-    cube = Cube(centre=np.asarray(field.cube.centre), side=float(field.cube.side))
-    grid = evaluate_grid(logit_fn, cube, cfg.resolution, cfg.chunk, task.device, task.progress)
-    surface = mesh_level_set(grid, cube, cfg.level)
+    cube = Cube(centre=np.asarray(task.field.cube.centre), side=float(task.field.cube.side))
+    grid = evaluate_grid(logit_fn, cube, resolution, cfg.chunk, task.device, task.progress)
+    return mesh_level_set(grid, cube, cfg.level)
+
+
+def template_pose_fidelity(task: TemplateTask, resolution: int, num_points: int, seed: int = 0) -> float:
+    """How well the template the network would give now explains its own scan, without ground truth.
+
+    The canonical surface at the template pose (:func:`extract_surface`, coarse grid) is scored
+    by :func:`posed_scan_iou`. Eq. 7's template must reproduce that pose's scan when posed, so a
+    drop means the network traded that pose's shape for the other poses. 0 when the network has
+    no surface in the cube yet.
+    """
+    try:
+        surface = extract_surface(task, resolution)
+    except InvalidInputError:
+        return 0.0
+    mesh = surface.mesh
+    return posed_scan_iou(task, np.asarray(mesh.vertices), np.asarray(mesh.faces), num_points, seed)
+
+
+def posed_scan_iou(
+    task: TemplateTask,
+    vertices: Float[np.ndarray, "M 3"],
+    faces: Int[np.ndarray, "K 3"],
+    num_points: int,
+    seed: int = 0,
+) -> float:
+    """Volumetric IoU, in posed space, of a canonical mesh posed by LBS (the field's weights) to the
+    template pose and the scan of that pose (translation removed)."""
+    idx = template_pose_index(task.outfit.poses)
+    weights = query_weights(task.field.query, vertices, task.config.extraction.chunk, task.device)
+    transforms = pose_transforms(task.body, task.outfit.poses[idx : idx + 1], task.field.canonical_pose)
+    posed = skin_points(
+        torch.as_tensor(vertices, dtype=torch.float32)[None], torch.as_tensor(weights, dtype=torch.float32), transforms
+    )[0].numpy()
+    scan = task.outfit.scans[idx]
+    return volumetric_iou(posed, faces, scan.vertices - scan.transl, scan.faces, num_points, seed).iou
+
+
+def extract_from_task(task: TemplateTask, body: BodyModel, field: SkinningField) -> Template:
+    """Extract the template of the trained network (paper Eq. 7) with the field's weights."""
+    cfg = task.config.extraction
+    idx = template_pose_index(task.outfit.poses)
+    surface = extract_surface(task, cfg.resolution)
     mesh = surface.mesh
     points, normals = even_surface_points(mesh, cfg.num_points, seed=task.config.model.seed)
     with torch.no_grad():
@@ -286,6 +383,8 @@ def train_template(
     task = TemplateTask(outfit, body, field, config, progress)
     tcfg = config.train
     callbacks = []
+    if tcfg.keep_best:  # before the stop: the step that stops is scored too
+        callbacks.append(PeriodicStop(tcfg.check_every, lambda step: task.keep_if_best(step) < 0))
     if tcfg.stop_sample_iou is not None:
         target = tcfg.stop_sample_iou
         callbacks.append(PeriodicStop(tcfg.check_every, lambda step: task.current_sample_iou() >= target))
@@ -306,6 +405,29 @@ def train_template(
     )
     iou = task.current_sample_iou()
     progress.check_cancelled()
+    template_step = result.steps_done
+    if tcfg.keep_best:
+        if not task.best.history or task.best.history[-1][0] != result.steps_done:
+            task.keep_if_best(result.steps_done)
+        if task.best.state is not None:
+            task.network.load_state_dict(task.best.state)
+            template_step = task.best.step
     template = extract_from_task(task, body, field)
-    log.info("stage one %s: %d steps, sample IoU %.3f", outfit.name, result.steps_done, iou)
-    return StageOneResult(template=template, train=result, sample_iou=iou, search_seconds=task.search_seconds)
+    template.meta["template_step"] = template_step
+    if task.best.history:
+        template.meta["template_pose_fidelity"] = round(task.best.score, 4)
+    log.info(
+        "stage one %s: %d steps, sample IoU %.3f, template of step %d",
+        outfit.name,
+        result.steps_done,
+        iou,
+        template_step,
+    )
+    return StageOneResult(
+        template=template,
+        train=result,
+        sample_iou=iou,
+        search_seconds=task.search_seconds,
+        fidelity=tuple(task.best.history),
+        template_step=template_step,
+    )

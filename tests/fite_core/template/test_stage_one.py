@@ -97,6 +97,12 @@ def test_tiny_stage_one_learns_the_tight_outfit(data, tmp_path):
     gt = trimesh.load(data / "tight" / "gt_canonical.ply")
     score = volumetric_iou(t.vertices, t.faces, np.asarray(gt.vertices), np.asarray(gt.faces), num_points=50_000)
     assert score.iou > 0.6, score
+    # keep_best (cpu preset): scored at every check and after the last step; the best one is extracted
+    steps = [step for step, _ in result.fidelity]
+    assert steps == [100, 150]
+    best_step, best_score = max(result.fidelity, key=lambda item: item[1])
+    assert result.template_step == best_step == t.meta["template_step"]
+    assert 0.3 < best_score <= 1.0 and t.meta["template_pose_fidelity"] == pytest.approx(best_score, abs=1e-4)
     assert t.points.shape == (2000, 3) and t.point_weights.shape == (2000, 24)
     np.testing.assert_allclose(t.point_weights.sum(1), 1.0, atol=1e-3)
     assert t.meta["body_fingerprint"] == fx.body().fingerprint()
@@ -200,3 +206,28 @@ def test_template_quality_cli_scores_a_template_file(data, tmp_path):
     assert summary["mid_shin_loops"] == 2  # a skirt leaves the shins bare
     bad = runner.invoke(app, ["template-quality", str(tmp_path / "t.npz"), str(tmp_path)])
     assert bad.exit_code == 2 and "no gt_canonical.ply" in bad.output
+
+
+def test_posed_scan_iou_poses_the_canonical_mesh_to_the_template_scan(data):
+    """The ground truth at the template pose, posed by LBS, matches that scan; unposed or shrunk, it does not."""
+    from fite_core.data.mesh_io import load_mesh
+    from fite_core.template.inputs import OutfitScans
+    from fite_core.template.train import TemplateTask, posed_scan_iou
+
+    folder = data / "skirt"
+    full = load_outfit_scans(folder, fx.body())
+    # without the calibration frame 0, Eq. 7 picks a dance pose: posing matters
+    outfit = OutfitScans(full.name, full.paths[1:], full.scans[1:])
+    task = TemplateTask(outfit, fx.body(), fx.coarse_field(), StageOneConfig.preset("cpu"))
+    idx = int(np.abs(outfit.poses[:, 3:]).sum(1).argmin())
+    gt = load_mesh(folder / "gt_canonical.ply")
+    with np.load(folder / "gt_canonical_frames.npz") as frames:
+        files = [str(f) for f in frames["files"]]
+        at_pose = frames["vertices"][files.index(f"train/{outfit.paths[idx].name}")].astype(np.float64)
+    good = posed_scan_iou(task, at_pose, gt.faces, 50_000)
+    assert good > 0.9, good
+    scan = outfit.scans[idx]
+    unposed = volumetric_iou(at_pose, gt.faces, scan.vertices - scan.transl, scan.faces, 50_000).iou
+    centre = at_pose.mean(0)
+    shrunk = posed_scan_iou(task, centre + 0.9 * (at_pose - centre), gt.faces, 50_000)
+    assert unposed < good - 0.1 and shrunk < good - 0.1, (good, unposed, shrunk)
