@@ -14,7 +14,7 @@ calibration scan in the canonical pose), a 64³ skinning field. Figures:
   mid-shin slice of the last template (one loop: the dress joins the legs). The run stops when
   both are reached or after the preset's steps (the cpu preset's early stop is not used here).
   Each check also records the ground-truth-free score the cpu preset keeps its best weights by
-  (:func:`fite_core.template.train.template_pose_fidelity`), and the median time of that score.
+  (:func:`fite_core.template.train.template_fidelity`), and the median time of that score.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from fite_core.data.synthetic.generator import CANONICAL_FRAMES_FILE, CANONICAL_
 from fite_core.skinning import compute_diffused_skinning, skinning_preset
 from fite_core.template.inputs import load_outfit_scans
 from fite_core.template.quality import template_quality, volumetric_iou
-from fite_core.template.train import StageOneConfig, TemplateTask, extract_from_task, template_pose_fidelity
+from fite_core.template.train import StageOneConfig, TemplateTask, extract_from_task, template_fidelity
 
 OUTFIT = "dress"
 FRAMES = 48  # 24 training scans
@@ -107,7 +107,7 @@ def run() -> list[dict]:
                 )
             if (step + 1) % CHECK_EVERY == 0:
                 c0 = time.perf_counter()
-                fidelity = template_pose_fidelity(task, tcfg.fidelity_resolution, tcfg.fidelity_points)
+                fidelity = template_fidelity(task, tcfg.fidelity_resolution)
                 fidelity_s.append(time.perf_counter() - c0)
                 template = extract_from_task(task, body, field)
                 task.network.train()

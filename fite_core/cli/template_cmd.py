@@ -63,7 +63,7 @@ def template(
         "points": int(result.template.points.shape[0]),
         "watertight": result.template.meta.get("watertight"),
         "template_step": result.template_step,
-        "template_pose_fidelity": result.template.meta.get("template_pose_fidelity"),
+        "template_fidelity": result.template.meta.get("template_fidelity"),
         "fidelity_checks": [[step, round(score, 4)] for step, score in result.fidelity],
         "checkpoint": str(ckpt),
     }

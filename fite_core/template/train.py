@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from jaxtyping import Float, Int
+from jaxtyping import Bool, Float, Int
 
 from fite_core.body.lbs import skin_points
 from fite_core.body.model import BodyModel
@@ -47,13 +47,14 @@ from fite_core.template.extract import (
 )
 from fite_core.template.inputs import OutfitScans
 from fite_core.template.network import OccupancyNetwork
-from fite_core.template.quality import volumetric_iou
-from fite_core.template.sampling import TrainingSamples, sample_training_set
+from fite_core.template.sampling import TrainingSamples, inside_mask, sample_training_set
 from fite_core.train import LossOutput, PeriodicStop, TrainLoopConfig, TrainResult, run_training
 
 log = logging.getLogger(__name__)
 
 TASK_NAME = "template"
+FIDELITY_STREAM = 7  # seed stream of the template-fidelity points
+FIDELITY_PADDING_M = 0.1  # the posed template is scored in each scan's box grown by this
 
 
 @dataclass(frozen=True)
@@ -71,10 +72,10 @@ class TemplateTrainConfig:
             available"); ``None``: run all ``steps``.
         checkpoint_every: checkpoint period in steps (0: at the end and on cancellation only).
         keep_best: every ``check_every`` steps (and after the last step), score the template the
-            network would give by :func:`template_pose_fidelity` (no ground truth needed) and
-            extract the template of the best-scoring weights, not of the last ones.
+            network would give by :func:`template_fidelity` (no ground truth needed) and extract
+            the template of the best-scoring weights, not of the last ones.
         fidelity_resolution: marching-cubes grid of that score's coarse extraction.
-        fidelity_points: uniform points of that score's volumetric IoU.
+        fidelity_points: uniform points per scan of that score's volumetric IoUs.
     """
 
     steps: int = 8001
@@ -86,7 +87,7 @@ class TemplateTrainConfig:
     checkpoint_every: int = 500
     keep_best: bool = False
     fidelity_resolution: int = 64
-    fidelity_points: int = 50_000
+    fidelity_points: int = 20_000
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_scans < 1 or self.check_every < 1:
@@ -132,7 +133,7 @@ STAGE_ONE_PRESETS: dict[str, StageOneConfig] = {
         TemplateConfig.preset("cpu"),
         # lr 5e-3 and clip 1.0 instead of the reference's 1e-3 / 0.1: measured on `fite synth`
         # data, the reference settings need thousands of steps for a coarse shape.
-        # keep_best: the template of the weights that best reproduce the template pose's scan.
+        # keep_best: the template of the weights whose template, posed by LBS, best explains the scans.
         TemplateTrainConfig(
             steps=1500, lr=5e-3, grad_clip_norm=1.0, stop_sample_iou=0.85, check_every=100, keep_best=True
         ),
@@ -186,6 +187,7 @@ class TemplateTask:
         self.search_seconds = 0.0
         self.last_iou = float("nan")
         self.best = BestWeights()
+        self._volumes: ScanVolumes | None = None
 
     # ------------------------------------------------------------------ samples
     def _draw(self, set_index: int) -> None:
@@ -248,16 +250,23 @@ class TemplateTask:
         if "best" in state:
             self.best = BestWeights(**state["best"])
 
+    @property
+    def volumes(self) -> ScanVolumes:
+        """The evaluation set of :func:`template_consistency` (drawn on first use)."""
+        if self._volumes is None:
+            self._volumes = scan_volumes(self.outfit, self.config.train.fidelity_points, self.config.model.seed)
+        return self._volumes
+
     def keep_if_best(self, step: int) -> float:
-        """Score the current weights (:func:`template_pose_fidelity`); keep a copy if they are the best so far."""
+        """Score the current weights (:func:`template_fidelity`); keep a copy if they are the best so far."""
         tcfg = self.config.train
-        score = template_pose_fidelity(self, tcfg.fidelity_resolution, tcfg.fidelity_points)
+        score = template_fidelity(self, tcfg.fidelity_resolution)
         self.network.train()
         self.best.history.append((step, score))
         if score > self.best.score:
             self.best.score, self.best.step = score, step
             self.best.state = {k: v.detach().clone() for k, v in self.network.state_dict().items()}
-        log.info("stage one %s: step %d, fidelity at the template pose %.4f", self.outfit.name, step, score)
+        log.info("stage one %s: step %d, template fidelity %.4f", self.outfit.name, step, score)
         return score
 
 
@@ -276,7 +285,7 @@ class StageOneResult:
     """Outcome of :func:`train_template`.
 
     Attributes:
-        fidelity: (step, score) of every :func:`template_pose_fidelity` check (``keep_best``).
+        fidelity: (step, score) of every :func:`template_fidelity` check (``keep_best``).
         template_step: the step whose weights the template was extracted from.
     """
 
@@ -304,39 +313,65 @@ def extract_surface(task: TemplateTask, resolution: int) -> ExtractedSurface:
     return mesh_level_set(grid, cube, cfg.level)
 
 
-def template_pose_fidelity(task: TemplateTask, resolution: int, num_points: int, seed: int = 0) -> float:
-    """How well the template the network would give now explains its own scan, without ground truth.
+@dataclass(frozen=True)
+class ScanVolumes:
+    """Fixed uniform points in each training scan's box (translation removed, padded by
+    ``FIDELITY_PADDING_M``) and whether each lies inside that scan: the evaluation set of
+    :func:`template_consistency`, drawn once so that successive checks compare alike."""
 
-    The canonical surface at the template pose (:func:`extract_surface`, coarse grid) is scored
-    by :func:`posed_scan_iou`. Eq. 7's template must reproduce that pose's scan when posed, so a
-    drop means the network traded that pose's shape for the other poses. 0 when the network has
-    no surface in the cube yet.
+    points: tuple[Float[np.ndarray, "Q 3"], ...]
+    inside: tuple[Bool[np.ndarray, " Q"], ...]
+
+
+def scan_volumes(outfit: OutfitScans, num_points: int, seed: int = 0) -> ScanVolumes:
+    """The :class:`ScanVolumes` of an outfit's scans (``num_points`` per scan)."""
+    rng = np.random.default_rng([seed, FIDELITY_STREAM])
+    points, inside = [], []
+    for scan in outfit.scans:
+        verts = scan.vertices - scan.transl
+        lo, hi = verts.min(0) - FIDELITY_PADDING_M, verts.max(0) + FIDELITY_PADDING_M
+        q = rng.uniform(lo, hi, size=(num_points, 3))
+        points.append(q)
+        inside.append(inside_mask(verts, scan.faces, q))
+    return ScanVolumes(tuple(points), tuple(inside))
+
+
+def template_consistency(
+    task: TemplateTask, vertices: Float[np.ndarray, "M 3"], faces: Int[np.ndarray, "K 3"]
+) -> Float[np.ndarray, " S"]:
+    """Per training scan: the volumetric IoU, in posed space, of the canonical mesh posed by LBS
+    (the field's weights) to that scan's pose and the scan itself, on :attr:`TemplateTask.volumes`.
+
+    Stage two starts from exactly this: one template posed by LBS to every pose. A template that
+    lost a part the scans have (the lower dress at a bent-knee template pose, say) scores low on
+    the poses that show that part, even where the template pose's own scan cannot tell.
     """
+    volumes = task.volumes
+    weights = torch.as_tensor(
+        query_weights(task.field.query, vertices, task.config.extraction.chunk, task.device), dtype=torch.float32
+    )
+    transforms = pose_transforms(task.body, task.outfit.poses, task.field.canonical_pose)
+    canonical = torch.as_tensor(vertices, dtype=torch.float32)[None]
+    out = np.empty(len(task.outfit))
+    for s in range(len(task.outfit)):
+        posed = skin_points(canonical, weights, transforms[s : s + 1])[0].numpy()
+        pred = inside_mask(posed, faces, volumes.points[s])
+        union = (pred | volumes.inside[s]).sum()
+        out[s] = float((pred & volumes.inside[s]).sum() / union) if union else 1.0
+    return out
+
+
+def template_fidelity(task: TemplateTask, resolution: int) -> float:
+    """How well the template the network would give now explains all training scans, without
+    ground truth: the mean of :func:`template_consistency` of the canonical surface at the
+    template pose (:func:`extract_surface`, a coarse grid). 0 when the network has no surface in
+    the cube yet."""
     try:
         surface = extract_surface(task, resolution)
     except InvalidInputError:
         return 0.0
     mesh = surface.mesh
-    return posed_scan_iou(task, np.asarray(mesh.vertices), np.asarray(mesh.faces), num_points, seed)
-
-
-def posed_scan_iou(
-    task: TemplateTask,
-    vertices: Float[np.ndarray, "M 3"],
-    faces: Int[np.ndarray, "K 3"],
-    num_points: int,
-    seed: int = 0,
-) -> float:
-    """Volumetric IoU, in posed space, of a canonical mesh posed by LBS (the field's weights) to the
-    template pose and the scan of that pose (translation removed)."""
-    idx = template_pose_index(task.outfit.poses)
-    weights = query_weights(task.field.query, vertices, task.config.extraction.chunk, task.device)
-    transforms = pose_transforms(task.body, task.outfit.poses[idx : idx + 1], task.field.canonical_pose)
-    posed = skin_points(
-        torch.as_tensor(vertices, dtype=torch.float32)[None], torch.as_tensor(weights, dtype=torch.float32), transforms
-    )[0].numpy()
-    scan = task.outfit.scans[idx]
-    return volumetric_iou(posed, faces, scan.vertices - scan.transl, scan.faces, num_points, seed).iou
+    return float(template_consistency(task, np.asarray(mesh.vertices), np.asarray(mesh.faces)).mean())
 
 
 def extract_from_task(task: TemplateTask, body: BodyModel, field: SkinningField) -> Template:
@@ -415,7 +450,7 @@ def train_template(
     template = extract_from_task(task, body, field)
     template.meta["template_step"] = template_step
     if task.best.history:
-        template.meta["template_pose_fidelity"] = round(task.best.score, 4)
+        template.meta["template_fidelity"] = round(task.best.score, 4)
     log.info(
         "stage one %s: %d steps, sample IoU %.3f, template of step %d",
         outfit.name,

@@ -102,7 +102,7 @@ def test_tiny_stage_one_learns_the_tight_outfit(data, tmp_path):
     assert steps == [100, 150]
     best_step, best_score = max(result.fidelity, key=lambda item: item[1])
     assert result.template_step == best_step == t.meta["template_step"]
-    assert 0.3 < best_score <= 1.0 and t.meta["template_pose_fidelity"] == pytest.approx(best_score, abs=1e-4)
+    assert 0.3 < best_score <= 1.0 and t.meta["template_fidelity"] == pytest.approx(best_score, abs=1e-4)
     assert t.points.shape == (2000, 3) and t.point_weights.shape == (2000, 24)
     np.testing.assert_allclose(t.point_weights.sum(1), 1.0, atol=1e-3)
     assert t.meta["body_fingerprint"] == fx.body().fingerprint()
@@ -208,11 +208,12 @@ def test_template_quality_cli_scores_a_template_file(data, tmp_path):
     assert bad.exit_code == 2 and "no gt_canonical.ply" in bad.output
 
 
-def test_posed_scan_iou_poses_the_canonical_mesh_to_the_template_scan(data):
-    """The ground truth at the template pose, posed by LBS, matches that scan; unposed or shrunk, it does not."""
+def test_template_consistency_poses_the_canonical_mesh_to_every_scan(data):
+    """The ground truth at the template pose, posed by LBS, matches every scan well; unposed it
+    matches none, shrunk it matches worse."""
     from fite_core.data.mesh_io import load_mesh
     from fite_core.template.inputs import OutfitScans
-    from fite_core.template.train import TemplateTask, posed_scan_iou
+    from fite_core.template.train import TemplateTask, template_consistency
 
     folder = data / "skirt"
     full = load_outfit_scans(folder, fx.body())
@@ -224,10 +225,12 @@ def test_posed_scan_iou_poses_the_canonical_mesh_to_the_template_scan(data):
     with np.load(folder / "gt_canonical_frames.npz") as frames:
         files = [str(f) for f in frames["files"]]
         at_pose = frames["vertices"][files.index(f"train/{outfit.paths[idx].name}")].astype(np.float64)
-    good = posed_scan_iou(task, at_pose, gt.faces, 50_000)
-    assert good > 0.9, good
+    good = template_consistency(task, at_pose, gt.faces)
+    assert good.shape == (len(outfit),) and good[idx] > 0.9 and good.min() > 0.8, good
     scan = outfit.scans[idx]
-    unposed = volumetric_iou(at_pose, gt.faces, scan.vertices - scan.transl, scan.faces, 50_000).iou
+    unposed = volumetric_iou(at_pose, gt.faces, scan.vertices - scan.transl, scan.faces, 20_000).iou
     centre = at_pose.mean(0)
-    shrunk = posed_scan_iou(task, centre + 0.9 * (at_pose - centre), gt.faces, 50_000)
-    assert unposed < good - 0.1 and shrunk < good - 0.1, (good, unposed, shrunk)
+    shrunk = template_consistency(task, centre + 0.9 * (at_pose - centre), gt.faces)
+    assert unposed < good[idx] - 0.1 and shrunk.mean() < good.mean() - 0.1, (good, unposed, shrunk)
+    # the evaluation set is drawn once: the same mesh scores the same
+    np.testing.assert_array_equal(template_consistency(task, at_pose, gt.faces), good)
