@@ -48,7 +48,7 @@ from fite_core.template.extract import (
 from fite_core.template.inputs import OutfitScans
 from fite_core.template.network import OccupancyNetwork
 from fite_core.template.sampling import TrainingSamples, inside_mask, sample_training_set
-from fite_core.train import LossOutput, PeriodicStop, TrainLoopConfig, TrainResult, run_training
+from fite_core.train import LossOutput, PeriodicStop, StepInfo, TrainLoopConfig, TrainResult, run_training
 
 log = logging.getLogger(__name__)
 
@@ -405,6 +405,20 @@ def extract_from_task(task: TemplateTask, body: BodyModel, field: SkinningField)
     )
 
 
+@dataclass
+class KeepBest:
+    """Loop callback: :meth:`TemplateTask.keep_if_best` every ``every`` steps and at the last step,
+    so that the final checkpoint holds every check. Never stops training."""
+
+    task: TemplateTask
+    every: int
+
+    def __call__(self, info: StepInfo) -> bool:
+        if info.step % self.every == 0 or info.step == info.total:
+            self.task.keep_if_best(info.step)
+        return False
+
+
 def train_template(
     outfit: OutfitScans,
     body: BodyModel,
@@ -419,7 +433,7 @@ def train_template(
     tcfg = config.train
     callbacks = []
     if tcfg.keep_best:  # before the stop: the step that stops is scored too
-        callbacks.append(PeriodicStop(tcfg.check_every, lambda step: task.keep_if_best(step) < 0))
+        callbacks.append(KeepBest(task, tcfg.check_every))
     if tcfg.stop_sample_iou is not None:
         target = tcfg.stop_sample_iou
         callbacks.append(PeriodicStop(tcfg.check_every, lambda step: task.current_sample_iou() >= target))

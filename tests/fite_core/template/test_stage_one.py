@@ -108,6 +108,11 @@ def test_tiny_stage_one_learns_the_tight_outfit(data, tmp_path):
     assert t.meta["body_fingerprint"] == fx.body().fingerprint()
     assert t.meta["skinning_fingerprint"] == fx.coarse_field().fingerprint()
     assert load_template(t.save(tmp_path / "t.npz")).outfit == "tight"
+    # resumed, the run keeps its earlier checks and best weights (they travel in the checkpoint)
+    more = train_template(scans, fx.body(), fx.coarse_field(), config.with_steps(200), resume_from=tmp_path / "c.pt")
+    assert [step for step, _ in more.fidelity] == [100, 150, 200]
+    assert more.fidelity[:2] == result.fidelity
+    assert more.template_step == max(more.fidelity, key=lambda item: item[1])[0]
 
 
 def test_template_cli_refuses_a_field_of_another_body(data, tmp_path):
