@@ -74,6 +74,8 @@ class TemplateTrainConfig:
         keep_best: every ``check_every`` steps (and after the last step), score the template the
             network would give by :func:`template_fidelity` (no ground truth needed) and extract
             the template of the best-scoring weights, not of the last ones.
+        keep_best_tolerance: a later check scoring at most this below the best is preferred (it has
+            trained longer); between checks of equal quality the score varies by ~0.01-0.02.
         fidelity_resolution: marching-cubes grid of that score's coarse extraction.
         fidelity_points: uniform points per scan of that score's volumetric IoUs.
     """
@@ -86,6 +88,7 @@ class TemplateTrainConfig:
     stop_sample_iou: float | None = None
     checkpoint_every: int = 500
     keep_best: bool = False
+    keep_best_tolerance: float = 0.02
     fidelity_resolution: int = 64
     fidelity_points: int = 20_000
 
@@ -135,7 +138,7 @@ STAGE_ONE_PRESETS: dict[str, StageOneConfig] = {
         # data, the reference settings need thousands of steps for a coarse shape.
         # keep_best: the template of the weights whose template, posed by LBS, best explains the scans.
         TemplateTrainConfig(
-            steps=1500, lr=5e-3, grad_clip_norm=1.0, stop_sample_iou=0.85, check_every=100, keep_best=True
+            steps=1500, lr=5e-3, grad_clip_norm=1.0, stop_sample_iou=0.87, check_every=100, keep_best=True
         ),
         # 6000 template points keep stage-two animation above 5 frames/s on 2 cores.
         ExtractionConfig(resolution=128, num_points=6_000),
@@ -258,26 +261,38 @@ class TemplateTask:
         return self._volumes
 
     def keep_if_best(self, step: int) -> float:
-        """Score the current weights (:func:`template_fidelity`); keep a copy if they are the best so far."""
+        """Score the current weights (:func:`template_fidelity`); keep a copy if they are the
+        best so far, or within ``keep_best_tolerance`` of it (see :class:`BestWeights`)."""
         tcfg = self.config.train
         score = template_fidelity(self, tcfg.fidelity_resolution)
         self.network.train()
-        self.best.history.append((step, score))
-        if score > self.best.score:
-            self.best.score, self.best.step = score, step
-            self.best.state = {k: v.detach().clone() for k, v in self.network.state_dict().items()}
+        best = self.best
+        best.history.append((step, score))
+        best.best = max(best.best, score)
+        if score >= best.best - tcfg.keep_best_tolerance:
+            best.score, best.step = score, step
+            best.state = {k: v.detach().clone() for k, v in self.network.state_dict().items()}
         log.info("stage one %s: step %d, template fidelity %.4f", self.outfit.name, step, score)
         return score
 
 
 @dataclass
 class BestWeights:
-    """The best network weights seen by :meth:`TemplateTask.keep_if_best` (``state`` None: none yet)."""
+    """The weights :meth:`TemplateTask.keep_if_best` chose so far (``state`` None: none yet).
 
+    Attributes:
+        best: the highest score of any check.
+        score, step, state: the chosen check: the latest one scoring within the tolerance of the
+            best at its time (a later check that is as good, within the score's noise, has trained
+            longer).
+        history: (step, score) of every check.
+    """
+
+    best: float = -1.0
     score: float = -1.0
     step: int = 0
     state: dict[str, torch.Tensor] | None = None
-    history: list[tuple[int, float]] = dataclass_field(default_factory=list)  # (step, score) of every check
+    history: list[tuple[int, float]] = dataclass_field(default_factory=list)
 
 
 @dataclass(frozen=True)

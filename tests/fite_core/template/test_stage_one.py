@@ -7,6 +7,7 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 import trimesh
 from typer.testing import CliRunner
 
@@ -76,6 +77,37 @@ def test_field_of_another_body_is_refused():
         fx.coarse_field().check_body(other)
 
 
+def _chosen_check(history, tolerance):
+    """The check keep_best extracts: the latest one within ``tolerance`` of the best before it."""
+    best, chosen = -1.0, None
+    for step, score in history:
+        best = max(best, score)
+        if score >= best - tolerance:
+            chosen = (step, score)
+    return chosen
+
+
+def test_keep_best_prefers_the_latest_check_within_the_tolerance(data, monkeypatch):
+    import fite_core.template.train as train_module
+    from fite_core.template.train import TemplateTask
+
+    task = TemplateTask(
+        load_outfit_scans(data / "tight", fx.body()), fx.body(), fx.coarse_field(), StageOneConfig.preset("cpu")
+    )
+    scores = iter([0.80, 0.86, 0.85, 0.70, 0.845, 0.90, 0.60])
+    monkeypatch.setattr(train_module, "template_fidelity", lambda task, resolution: next(scores))
+    chosen = []
+    for step in range(100, 800, 100):
+        with torch.no_grad():  # mark the weights of this check
+            next(task.network.parameters()).fill_(float(step))
+        task.keep_if_best(step)
+        chosen.append(task.best.step)
+    # 0.85 is within 0.02 of 0.86, 0.70 is not, 0.845 is; 0.90 is a new best, 0.60 is not near it
+    assert chosen == [100, 200, 300, 300, 500, 600, 600]
+    assert task.best.best == 0.90 and task.best.score == 0.90
+    assert float(task.best.state[next(iter(task.best.state))].flatten()[0]) == 600.0
+
+
 @pytest.mark.slow
 def test_tiny_stage_one_learns_the_tight_outfit(data, tmp_path):
     """150 cpu-preset steps on 3 small scans: a closed template that overlaps the true shape."""
@@ -100,9 +132,9 @@ def test_tiny_stage_one_learns_the_tight_outfit(data, tmp_path):
     # keep_best (cpu preset): scored at every check and after the last step; the best one is extracted
     steps = [step for step, _ in result.fidelity]
     assert steps == [100, 150]
-    best_step, best_score = max(result.fidelity, key=lambda item: item[1])
-    assert result.template_step == best_step == t.meta["template_step"]
-    assert 0.3 < best_score <= 1.0 and t.meta["template_fidelity"] == pytest.approx(best_score, abs=1e-4)
+    chosen = _chosen_check(result.fidelity, config.train.keep_best_tolerance)
+    assert result.template_step == chosen[0] == t.meta["template_step"]
+    assert 0.3 < chosen[1] <= 1.0 and t.meta["template_fidelity"] == pytest.approx(chosen[1], abs=1e-4)
     assert t.points.shape == (2000, 3) and t.point_weights.shape == (2000, 24)
     np.testing.assert_allclose(t.point_weights.sum(1), 1.0, atol=1e-3)
     assert t.meta["body_fingerprint"] == fx.body().fingerprint()
@@ -112,7 +144,7 @@ def test_tiny_stage_one_learns_the_tight_outfit(data, tmp_path):
     more = train_template(scans, fx.body(), fx.coarse_field(), config.with_steps(200), resume_from=tmp_path / "c.pt")
     assert [step for step, _ in more.fidelity] == [100, 150, 200]
     assert more.fidelity[:2] == result.fidelity
-    assert more.template_step == max(more.fidelity, key=lambda item: item[1])[0]
+    assert more.template_step == _chosen_check(more.fidelity, config.train.keep_best_tolerance)[0]
 
 
 def test_template_cli_refuses_a_field_of_another_body(data, tmp_path):
