@@ -7,7 +7,8 @@
 #   new outfit and scored against the trained model on that scan.
 # Usage: tools/eval_protocol.sh OUT_DIR [FRAMES]      (about 1-1.5 hours on 2 cores)
 # Rerunning with the same OUT_DIR skips the steps whose outputs exist.
-# Wall times of every step are appended to OUT_DIR/times.txt; results land in OUT_DIR/eval.md|json,
+# Wall times of every step are appended to OUT_DIR/times.txt; results land in
+# OUT_DIR/<outfit>.template_quality.json (stage one against the ground truth), OUT_DIR/eval.md|json,
 # OUT_DIR/dance_check.json and OUT_DIR/fit_scan.md|json.
 set -euo pipefail
 OUT=${1:?usage: tools/eval_protocol.sh OUT_DIR [FRAMES]}
@@ -30,11 +31,18 @@ step() { # name, output (skipped when it exists: rerunning resumes), command...
     echo "$name $(($(date +%s) - t0)) s" | tee -a "$TIMES"
 }
 
+template_quality() { # template, outfit folder, output json (written whole or not at all)
+    "$FITE" template-quality "$1" "$2" --json >"$3.tmp" && mv "$3.tmp" "$3"
+}
+
 step synth "$OUT/data/dress/manifest.json" "$FITE" synth "$OUT/data" --outfits tight,skirt,dress --frames "$FRAMES" --seed 0 --no-progress
 step skinning "$OUT/field64.npz" "$FITE" skinning default "$OUT/field64.npz" --res 64 --float16 --no-progress
 for o in tight skirt dress; do
     step "template.$o" "$OUT/$o.template.npz" "$FITE" template "$OUT/data/$o" --body default --skinning "$OUT/field64.npz" \
         --preset cpu --out "$OUT/$o.template.npz" --no-progress
+    # stage one against the ground truth (IoU vs gt_canonical.ply and at the template pose, components, mid-shin loops)
+    step "template_quality.$o" "$OUT/$o.template_quality.json" \
+        template_quality "$OUT/$o.template.npz" "$OUT/data/$o" "$OUT/$o.template_quality.json"
 done
 
 # stage two and the body baseline side by side: the cpu preset trains on one thread
