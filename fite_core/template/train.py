@@ -182,8 +182,9 @@ class TemplateTask:
         corner = torch.as_tensor(field.cube.corner, dtype=torch.float32)
         bounds = torch.stack([corner, corner + field.cube.side]).to(self.device)
         search = CorrespondenceSearch(field.query, mcfg.correspondence, bounds)
-        transforms = pose_transforms(body, outfit.poses, field.canonical_pose).to(self.device)
-        self.provider: CorrespondenceProvider = make_correspondence_provider(search, transforms)
+        # canonical -> each scan's pose, per joint: the search's and template_consistency's
+        self.transforms = pose_transforms(body, outfit.poses, field.canonical_pose).to(self.device)
+        self.provider: CorrespondenceProvider = make_correspondence_provider(search, self.transforms)
         self.poses = torch.as_tensor(outfit.poses, dtype=torch.float32, device=self.device)
         self.sample_set_index = -1
         self.samples: TrainingSamples | None = None
@@ -365,7 +366,7 @@ def template_consistency(
     weights = torch.as_tensor(
         query_weights(task.field.query, vertices, task.config.extraction.chunk, task.device), dtype=torch.float32
     )
-    transforms = pose_transforms(task.body, task.outfit.poses, task.field.canonical_pose)
+    transforms = task.transforms.cpu()
     canonical = torch.as_tensor(vertices, dtype=torch.float32)[None]
     out = np.empty(len(task.outfit))
     for s in range(len(task.outfit)):
