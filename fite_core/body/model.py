@@ -7,6 +7,7 @@ features (9 x (J - 1)), B batch.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -130,6 +131,54 @@ class BodyModel:
 
         verts = self.vertices if vertices is None else vertices
         return trimesh.Trimesh(np.asarray(verts, dtype=np.float64), self.faces, process=False)
+
+    # ------------------------------------------------------------------ shape
+    def shaped(self, betas: Float[np.ndarray, " S"] | Sequence[float]) -> BodyModel:
+        """A new body in the shape ``betas``: rest vertices ``vertices + shape_dirs[..., :S] @ betas``.
+
+        Its joints are regressed from the shaped vertices by ``joint_regressor`` (kept as they are
+        when the body has none); its ``shape_dirs`` are dropped, so that :meth:`fingerprint`
+        identifies the shape and the result is posed without betas. Pose blendshapes, weights,
+        faces, skeleton and joint regressor are kept; the name is ``f"{name}-shaped"``.
+        At zero pose, ``shaped(b).pose(0).vertices == pose(0, betas=b).vertices``.
+
+        Raises:
+            InvalidInputError: the body has no shape blendshapes, or ``betas`` is not a 1-D
+                array of 1 to S finite numbers (S: the body's shape coefficients).
+        """
+        if self.shape_dirs is None:
+            raise InvalidInputError(
+                f"betas given, but body {self.name!r} has no shape blendshapes", "no betas (omit them for this body)"
+            )
+        num = int(self.shape_dirs.shape[2])
+        accepted = f"a 1-D array of 1 to {num} finite shape coefficients (body {self.name!r} has {num})"
+        try:
+            b = np.asarray(betas, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InvalidInputError(f"betas are not numbers ({type(betas).__name__})", accepted) from None
+        if b.ndim != 1:
+            raise ShapeError(f"betas have shape {b.shape}", accepted)
+        if not 1 <= b.shape[0] <= num:
+            raise InvalidInputError(f"{b.shape[0]} betas", accepted)
+        if not np.isfinite(b).all():
+            raise InvalidInputError("betas contain NaN or Inf", accepted)
+        dirs = np.asarray(self.shape_dirs[..., : b.shape[0]], dtype=np.float64)
+        verts = np.asarray(self.vertices, dtype=np.float64) + np.einsum("vcs,s->vc", dirs, b)
+        joints = self.joints
+        if self.joint_regressor is not None:
+            joints = np.asarray(self.joint_regressor, dtype=np.float64) @ verts
+        return BodyModel(
+            vertices=verts.astype(self.vertices.dtype, copy=False),
+            faces=self.faces,
+            weights=self.weights,
+            joints=np.asarray(joints).astype(self.joints.dtype, copy=False),
+            parents=self.parents,
+            joint_names=self.joint_names,
+            shape_dirs=None,
+            pose_dirs=self.pose_dirs,
+            joint_regressor=self.joint_regressor,
+            name=f"{self.name}-shaped",
+        )
 
     # ------------------------------------------------------------------ torch
     def tensors(self, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32) -> dict[str, Any]:
