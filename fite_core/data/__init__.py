@@ -4,7 +4,7 @@ Importing this package loads numpy only (trimesh and scipy are imported when fir
 """
 
 from fite_core.data.check import CheckReport, check_file, detect_kind
-from fite_core.data.fit import Fit, fit_from_arrays, load_fit, save_fit
+from fite_core.data.fit import Fit, fit_from_arrays, load_fit, read_fit_betas, save_fit
 from fite_core.data.mesh_io import (
     LoadedMesh,
     PointCloud,
@@ -43,6 +43,7 @@ __all__ = [
     "load_scan",
     "load_scan_from_mesh",
     "points_ply_bytes",
+    "read_fit_betas",
     "resample_points",
     "resolve_up_axis",
     "sample_surface",

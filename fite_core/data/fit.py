@@ -7,6 +7,9 @@ Accepted files:
   e.g. a FITE scan npz.
 The pose is axis-angle in radians (24 joints x 3, joint 0 = global orientation), the translation
 in metres. Written back as JSON by :func:`save_fit`.
+
+Either kind of file may also hold the body's shape, ``betas`` (1 to :data:`MAX_BETAS` SMPL shape
+coefficients, a flat list / 1-D array), read by :func:`read_fit_betas`.
 """
 
 from __future__ import annotations
@@ -21,8 +24,8 @@ from jaxtyping import Float
 
 from fite_core.atomic import atomic_open
 from fite_core.data.npz import read_npz
-from fite_core.data.validate import POSE_ACCEPTED, check_pose, check_transl
-from fite_core.errors import InvalidInputError
+from fite_core.data.validate import POSE_ACCEPTED, check_finite, check_numeric, check_pose, check_transl
+from fite_core.errors import InvalidInputError, ShapeError
 
 FIT_SUFFIXES = (".json", ".npz")
 FIT_ACCEPTED = (
@@ -30,6 +33,9 @@ FIT_ACCEPTED = (
     f"pose = {POSE_ACCEPTED}, transl in metres"
 )
 TRANSL_KEYS = ("transl", "trans")
+BETAS_KEY = "betas"
+MAX_BETAS = 300  # SMPL-X's full shape space; SMPL has 10 (300 in its full release)
+BETAS_ACCEPTED = f"optional betas: a flat list (1-D array) of 1 to {MAX_BETAS} finite shape coefficients"
 
 
 @dataclass(frozen=True, eq=False)
@@ -67,6 +73,45 @@ def load_fit(path: str | Path) -> Fit:
         return _from_mapping(contents.arrays, source)
     if suffix != ".json":
         raise InvalidInputError(f"unknown fit file type {suffix or '(no suffix)'!r}", FIT_ACCEPTED, source)
+    return _from_mapping(_read_json_object(path, source), source)
+
+
+def check_betas(betas: object, source: str | None = None, name: str = BETAS_KEY) -> Float[np.ndarray, " S"]:
+    """Shape coefficients: a 1-D array of 1 to :data:`MAX_BETAS` finite numbers (float64)."""
+    arr = check_numeric(name, betas, source, BETAS_ACCEPTED)
+    if arr.ndim != 1:
+        raise ShapeError(f"{name} has shape {arr.shape}", BETAS_ACCEPTED, source=source)
+    if not 1 <= arr.size <= MAX_BETAS:
+        raise ShapeError(f"{name} has {arr.size} values", BETAS_ACCEPTED, source=source)
+    check_finite(name, arr, source)
+    return arr
+
+
+def read_fit_betas(path: str | Path) -> Float[np.ndarray, " S"] | None:
+    """The optional ``betas`` of a fit file: JSON key ``"betas"`` (``null`` counts as absent) or npz
+    key ``betas`` (a FITE scan npz too); ``None`` when the file has none.
+
+    Only the betas are read and checked (:func:`check_betas`), not the pose; npz files are read
+    without unpickling (:func:`fite_core.data.npz.read_npz`).
+
+    Raises:
+        InvalidInputError: unreadable file, unknown type, or betas that are not 1 to
+            :data:`MAX_BETAS` finite numbers in a flat list.
+    """
+    path = Path(path)
+    source = str(path)
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        value: object = read_npz(path, FIT_ACCEPTED, source, keys=(BETAS_KEY,)).arrays.get(BETAS_KEY)
+    elif suffix == ".json":
+        value = _read_json_object(path, source).get(BETAS_KEY)
+    else:
+        raise InvalidInputError(f"unknown fit file type {suffix or '(no suffix)'!r}", FIT_ACCEPTED, source)
+    return None if value is None else check_betas(value, source)
+
+
+def _read_json_object(path: Path, source: str) -> dict[str, Any]:
+    """The top-level JSON object of a fit file."""
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -79,7 +124,7 @@ def load_fit(path: str | Path) -> Fit:
         raise InvalidInputError(f"cannot be parsed as JSON ({err})", FIT_ACCEPTED, source) from None
     if not isinstance(obj, dict):
         raise InvalidInputError(f"the JSON top level is a {type(obj).__name__}, not an object", FIT_ACCEPTED, source)
-    return _from_mapping(obj, source)
+    return obj
 
 
 def save_fit(path: str | Path, fit: Fit) -> Path:
