@@ -1,0 +1,135 @@
+"""The service's errors and their one mapping to ``application/problem+json`` (RFC 9457).
+
+Every refusal is an :class:`ApiError` (or a fite_core :class:`InvalidInputError`, mapped to 422)
+whose body says what was wrong (``detail``) and what is accepted (``accepted``).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from fite_core.errors import InvalidInputError
+
+log = logging.getLogger(__name__)
+
+PROBLEM_JSON = "application/problem+json"
+
+_TITLES = {
+    400: "Bad request",
+    401: "Unauthorized",
+    403: "Forbidden",
+    404: "Not found",
+    405: "Method not allowed",
+    409: "Conflict",
+    411: "Length required",
+    413: "Content too large",
+    415: "Unsupported media type",
+    416: "Range not satisfiable",
+    422: "Unprocessable content",
+    429: "Too many requests",
+    500: "Internal server error",
+    503: "Service unavailable",
+    504: "Gateway timeout",
+}
+
+
+class ApiError(Exception):
+    """A refusal with an HTTP status, what was wrong and what is accepted.
+
+    Attributes:
+        status: HTTP status code.
+        detail: what was wrong, in words.
+        accepted: what would be accepted (``None`` when not applicable).
+        extra: further members of the problem object (e.g. ``{"field": "betas"}``).
+        headers: response headers (e.g. ``Retry-After``).
+    """
+
+    def __init__(
+        self,
+        status: int,
+        detail: str,
+        accepted: str | None = None,
+        *,
+        extra: dict[str, Any] | None = None,
+        headers: dict[str, str] | None = None,
+    ) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+        self.accepted = accepted
+        self.extra = dict(extra or {})
+        self.headers = dict(headers or {})
+
+
+def not_found(kind: str, ident: str) -> ApiError:
+    return ApiError(404, f"no {kind} {ident!r}", f"the id of an existing {kind}")
+
+
+def problem_response(
+    status: int,
+    detail: str,
+    accepted: str | None = None,
+    extra: dict[str, Any] | None = None,
+    headers: dict[str, str] | None = None,
+    instance: str | None = None,
+) -> JSONResponse:
+    body: dict[str, Any] = {"type": "about:blank", "title": _TITLES.get(status, "Error"), "status": status}
+    body["detail"] = detail
+    if accepted is not None:
+        body["accepted"] = accepted
+    if instance is not None:
+        body["instance"] = instance
+    body.update(extra or {})
+    return JSONResponse(body, status_code=status, media_type=PROBLEM_JSON, headers=headers)
+
+
+def _validation_detail(err: RequestValidationError) -> tuple[str, list[dict[str, Any]]]:
+    errors = []
+    parts = []
+    for e in err.errors():
+        loc = ".".join(str(x) for x in e.get("loc", ()) if x != "body")
+        errors.append({"field": loc, "problem": e.get("msg", "")})
+        parts.append(f"{loc}: {e.get('msg', '')}")
+    return "; ".join(parts) or "invalid request", errors
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """The one place where exceptions become HTTP responses."""
+
+    @app.exception_handler(ApiError)
+    async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
+        return problem_response(exc.status, exc.detail, exc.accepted, exc.extra, exc.headers, request.url.path)
+
+    @app.exception_handler(InvalidInputError)
+    async def _invalid_input(request: Request, exc: InvalidInputError) -> JSONResponse:
+        detail = f"{exc.source}: {exc.problem}" if exc.source else exc.problem
+        return problem_response(422, detail, exc.accepted, instance=request.url.path)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        detail, errors = _validation_detail(exc)
+        return problem_response(
+            422,
+            detail,
+            "a request matching the operation's schema (see /openapi.json)",
+            {"errors": errors},
+            instance=request.url.path,
+        )
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        accepted = "a path and method listed in /openapi.json" if exc.status_code in (404, 405) else None
+        return problem_response(
+            exc.status_code, str(exc.detail), accepted, headers=getattr(exc, "headers", None), instance=request.url.path
+        )
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return problem_response(500, "internal error (it has been logged)", instance=request.url.path)

@@ -1,0 +1,160 @@
+"""Job rows: creation (with idempotency keys, committed before enqueueing), views, cancellation.
+
+The job row is the source of truth. Creation checks the broker first (so that a job is not
+stored when it cannot be queued), commits the row (and the resource it makes), then sends the
+task by name; should sending still fail, the job is marked failed with the reason and the
+request answers 503.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from collections.abc import Callable
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from api.db.models import Job, JobKind, JobState, utcnow
+from api.errors import ApiError
+from api.schemas.jobs import JobError, JobOut, Progress
+from api.services import Services
+
+log = logging.getLogger(__name__)
+
+IDEMPOTENCY_HEADER = "Idempotency-Key"
+
+
+def request_hash(kind: JobKind, target: str, body: dict[str, Any]) -> str:
+    text = json.dumps([kind.value, target, body], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def job_out(job: Job) -> JobOut:
+    error = JobError(what=job.error_what, why=job.error_why or "") if job.error_what else None
+    return JobOut(
+        id=job.id,
+        kind=JobKind(job.kind),
+        state=JobState(job.state),
+        target_id=job.target_id,
+        subject_id=job.subject_id,
+        params=job.params or {},
+        progress=Progress(
+            stage=job.stage,
+            step=job.step,
+            total=job.total,
+            fraction=job.fraction,
+            loss=job.loss,
+            eta_s=job.eta_s,
+            message=job.message,
+        ),
+        created_at=job.created_at,
+        started_at=job.started_at,
+        finished_at=job.finished_at,
+        updated_at=job.heartbeat_at,
+        error=error,
+        log_tail=[line for line in (job.log_tail or "").splitlines() if line],
+        cancel_requested=job.cancel_requested,
+        attempts=job.attempts,
+        resumed_from_step=job.resumed_from_step,
+        webhook_url=job.webhook_url,
+        webhook_status=job.webhook_status,
+        result=job.result or {},
+    )
+
+
+def find_idempotent(session: Session, key: str | None, digest: str) -> Job | None:
+    """The job an earlier request with this Idempotency-Key made (409 when its request differed)."""
+    if not key:
+        return None
+    if len(key) > 200:
+        raise ApiError(422, "Idempotency-Key is longer than 200 characters", "a key of at most 200 characters")
+    job = session.scalars(select(Job).where(Job.idempotency_key == key)).first()
+    if job is not None and job.request_hash != digest:
+        raise ApiError(
+            409,
+            "this Idempotency-Key was used for another request",
+            "a new key for a new request (or the same request to get the same job)",
+        )
+    return job
+
+
+def create_job(
+    services: Services,
+    session: Session,
+    kind: JobKind,
+    target_id: str,
+    subject_id: str | None,
+    params: dict[str, Any],
+    *,
+    webhook_url: str | None,
+    idempotency_key: str | None,
+    digest: str,
+    add_rows: Callable[[Session, Job], None] | None = None,
+) -> Job:
+    """Commit the job (and whatever ``add_rows`` adds), then enqueue its task."""
+    services.require_broker()
+    job = Job(
+        kind=kind.value,
+        state=JobState.QUEUED.value,
+        target_id=target_id,
+        subject_id=subject_id,
+        params=params,
+        webhook_url=webhook_url,
+        idempotency_key=idempotency_key or None,
+        request_hash=digest,
+    )
+    session.add(job)
+    session.flush()
+    if add_rows is not None:
+        add_rows(session, job)
+    session.commit()
+    try:
+        services.send(kind.task_name, [job.id], kind.queue, task_id=job.id)
+    except Exception as err:  # kombu/redis raise many kinds
+        log.error("could not enqueue %s: %s", job.id, err)
+        job.state = JobState.FAILED.value
+        job.error_what = "the job could not be queued"
+        job.error_why = f"broker error: {type(err).__name__}: {err}"[:2000]
+        job.finished_at = utcnow()
+        session.commit()
+        raise ApiError(
+            503,
+            f"the job queue is unreachable ({type(err).__name__}); job {job.id} was marked failed",
+            "a retry once the broker is back (GET /readyz)",
+            headers={"Retry-After": "5"},
+        ) from None
+    log.info("job %s (%s) queued on %s", job.id, kind.value, kind.queue)
+    return job
+
+
+def cancel_job(services: Services, session: Session, job: Job) -> Job:
+    """Cancel: a queued job ends now; a running one is asked to stop (the worker polls the flag)."""
+    state = JobState(job.state)
+    if state.is_terminal():
+        return job
+    job.cancel_requested = True
+    if state is JobState.QUEUED:
+        job.state = JobState.CANCELLED.value
+        job.finished_at = utcnow()
+        job.message = "cancelled before it started"
+    session.commit()
+    try:
+        services.celery.control.revoke(job.id)
+    except Exception as err:  # revocation is a courtesy; the flag is what the worker honours
+        log.info("revoke of %s not sent: %s", job.id, err)
+    return job
+
+
+def requeue_orphans(services: Services) -> int:
+    """Send again the task of every job still ``queued`` or ``running`` (after a restart of the whole
+    service, say, when an embedded broker lost its queue). Safe: a delivery of a job that is already
+    running on a live worker, or finished, is ignored by the worker."""
+    with services.db.session() as session:
+        jobs = session.scalars(select(Job).where(Job.state.in_([JobState.QUEUED.value, JobState.RUNNING.value]))).all()
+        for job in jobs:
+            kind = JobKind(job.kind)
+            services.send(kind.task_name, [job.id], kind.queue, task_id=job.id)
+    return len(jobs)

@@ -1,0 +1,73 @@
+"""The FastAPI app factory: routers, the one error handler, CORS, and the process's services."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+
+from api import pointbin
+from api.errors import install_error_handlers
+from api.routes import animations, artefacts, avatars, bodies, health, jobs, outfits, scans, subjects
+from api.services import Services
+from api.settings import Settings, get_settings
+
+log = logging.getLogger(__name__)
+
+VERSION = "0.1.0"
+DESCRIPTION = f"""
+Turns 3D scans of clothed people (with their SMPL body fits) into animatable point avatars
+(FITE, Lin et al., ECCV 2022). Upload scans to an outfit of a subject, train the outfit's template
+(stage one) and an avatar (stage two) as jobs, then animate it or pose it on demand.
+
+Errors are `application/problem+json` objects whose `detail` says what was wrong and whose
+`accepted` says what would be accepted. Job-creating POSTs accept an `Idempotency-Key` header.
+
+## Compact binary point format
+
+{pointbin.DESCRIPTION}
+"""
+
+
+def create_app(settings: Settings | None = None, services: Services | None = None) -> FastAPI:
+    """The app; ``services`` (or ``settings``) default to the environment's."""
+    settings = settings or (services.settings if services else get_settings())
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        yield
+        if own_services:
+            app.state.services.close()
+
+    own_services = services is None
+    app = FastAPI(
+        title="FITE avatar service",
+        version=VERSION,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        openapi_tags=[
+            {"name": n}
+            for n in ("health", "bodies", "subjects", "outfits", "scans", "jobs", "avatars", "animations", "artefacts")
+        ],
+    )
+    app.state.services = services or Services.from_settings(settings)
+    install_error_handlers(app)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST", "DELETE", "OPTIONS"],
+            allow_headers=["*"],
+            expose_headers=["ETag", "Content-Range", "Accept-Ranges", "Location", "Content-Length"],
+        )
+    for module in (health, bodies, subjects, outfits, scans, jobs, avatars, animations, artefacts):
+        app.include_router(module.router)
+    return app
+
+
+def app_from_env() -> FastAPI:
+    """Entry point for uvicorn (``uvicorn --factory api.main:app_from_env``)."""
+    return create_app()

@@ -1,0 +1,129 @@
+"""Jobs: state and progress, cancellation, and a server-sent event stream of progress."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import AsyncIterator
+
+from fastapi import APIRouter, BackgroundTasks, Request
+from fastapi.responses import StreamingResponse
+from sqlalchemy import select
+from starlette.concurrency import run_in_threadpool
+
+from api.db.models import Job, JobKind, JobState
+from api.deps import ServicesDep, SessionDep
+from api.errors import not_found
+from api.jobs import cancel_job, job_out
+from api.pagination import LimitQuery, OffsetQuery, paginate
+from api.schemas.common import Page, problems
+from api.schemas.jobs import JobOut
+from api.services import Services
+from api.webhooks import deliver
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+EVENT_POLL_S = 0.5
+EVENT_KEEPALIVE_S = 15.0
+
+
+def get_job(session: SessionDep, job_id: str) -> Job:
+    job = session.get(Job, job_id)
+    if job is None:
+        raise not_found("job", job_id)
+    return job
+
+
+@router.get("", operation_id="listJobs", response_model=Page[JobOut], responses=problems(422))
+def list_jobs(
+    session: SessionDep,
+    state: JobState | None = None,
+    kind: JobKind | None = None,
+    target_id: str | None = None,
+    limit: LimitQuery = 50,
+    offset: OffsetQuery = 0,
+) -> Page[JobOut]:
+    stmt = select(Job)
+    if state is not None:
+        stmt = stmt.where(Job.state == state.value)
+    if kind is not None:
+        stmt = stmt.where(Job.kind == kind.value)
+    if target_id is not None:
+        stmt = stmt.where(Job.target_id == target_id)
+    return paginate(session, stmt.order_by(Job.created_at.desc(), Job.id), limit, offset, job_out)
+
+
+@router.get("/{job_id}", operation_id="getJob", response_model=JobOut, responses=problems(404))
+def read_job(job_id: str, session: SessionDep) -> JobOut:
+    return job_out(get_job(session, job_id))
+
+
+def _notify(services: Services, job_id: str) -> None:
+    with services.db.session() as session:
+        job = session.get(Job, job_id)
+        if job is None or not job.webhook_url:
+            return
+        payload = job_out(job).model_dump(mode="json")
+        job.webhook_status = deliver(
+            job.webhook_url, payload, services.settings.webhook_secret, services.settings.webhook_timeout_s
+        )
+        session.commit()
+
+
+@router.post("/{job_id}/cancel", operation_id="cancelJob", response_model=JobOut, responses=problems(404))
+def cancel(job_id: str, services: ServicesDep, session: SessionDep, background: BackgroundTasks) -> JobOut:
+    """A queued job is cancelled at once; a running one stops at its next safe point (within seconds)
+    and is then ``cancelled``. Cancelling a finished job changes nothing."""
+    job = get_job(session, job_id)
+    was_queued = job.state == JobState.QUEUED.value
+    job = cancel_job(services, session, job)
+    if was_queued and job.webhook_url:
+        background.add_task(_notify, services, job.id)
+    return job_out(job)
+
+
+def _snapshot(services: Services, job_id: str) -> dict | None:
+    with services.db.session() as session:
+        job = session.get(Job, job_id)
+        return None if job is None else job_out(job).model_dump(mode="json")
+
+
+async def _events(services: Services, job_id: str, request: Request) -> AsyncIterator[str]:
+    last = None
+    idle = 0.0
+    yield "retry: 2000\n\n"
+    while True:
+        snap = await run_in_threadpool(_snapshot, services, job_id)
+        if snap is None:
+            yield "event: gone\ndata: {}\n\n"
+            return
+        key = json.dumps({k: snap[k] for k in ("state", "progress", "error", "resumed_from_step")}, sort_keys=True)
+        if key != last:
+            last, idle = key, 0.0
+            yield f"event: {'progress' if snap['state'] in ('queued', 'running') else 'end'}\n"
+            yield f"id: {snap['updated_at'] or snap['created_at']}\ndata: {json.dumps(snap)}\n\n"
+        if JobState(snap["state"]).is_terminal():
+            return
+        if await request.is_disconnected():
+            return
+        await asyncio.sleep(EVENT_POLL_S)
+        idle += EVENT_POLL_S
+        if idle >= EVENT_KEEPALIVE_S:
+            idle = 0.0
+            yield ": keep-alive\n\n"
+
+
+@router.get(
+    "/{job_id}/events",
+    operation_id="jobEvents",
+    responses={
+        200: {"content": {"text/event-stream": {}}, "description": "events 'progress' (the job) until one 'end'"},
+        **problems(404),
+    },
+)
+def job_events(job_id: str, services: ServicesDep, session: SessionDep, request: Request) -> StreamingResponse:
+    """Server-sent events: one ``progress`` event (data: the job as JSON) per change, and an ``end``
+    event on the terminal state, after which the stream closes."""
+    get_job(session, job_id)
+    headers = {"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
+    return StreamingResponse(_events(services, job_id, request), media_type="text/event-stream", headers=headers)

@@ -1,0 +1,165 @@
+"""Scans of an outfit: uploads (validated by fite_core.data before anything is kept), listing, deletion."""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+from fastapi import APIRouter, Request, Response
+from sqlalchemy import select
+from starlette.concurrency import run_in_threadpool
+
+from api.bodies import subject_body
+from api.db.models import Outfit, Scan
+from api.deps import ServicesDep, SessionDep
+from api.errors import ApiError, not_found
+from api.pagination import LimitQuery, OffsetQuery, paginate
+from api.resources import delete_scan_blob
+from api.routes.outfits import get_outfit
+from api.scan_intake import ACCEPTED, IntakeScan, check_against_body, read_scans
+from api.schemas.common import Page, problems
+from api.schemas.outfits import ScanOut, ScanUploadOut
+from api.storage import file_sha256
+from api.uploads import receive_form
+
+router = APIRouter(tags=["scans"])
+
+SPLITS = ("train", "test")
+UPLOAD_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "properties": {
+                        "file": {"type": "string", "format": "binary", "description": "scan .npz or .zip of them"},
+                        "mesh": {"type": "string", "format": "binary", "description": ".ply or .obj (with fit)"},
+                        "fit": {"type": "string", "format": "binary", "description": ".json or .npz (with mesh)"},
+                        "split": {"type": "string", "enum": list(SPLITS), "default": "train"},
+                    },
+                }
+            }
+        },
+    }
+}
+
+
+def scan_out(s: Scan) -> ScanOut:
+    return ScanOut(
+        id=s.id,
+        outfit_id=s.outfit_id,
+        split=s.split,
+        filename=s.filename,
+        sha256=s.sha256,
+        size=s.size,
+        summary=s.summary or {},
+        created_at=s.created_at,
+    )
+
+
+def _summary(item: IntakeScan) -> dict:
+    return {
+        "vertices": int(len(item.scan.vertices)),
+        "faces": int(len(item.scan.faces)),
+        "points": int(len(item.scan.points)),
+        "repairs": list(item.scan.repairs),
+    }
+
+
+def _validate_and_store(services: ServicesDep, outfit: Outfit, form_files: dict, workdir: Path) -> list[tuple]:
+    """Validate everything first, then store the normalised npz files; returns (item, stored) pairs."""
+    from fite_core.data import save_scan
+
+    subject = outfit.subject
+    items = read_scans(form_files, workdir, services.settings.upload_limit_bytes, subject.betas)
+    check_against_body(subject_body(services.settings, subject.body, subject.betas), items)
+    stored = []
+    for i, item in enumerate(items):
+        path = save_scan(workdir / f"normalised_{i}.npz", item.scan)
+        digest = file_sha256(path)
+        stored.append((item, services.store.put_file(f"scans/{digest[:2]}/{digest}.npz", path, move=True)))
+    return stored
+
+
+@router.post(
+    "/v1/outfits/{outfit_id}/scans",
+    operation_id="uploadScans",
+    status_code=201,
+    response_model=ScanUploadOut,
+    responses=problems(400, 404, 413, 415, 422),
+    openapi_extra=UPLOAD_DOC,
+    description=f"Upload one scan, or a zip of scan frames. Accepted: {ACCEPTED}. Nothing is kept when any part "
+    "is refused.",
+)
+async def upload_scans(outfit_id: str, request: Request, services: ServicesDep, session: SessionDep) -> ScanUploadOut:
+    outfit = get_outfit(session, outfit_id)
+    services.settings.upload_dir.mkdir(parents=True, exist_ok=True)
+    form = await receive_form(
+        request,
+        services.settings.upload_dir,
+        limit_bytes=services.settings.upload_limit_bytes,
+        file_fields=("file", "mesh", "fit"),
+        text_fields=("split",),
+    )
+    try:
+        split = form.fields.get("split", "train")
+        if split not in SPLITS:
+            raise ApiError(422, f"split {split!r}", "train or test")
+        files = {name: (f.path, f.filename) for name, f in form.files.items()}
+        with tempfile.TemporaryDirectory(dir=form.directory) as work:
+            stored = await run_in_threadpool(_validate_and_store, services, outfit, files, Path(work))
+    finally:
+        form.cleanup()
+    rows = []
+    for item, obj in stored:
+        row = Scan(
+            outfit_id=outfit.id,
+            split=split,
+            key=obj.key,
+            sha256=obj.sha256,
+            size=obj.size,
+            filename=item.filename,
+            summary=_summary(item),
+        )
+        session.add(row)
+        rows.append(row)
+    session.commit()
+    return ScanUploadOut(scans=[scan_out(r) for r in rows])
+
+
+@router.get(
+    "/v1/outfits/{outfit_id}/scans",
+    operation_id="listScans",
+    response_model=Page[ScanOut],
+    responses=problems(404, 422),
+)
+def list_scans(
+    outfit_id: str, session: SessionDep, split: str | None = None, limit: LimitQuery = 50, offset: OffsetQuery = 0
+) -> Page[ScanOut]:
+    get_outfit(session, outfit_id)
+    stmt = select(Scan).where(Scan.outfit_id == outfit_id)
+    if split is not None:
+        if split not in SPLITS:
+            raise ApiError(422, f"split {split!r}", "train or test")
+        stmt = stmt.where(Scan.split == split)
+    return paginate(session, stmt.order_by(Scan.created_at.desc(), Scan.id), limit, offset, scan_out)
+
+
+def get_scan(session: SessionDep, scan_id: str) -> Scan:
+    scan = session.get(Scan, scan_id)
+    if scan is None:
+        raise not_found("scan", scan_id)
+    return scan
+
+
+@router.get("/v1/scans/{scan_id}", operation_id="getScan", response_model=ScanOut, responses=problems(404))
+def read_scan(scan_id: str, session: SessionDep) -> ScanOut:
+    return scan_out(get_scan(session, scan_id))
+
+
+@router.delete("/v1/scans/{scan_id}", operation_id="deleteScan", status_code=204, responses=problems(404))
+def delete_scan(scan_id: str, services: ServicesDep, session: SessionDep) -> Response:
+    delete_scan_blob(services, session, get_scan(session, scan_id))
+    session.commit()
+    return Response(status_code=204)

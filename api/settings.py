@@ -1,0 +1,175 @@
+"""The one settings class of the service, read from the environment (``FITE_`` prefix) at start-up.
+
+``REDIS_URL`` and ``DATABASE_URL`` are also read without the prefix, as is usual. Every value is
+validated when the settings are built; a bad one stops start-up with a message that names the
+variable and what it accepts.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import AliasChoices, Field, ValidationError, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+MB = 1024 * 1024
+
+
+class SettingsError(ValueError):
+    """The environment does not describe a valid configuration (the message says which variable)."""
+
+
+class Settings(BaseSettings):
+    """Configuration of the API and the workers (both read the same variables).
+
+    Attributes:
+        data_dir: root of local state: artefacts, the SQLite file, scratch space (FITE_DATA_DIR).
+        database_url: SQLAlchemy URL (DATABASE_URL); default a SQLite file in ``data_dir``.
+        redis_url: broker and result backend (REDIS_URL); required by the API and the workers
+            (``fite serve`` starts an embedded Redis and sets it when it is not given).
+        upload_limit_mb: largest accepted request body of an upload.
+        cors_origins: origins allowed to call the API from a browser (comma-separated or JSON list).
+        torch_threads: torch CPU threads in a worker (None: torch's default).
+        broker_timeout_s: connect/read timeout towards Redis from the API (job creation answers 503
+            after at most about twice this when the broker is down).
+        visibility_timeout_s: how long a task taken by a worker that died stays invisible before Redis
+            delivers it again (must exceed the longest job; the job resumes from its checkpoint).
+        progress_interval_s: at most one progress write to a job row per this many seconds.
+        lease_timeout_s: a running job whose worker has not written for this long is presumed dead.
+        webhook_secret: HMAC-SHA256 key of the webhook signature header.
+        webhook_timeout_s: per-attempt timeout of a webhook call (3 attempts).
+        body_models: extra body models by name (JSON object name -> .npz/.pkl path), e.g. SMPL files.
+        skinning_resolution: grid resolution of the subjects' diffused skinning fields.
+        pose_cache_size: avatars an animation worker keeps loaded for posing on demand.
+        pose_timeout_s: how long a posing request waits for the animation worker.
+        max_poses_per_request: poses in one posing-on-demand request.
+        log_tail_lines: lines of worker log kept per job.
+        page_size_max: largest page of a list.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="FITE_", extra="ignore", populate_by_name=True)
+
+    data_dir: Path = Path("fite-data")
+    database_url: str | None = Field(default=None, validation_alias=AliasChoices("DATABASE_URL", "FITE_DATABASE_URL"))
+    redis_url: str | None = Field(default=None, validation_alias=AliasChoices("REDIS_URL", "FITE_REDIS_URL"))
+    upload_limit_mb: float = Field(default=512.0, gt=0)
+    cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    torch_threads: int | None = Field(default=None, ge=1)
+    broker_timeout_s: float = Field(default=0.8, gt=0)
+    visibility_timeout_s: float = Field(default=7200.0, gt=0)
+    progress_interval_s: float = Field(default=1.0, ge=0)
+    lease_timeout_s: float = Field(default=60.0, gt=0)
+    webhook_secret: str = "change-me"
+    webhook_timeout_s: float = Field(default=5.0, gt=0)
+    body_models: Annotated[dict[str, Path], NoDecode] = Field(default_factory=dict)
+    skinning_resolution: int = Field(default=64, ge=16)
+    pose_cache_size: int = Field(default=4, ge=1)
+    pose_timeout_s: float = Field(default=30.0, gt=0)
+    max_poses_per_request: int = Field(default=16, ge=1)
+    log_tail_lines: int = Field(default=200, ge=1)
+    page_size_max: int = Field(default=200, ge=1)
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _origins(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            text = value.strip()
+            if text.startswith("["):
+                return json.loads(text)
+            return [o.strip() for o in text.split(",") if o.strip()]
+        return value
+
+    @field_validator("body_models", mode="before")
+    @classmethod
+    def _bodies(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            text = value.strip()
+            if not text:
+                return {}
+            try:
+                return json.loads(text)
+            except json.JSONDecodeError as err:
+                raise ValueError(f"not JSON ({err}); accepted: a JSON object name -> model file path") from None
+        return value
+
+    @field_validator("body_models")
+    @classmethod
+    def _bodies_exist(cls, value: dict[str, Path]) -> dict[str, Path]:
+        for name, path in value.items():
+            if name == "default":
+                raise ValueError("'default' is the built-in body; accepted: another name")
+            if not Path(path).is_file():
+                raise ValueError(f"body model {name!r}: file {str(path)!r} does not exist")
+            if Path(path).suffix not in (".npz", ".pkl"):
+                raise ValueError(f"body model {name!r}: {str(path)!r} is not a .npz or .pkl model file")
+        return value
+
+    @field_validator("database_url")
+    @classmethod
+    def _db(cls, value: str | None) -> str | None:
+        if value is not None and not value.startswith(("sqlite", "postgresql")):
+            raise ValueError(
+                f"{value.split(':')[0]!r} databases are not supported; accepted: sqlite:// or postgresql://"
+            )
+        if value is not None and value.startswith("postgresql://"):
+            value = "postgresql+psycopg://" + value.removeprefix("postgresql://")
+        return value
+
+    @field_validator("redis_url")
+    @classmethod
+    def _redis(cls, value: str | None) -> str | None:
+        if value is not None and not value.startswith(("redis://", "rediss://", "redis+socket://", "unix://")):
+            raise ValueError("accepted: redis://HOST:PORT/DB, rediss://..., or redis+socket:///path/to/socket")
+        return value
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def upload_limit_bytes(self) -> int:
+        return int(self.upload_limit_mb * MB)
+
+    @property
+    def sqlalchemy_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'fite.db').resolve()}"
+
+    @property
+    def artefact_dir(self) -> Path:
+        return self.data_dir / "artefacts"
+
+    @property
+    def scratch_dir(self) -> Path:
+        """Per-job working folders (checkpoints live here so that a restarted worker resumes)."""
+        return self.data_dir / "scratch"
+
+    @property
+    def upload_dir(self) -> Path:
+        return self.data_dir / "uploads"
+
+    def require_redis(self) -> str:
+        if not self.redis_url:
+            raise SettingsError("REDIS_URL is not set; accepted: redis://HOST:PORT/DB (or run `fite serve`)")
+        return self.redis_url
+
+
+def load_settings(**overrides: Any) -> Settings:
+    """Settings from the environment (and ``overrides``); :class:`SettingsError` naming each bad variable."""
+    try:
+        return Settings(**overrides)
+    except ValidationError as err:
+        lines = []
+        for e in err.errors():
+            name = "FITE_" + "_".join(str(x) for x in e["loc"]).upper() if e["loc"] else "settings"
+            if name in ("FITE_DATABASE_URL", "FITE_REDIS_URL"):
+                name = name.removeprefix("FITE_")
+            lines.append(f"{name}: {e['msg']}")
+        raise SettingsError("invalid configuration: " + "; ".join(lines)) from None
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process's settings (read once)."""
+    return load_settings()

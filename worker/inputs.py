@@ -1,0 +1,133 @@
+"""Loading a job's inputs by id: rows from the database, files from the store (into the job's
+scratch folder in the layout fite_core reads), and the subject's cached skinning field.
+
+Anything that no longer exists raises :class:`InputMissingError` with what is missing.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import TypeVar
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+
+from api.bodies import subject_body
+from api.db.models import Artefact, Base, Outfit, Scan, Subject
+from api.storage import StoredObject
+from worker.runner import InputMissingError, JobContext
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T", bound=Base)
+
+
+def row(ctx: JobContext, model: type[T], ident: str, what: str) -> T:
+    with ctx.services.db.session() as s:
+        obj = s.get(model, ident)
+        if obj is None:
+            raise InputMissingError(f"{what} {ident} was deleted")
+        s.expunge(obj)
+        return obj
+
+
+def local_file(ctx: JobContext, key: str, what: str) -> Path:
+    try:
+        return ctx.services.store.local_path(key)
+    except FileNotFoundError:
+        raise InputMissingError(f"{what} is missing from the artefact store ({key})") from None
+
+
+def outfit_folder(ctx: JobContext, outfit: Outfit) -> Path:
+    """``scratch/outfits/NAME/train/*.npz``: the outfit's training scans (links into the store)."""
+    with ctx.services.db.session() as s:
+        scans = s.scalars(
+            select(Scan).where(Scan.outfit_id == outfit.id, Scan.split == "train").order_by(Scan.id)
+        ).all()
+    if not scans:
+        raise InputMissingError(f"outfit {outfit.id} ({outfit.name}) has no training scans any more")
+    folder = ctx.scratch / "outfits" / outfit.name / "train"
+    folder.mkdir(parents=True, exist_ok=True)
+    for old in folder.iterdir():
+        old.unlink()
+    for i, scan in enumerate(scans):
+        src = local_file(ctx, scan.key, f"scan {scan.id} of outfit {outfit.name}")
+        os.symlink(src, folder / f"{i:05d}_{scan.id}.npz")
+    return folder.parent
+
+
+def subject_model(ctx: JobContext, subject: Subject):  # fite_core BodyModel
+    return subject_body(ctx.services.settings, subject.body, subject.betas)
+
+
+def store_artefact(
+    ctx: JobContext,
+    path: Path,
+    key: str,
+    *,
+    kind: str,
+    owner_kind: str,
+    owner_id: str,
+    filename: str,
+    media_type: str = "application/octet-stream",
+    meta: dict | None = None,
+    cache_key: str | None = None,
+) -> Artefact:
+    """Put ``path`` in the store (atomically) and record it; a concurrent twin with the same cache key wins."""
+    obj: StoredObject = ctx.services.store.put_file(key, path)
+    art = Artefact(
+        kind=kind,
+        owner_kind=owner_kind,
+        owner_id=owner_id,
+        key=obj.key,
+        filename=filename,
+        media_type=media_type,
+        size=obj.size,
+        sha256=obj.sha256,
+        cache_key=cache_key,
+        job_id=ctx.job_id,
+        meta=meta or {},
+    )
+    try:
+        with ctx.services.db.transaction() as s:
+            s.add(art)
+    except IntegrityError:
+        with ctx.services.db.session() as s:
+            existing = s.scalars(select(Artefact).where(Artefact.cache_key == cache_key)).first()
+            if existing is None:
+                raise
+            s.expunge(existing)
+            return existing
+    return art
+
+
+def skinning_field(ctx: JobContext, subject: Subject, body, resolution: int):  # -> SkinningField
+    """The subject's diffused skinning field: computed once per shaped body and resolution."""
+    from fite_core.body import canonical_pose
+    from fite_core.skinning import SKINNING_PRESETS, SkinningConfig, compute_diffused_skinning, load_skinning_field
+
+    cache_key = f"skinning:{body.fingerprint()}:{resolution}"
+    with ctx.services.db.session() as s:
+        art = s.scalars(select(Artefact).where(Artefact.cache_key == cache_key)).first()
+    if art is not None and ctx.services.store.exists(art.key):
+        log.info("skinning field of body %s at %d³ from the cache", body.fingerprint(), resolution)
+        return load_skinning_field(ctx.services.store.local_path(art.key))
+    log.info("computing the skinning field of body %s at %d³", body.fingerprint(), resolution)
+    config = SKINNING_PRESETS.get(str(resolution), SkinningConfig()).replace(resolution=resolution)
+    field = compute_diffused_skinning(body, canonical_pose(), config, ctx.progress)
+    path = field.save(ctx.scratch / "skinning.npz", float16=True)
+    key = f"skinning/{body.fingerprint()}_{resolution}.npz"
+    store_artefact(
+        ctx,
+        path,
+        key,
+        kind="skinning",
+        owner_kind="subject",
+        owner_id=subject.id,
+        filename=f"skinning_{resolution}.npz",
+        cache_key=cache_key,
+        meta={"body_fingerprint": body.fingerprint(), "resolution": resolution},
+    )
+    return load_skinning_field(path)

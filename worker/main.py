@@ -1,0 +1,77 @@
+"""The worker process: api's Celery app with the tasks registered.
+
+Run: ``celery -A worker.main worker -Q train --pool solo`` (and another with ``-Q animate``).
+Each task takes a job id, loads its inputs, and runs fite_core through :func:`worker.runner.run_job`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+from celery.signals import worker_process_init, worker_ready  # noqa: E402
+
+from api.db.models import JobKind  # noqa: E402
+from api.queue import POSE_TASK, make_celery  # noqa: E402
+from api.services import Services  # noqa: E402
+from api.settings import get_settings  # noqa: E402
+from worker.runner import run_job  # noqa: E402
+from worker.tasks.animation import AvatarCache, pose_points, run_animation  # noqa: E402
+from worker.tasks.avatar import run_avatar, run_fit_scan  # noqa: E402
+from worker.tasks.template import run_template  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+settings = get_settings()
+app = make_celery(settings)
+_services: Services | None = None
+_pose_cache = AvatarCache(settings.pose_cache_size)
+
+BODIES = {
+    JobKind.TEMPLATE: run_template,
+    JobKind.AVATAR: run_avatar,
+    JobKind.FIT_SCAN: run_fit_scan,
+    JobKind.ANIMATION: run_animation,
+}
+
+
+def services() -> Services:
+    global _services
+    if _services is None:
+        _services = Services.from_settings(settings)
+    return _services
+
+
+def _set_threads() -> None:
+    if settings.torch_threads:
+        import torch
+
+        torch.set_num_threads(settings.torch_threads)
+
+
+worker_process_init.connect(lambda **_: _set_threads(), weak=False)
+
+
+@worker_ready.connect
+def _ready(**_: object) -> None:
+    _set_threads()
+    log.info("worker ready (data dir %s)", settings.data_dir)
+
+
+def _register(kind: JobKind) -> None:
+    body = BODIES[kind]
+
+    @app.task(name=kind.task_name, acks_late=True, reject_on_worker_lost=True, ignore_result=True)
+    def _task(job_id: str) -> None:
+        run_job(services(), job_id, body)
+
+
+for _kind in BODIES:
+    _register(_kind)
+
+
+@app.task(name=POSE_TASK, acks_late=False)
+def pose_task(key: str, sha: str, outfit: str, poses: list, transl: list | None, encoding: str) -> dict:
+    return pose_points(_pose_cache, services().store, key, sha, outfit, poses, transl, encoding)

@@ -1,0 +1,116 @@
+"""Stage two over outfits of a subject (or the ``body`` baseline), and novel-scan fitting."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from api.db.models import Artefact, Avatar, Outfit, Scan, Subject
+from worker.inputs import local_file, outfit_folder, row, store_artefact, subject_model
+from worker.runner import InputMissingError, JobContext
+
+AVATAR_MEDIA = "application/octet-stream"
+
+
+def run_avatar(ctx: JobContext) -> dict[str, Any]:
+    from fite_core.avatar.baselines import train_body_baseline
+    from fite_core.avatar.train import AvatarTrainConfig, load_outfit_scans, train_avatar
+    from fite_core.template.artefact import load_template
+
+    avatar = row(ctx, Avatar, ctx.target_id, "avatar")
+    subject = row(ctx, Subject, avatar.subject_id, "subject")
+    body = subject_model(ctx, subject)
+    overrides: dict[str, Any] = {}
+    if ctx.params.get("steps"):
+        overrides["steps"] = int(ctx.params["steps"])
+    if ctx.services.settings.torch_threads:
+        overrides["num_threads"] = ctx.services.settings.torch_threads
+    config = AvatarTrainConfig.preset(ctx.params.get("preset", "cpu"), **overrides)
+    outfits = [row(ctx, Outfit, oid, "outfit") for oid in avatar.outfit_ids]
+    scans = [load_outfit_scans(outfit_folder(ctx, o), name=o.name) for o in outfits]
+    ckpt, resume = ctx.checkpoint()
+    if avatar.baseline == "body":
+        result = train_body_baseline(
+            scans, config, body, progress=ctx.progress, checkpoint_path=ckpt, resume_from=resume
+        )
+    else:
+        templates = []
+        for o in outfits:
+            if o.template_id is None:
+                raise InputMissingError(f"outfit {o.id} ({o.name}) has no template any more")
+            art = row(ctx, Artefact, o.template_id, f"template of outfit {o.name}")
+            templates.append(load_template(local_file(ctx, art.key, f"template of outfit {o.name}")))
+        result = train_avatar(scans, templates, config, body, ctx.progress, checkpoint_path=ckpt, resume_from=resume)
+    ctx.progress.check_cancelled()
+    path = result.avatar.save(ctx.scratch / "avatar.pt")
+    art = store_artefact(
+        ctx,
+        path,
+        f"avatars/{avatar.id}/{ctx.job_id}.pt",
+        kind="avatar",
+        owner_kind="avatar",
+        owner_id=avatar.id,
+        filename=f"{avatar.name}.pt",
+        media_type=AVATAR_MEDIA,
+        meta={"outfits": result.avatar.outfit_names, "steps": result.train.steps_done},
+    )
+    with ctx.services.db.transaction() as s:
+        live = s.get(Avatar, avatar.id)
+        if live is None:
+            raise InputMissingError(f"avatar {avatar.id} was deleted during training")
+        live.artefact_id, live.outfit_names = art.id, result.avatar.outfit_names
+    return {
+        "artefact_id": art.id,
+        "outfits": result.avatar.outfit_names,
+        "steps": result.train.steps_done,
+        "final_loss": result.train.final_loss,
+        "train_seconds": round(result.train.seconds, 1),
+        "resumed_from_step": ctx.resumed_from,
+    }
+
+
+def run_fit_scan(ctx: JobContext) -> dict[str, Any]:
+    from fite_core.avatar.artefact import load_avatar
+    from fite_core.avatar.fit_scan import FitScanConfig, fit_scan
+    from fite_core.data import load_scan
+
+    avatar = row(ctx, Avatar, ctx.target_id, "avatar")
+    if avatar.artefact_id is None:
+        raise InputMissingError(f"avatar {avatar.id} has no trained artefact any more")
+    base_art = row(ctx, Artefact, avatar.artefact_id, "avatar artefact")
+    scan = row(ctx, Scan, ctx.params["scan_id"], "scan")
+    model = load_avatar(local_file(ctx, base_art.key, "the avatar file"))
+    data = load_scan(local_file(ctx, scan.key, f"scan {scan.id}"))
+    steps = ctx.params.get("steps")
+    config = FitScanConfig() if not steps else FitScanConfig(steps=int(steps))
+    name = ctx.params["name"]
+    result = fit_scan(model, data, ctx.params["outfit"], name, config, ctx.progress)
+    ctx.progress.check_cancelled()
+    fitted = result.avatar
+    latest = row(ctx, Avatar, avatar.id, "avatar")
+    if latest.artefact_id != base_art.id:  # another job changed the avatar meanwhile: add to the newest version
+        newest = row(ctx, Artefact, latest.artefact_id, "avatar artefact")
+        fitted = load_avatar(local_file(ctx, newest.key, "the avatar file")).with_outfit(result.avatar.outfit(name))
+    path = fitted.save(ctx.scratch / "avatar.pt")
+    art = store_artefact(
+        ctx,
+        path,
+        f"avatars/{avatar.id}/{ctx.job_id}.pt",
+        kind="avatar",
+        owner_kind="avatar",
+        owner_id=avatar.id,
+        filename=f"{avatar.name}.pt",
+        media_type=AVATAR_MEDIA,
+        meta={"outfits": fitted.outfit_names},
+    )
+    with ctx.services.db.transaction() as s:
+        live = s.get(Avatar, avatar.id)
+        if live is None:
+            raise InputMissingError(f"avatar {avatar.id} was deleted during the fit")
+        live.artefact_id, live.outfit_names = art.id, fitted.outfit_names
+    return {
+        "artefact_id": art.id,
+        "outfit": name,
+        "outfits": fitted.outfit_names,
+        "initial_loss": result.initial_loss,
+        "final_loss": result.final_loss,
+    }
