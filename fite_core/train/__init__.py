@@ -1,6 +1,7 @@
 """The one training loop of the project (used by stage one and stage two)."""
 
 from fite_core.train.loop import (
+    CHECKPOINT_FORMAT,
     Callback,
     LossOutput,
     PeriodicStop,
@@ -8,11 +9,13 @@ from fite_core.train.loop import (
     TrainLoopConfig,
     TrainResult,
     TrainTask,
+    checkpoint_step,
     load_checkpoint,
     run_training,
 )
 
 __all__ = [
+    "CHECKPOINT_FORMAT",
     "Callback",
     "LossOutput",
     "PeriodicStop",
@@ -20,6 +23,7 @@ __all__ = [
     "TrainLoopConfig",
     "TrainResult",
     "TrainTask",
+    "checkpoint_step",
     "load_checkpoint",
     "run_training",
 ]

@@ -10,8 +10,12 @@ from __future__ import annotations
 
 import logging
 import math
+import pickle
 import random
+import re
 import time
+import zipfile
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -26,7 +30,10 @@ from fite_core.progress import NULL_PROGRESS, Progress
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_FORMAT = "fite-train-checkpoint/1"
+CHECKPOINT_FORMAT = "fite-train-checkpoint/2"
+"""Version 2: RNG states as tensors, numbers and lists; read with ``torch.load(weights_only=True)``."""
+_OLD_FORMAT = "fite-train-checkpoint/1"  # numpy RNG state pickled: unreadable with weights_only=True
+_CHECKPOINT_KEYS = ("task", "step", "modules", "optimizer", "extra", "rng", "history", "meta")
 
 
 @dataclass
@@ -49,7 +56,8 @@ class TrainTask(Protocol):
         ...
 
     def extra_state(self) -> dict[str, Any]:
-        """Anything else a resume needs (e.g. sample-set seeds, schedules), torch-saveable."""
+        """Anything else a resume needs (e.g. sample-set seeds, schedules): tensors, numbers,
+        strings, None and lists/tuples/dicts of them only (checkpoints load with weights_only=True)."""
         ...
 
     def load_extra_state(self, state: dict[str, Any]) -> None: ...
@@ -118,21 +126,69 @@ class TrainResult:
 
 
 def _rng_state() -> dict[str, Any]:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    """The torch, numpy and Python RNG states as tensors, numbers and lists (weights_only-loadable)."""
+    kind, keys, pos, has_gauss, cached_gaussian = np.random.get_state(legacy=True)
+    version, internal, gauss_next = random.getstate()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "kind": str(kind),
+            "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached_gaussian),
+        },
+        "python": {"version": int(version), "internal": [int(x) for x in internal], "gauss_next": gauss_next},
+    }
 
 
 def _set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
+    npy = state["numpy"]
+    keys = npy["keys"].numpy().astype(np.uint32)
+    np.random.set_state((npy["kind"], keys, npy["pos"], npy["has_gauss"], npy["cached_gaussian"]))
+    py = state["python"]
+    random.setstate((py["version"], tuple(py["internal"]), py["gauss_next"]))
+
+
+_PLAIN_TYPES = (bool, int, float, complex, str, bytes, type(None), torch.Size, torch.dtype, torch.device)
+
+
+def check_plain(value: Any, where: str = "checkpoint") -> None:
+    """Raise :class:`TypeError` naming the first value in ``value`` that ``torch.load(weights_only=True)``
+    could not read back: anything but tensors, numbers, strings, bytes, None and lists, tuples,
+    sets and dicts of those (exact types: a numpy scalar, which subclasses ``float``, is refused)."""
+    if isinstance(value, torch.Tensor):
+        return
+    kind = type(value)
+    if kind in _PLAIN_TYPES:
+        return
+    if kind in (list, tuple, set, frozenset):
+        for i, item in enumerate(value):
+            check_plain(item, f"{where}[{i}]")
+        return
+    if kind in (dict, OrderedDict):
+        for key, item in value.items():
+            check_plain(key, f"{where} key {key!r}")
+            check_plain(item, f"{where}[{key!r}]")
+        return
+    raise TypeError(
+        f"{where} is a {kind.__module__}.{kind.__qualname__}; a checkpoint holds only tensors, numbers, "
+        "strings, None and lists/tuples/dicts of them (it is loaded with weights_only=True)"
+    )
 
 
 def save_checkpoint(path: Path, task: TrainTask, step: int, history: list[dict[str, float]], meta: dict) -> Path:
-    """Write a checkpoint of ``task`` after ``step`` steps, atomically."""
+    """Write a checkpoint of ``task`` after ``step`` steps, atomically.
+
+    Everything in it is a tensor or plain data (checked first: :func:`check_plain` raises
+    :class:`TypeError` on anything else, e.g. a numpy array in ``task.extra_state()``), so that
+    :func:`load_checkpoint` reads it with ``weights_only=True``.
+    """
     payload = {
         "format": CHECKPOINT_FORMAT,
         "task": task.name,
-        "step": step,
+        "step": int(step),
         "modules": {k: m.state_dict() for k, m in task.modules.items()},
         "optimizer": task.optimizer.state_dict(),
         "extra": task.extra_state(),
@@ -140,23 +196,73 @@ def save_checkpoint(path: Path, task: TrainTask, step: int, history: list[dict[s
         "history": history,
         "meta": meta,
     }
+    check_plain(payload)
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
     return path
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Read a checkpoint written by :func:`run_training` (tensors and plain containers only)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InvalidInputError(f"checkpoint {str(path)!r} does not exist", "a checkpoint written by a training run")
+def _pickle_bytes(path: Path) -> bytes:
+    """The raw (never executed) pickle of a torch zip checkpoint, or b"" if there is none."""
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
+        with zipfile.ZipFile(path) as archive:
+            name = next((n for n in archive.namelist() if n.endswith("/data.pkl") or n == "data.pkl"), None)
+            return archive.read(name) if name is not None else b""
+    except (OSError, zipfile.BadZipFile):
+        return b""
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read a checkpoint written by :func:`run_training`, with ``torch.load(weights_only=True)``:
+    tensors and plain containers only, never pickled code.
+
+    Raises:
+        InvalidInputError: missing, not a checkpoint, written by an older version (format
+            ``fite-train-checkpoint/1``: retrain), or holding anything but tensors and plain data.
+    """
+    path = Path(path)
+    source = str(path)
+    if not path.is_file():
+        raise InvalidInputError(f"checkpoint {source!r} does not exist", "a checkpoint written by a training run")
+    if not zipfile.is_zipfile(path):
+        raise InvalidInputError("not a training checkpoint (not a torch zip archive)", CHECKPOINT_FORMAT, source)
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        if _OLD_FORMAT.encode() in _pickle_bytes(path):
+            raise _old_format_error(source) from None
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(err))
+        what = f" ({found.group(1)})" if found else ""
+        raise InvalidInputError(
+            f"the checkpoint holds pickled objects other than tensors and plain data{what}; it is not loaded",
+            f"a {CHECKPOINT_FORMAT} file written by a training run (tensors, numbers, strings, lists, dicts)",
+            source,
+        ) from None
     except Exception as err:  # torch raises many kinds of errors on a corrupt file
-        raise InvalidInputError(f"cannot read checkpoint ({err})", "a checkpoint file", source=str(path)) from None
+        raise InvalidInputError(f"cannot read checkpoint ({err})", "a checkpoint file", source=source) from None
+    if isinstance(payload, dict) and payload.get("format") == _OLD_FORMAT:
+        raise _old_format_error(source)
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise InvalidInputError("not a training checkpoint", CHECKPOINT_FORMAT, source=str(path))
+        raise InvalidInputError("not a training checkpoint", CHECKPOINT_FORMAT, source=source)
+    missing = [k for k in _CHECKPOINT_KEYS if k not in payload]
+    if missing or isinstance(payload["step"], bool) or not isinstance(payload["step"], int) or payload["step"] < 0:
+        problem = f"checkpoint lacks {missing}" if missing else f"checkpoint step is {payload['step']!r}"
+        raise InvalidInputError(problem, f"a complete {CHECKPOINT_FORMAT} file", source=source)
     return payload
+
+
+def _old_format_error(source: str) -> InvalidInputError:
+    return InvalidInputError(
+        f"checkpoint written by an older version ({_OLD_FORMAT}); retrain",
+        f"a {CHECKPOINT_FORMAT} checkpoint (resume is not possible from this file: start the training again)",
+        source,
+    )
+
+
+def checkpoint_step(path: str | Path) -> int:
+    """The number of steps done when the checkpoint at ``path`` was written (a resumed run
+    continues after it); :class:`InvalidInputError` as :func:`load_checkpoint`."""
+    return int(load_checkpoint(path)["step"])
 
 
 def _restore(task: TrainTask, payload: dict[str, Any], source: str) -> tuple[int, list[dict[str, float]]]:
