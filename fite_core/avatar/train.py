@@ -32,7 +32,7 @@ from jaxtyping import Float
 
 from fite_core.avatar.animate import batch_inputs, outfit_tensors
 from fite_core.avatar.artefact import Avatar, OutfitEntry
-from fite_core.avatar.config import AvatarNetConfig, LossConfig
+from fite_core.avatar.config import AvatarNetConfig, CorrectorConfig, DecoderConfig, LossConfig, UNetConfig
 from fite_core.avatar.decoder import GeometricFeatures
 from fite_core.avatar.losses import avatar_loss
 from fite_core.avatar.model import PointAvatar
@@ -112,7 +112,9 @@ class AvatarTrainConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> AvatarTrainConfig:
-        """``paper`` (reference sizes, 401 epochs) or ``cpu`` (see :data:`AVATAR_TRAIN_PRESETS`)."""
+        """``paper`` (reference sizes, 401 epochs), ``cpu`` or ``tiny`` (for smoke tests only;
+        quality is poor), see :data:`AVATAR_TRAIN_PRESETS`; fields replaced by keyword
+        (``preset("tiny", steps=12)``)."""
         if name not in AVATAR_TRAIN_PRESETS:
             raise InvalidInputError(f"unknown avatar training preset {name!r}", " | ".join(AVATAR_TRAIN_PRESETS))
         return replace(AVATAR_TRAIN_PRESETS[name], **overrides)
@@ -138,6 +140,23 @@ CPU_STEPS = 1500
 CPU_POINTS_PER_STEP = 2000
 CPU_GT_POINTS_PER_STEP = 2000
 
+# tiny: for smoke tests only; quality is poor. 32² maps and small networks (below), 30 steps of
+# 500 template and 500 GT points per scan, learning rates 1e-3 (at 3e-4 the loss does not move in
+# 30 steps), 1 thread, a checkpoint every 5 steps (a run killed mid-way resumes from a step > 0).
+# The reference rasteriser: no OpenGL, so it runs in any process (a forked Celery worker
+# included, where OSMesa may be unusable) and at 32² it costs no more than OSMesa. Measured on a
+# `fite synth --outfits skirt --frames 6` tiny template (3 scans, 2 cores): about 1 s of training.
+TINY_RESOLUTION = 32
+TINY_STEPS = 30
+TINY_LR = 1e-3
+TINY_BACKEND = "reference"
+TINY_NET = AvatarNetConfig(
+    unet=UNetConfig(resolution=TINY_RESOLUTION, widths=(4, 8, 16, 16), out_channels=8),
+    decoder=DecoderConfig(trunk_widths=(64, 64), head_widths=(64,)),
+    corrector=CorrectorConfig(hidden_widths=(16, 16)),
+    geom_dim=16,
+)
+
 AVATAR_TRAIN_PRESETS: dict[str, AvatarTrainConfig] = {
     "paper": AvatarTrainConfig(),
     "cpu": AvatarTrainConfig(
@@ -148,6 +167,18 @@ AVATAR_TRAIN_PRESETS: dict[str, AvatarTrainConfig] = {
         gt_points_per_step=CPU_GT_POINTS_PER_STEP,
         num_threads=1,
         checkpoint_every=250,
+    ),
+    "tiny": AvatarTrainConfig(
+        net=TINY_NET,
+        render=RenderConfig(resolution=TINY_RESOLUTION, backend=TINY_BACKEND),
+        lr_net=TINY_LR,
+        lr_geom=TINY_LR,
+        batch_size=2,
+        steps=TINY_STEPS,
+        points_per_step=500,
+        gt_points_per_step=500,
+        num_threads=1,
+        checkpoint_every=5,
     ),
 }
 

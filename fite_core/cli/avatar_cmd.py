@@ -45,7 +45,9 @@ def train(
             "(or --templates A.npz --templates B.npz)",
         ),
     ] = None,
-    preset: Annotated[str, typer.Option("--preset", help="training preset: cpu | paper")] = "cpu",
+    preset: Annotated[
+        str, typer.Option("--preset", help="training preset: cpu | paper | tiny (smoke tests only; quality is poor)")
+    ] = "cpu",
     steps: Annotated[int | None, typer.Option("--steps", help="optimizer steps (default: the preset's)")] = None,
     baseline: Annotated[
         str | None, typer.Option("--baseline", help="'body': train on the bare minimal body (no templates needed)")

@@ -15,7 +15,9 @@ def template(
     out: Annotated[Path, typer.Option("--out", help="template artefact to write (.npz)")],
     skinning: Annotated[Path, typer.Option("--skinning", help="skinning field of the body (`fite skinning`)")],
     body: Annotated[str, typer.Option("--body", help="'default' or a .npz/.pkl body model")] = "default",
-    preset: Annotated[str, typer.Option("--preset", help="cpu | paper")] = "cpu",
+    preset: Annotated[
+        str, typer.Option("--preset", help="cpu | paper | tiny (smoke tests only; quality is poor)")
+    ] = "cpu",
     steps: Annotated[int | None, typer.Option("--steps", help="optimizer steps (default: the preset's)")] = None,
     mode: Annotated[
         str | None, typer.Option("--mode", help="correspondences: cached | recompute (default: cached)")

@@ -28,7 +28,7 @@ from fite_core.progress import NULL_PROGRESS, Progress
 from fite_core.skinning.field import SkinningField
 from fite_core.template.aggregation import evaluation_logits, masked_bce, training_occupancy
 from fite_core.template.artefact import Template
-from fite_core.template.config import TemplateConfig
+from fite_core.template.config import CorrespondenceConfig, SamplingConfig, TemplateConfig
 from fite_core.template.correspondence import (
     CorrespondenceProvider,
     CorrespondenceSearch,
@@ -115,16 +115,22 @@ class StageOneConfig:
 
     @classmethod
     def preset(cls, name: str) -> StageOneConfig:
+        """A named preset: ``paper`` (the reference), ``cpu`` (the product's) or ``tiny`` (for
+        smoke tests only; quality is poor); see :data:`STAGE_ONE_PRESETS`."""
         if name not in STAGE_ONE_PRESETS:
             raise InvalidInputError(f"unknown stage-one preset {name!r}", " | ".join(STAGE_ONE_PRESETS))
         return STAGE_ONE_PRESETS[name]
 
     def with_steps(self, steps: int) -> StageOneConfig:
+        """The same config with at most ``steps`` optimizer steps (:class:`InvalidInputError` if < 1)."""
         return replace(self, train=replace(self.train, steps=steps))
 
     def to_dict(self) -> dict[str, Any]:
         return {"model": self.model.to_dict(), "train": asdict(self.train), "extraction": asdict(self.extraction)}
 
+
+TINY_STEPS = 150
+TINY_RESAMPLE_EVERY = 50
 
 STAGE_ONE_PRESETS: dict[str, StageOneConfig] = {
     "paper": StageOneConfig(
@@ -142,6 +148,20 @@ STAGE_ONE_PRESETS: dict[str, StageOneConfig] = {
         ),
         # 6000 template points keep stage-two animation above 5 frames/s on 2 cores.
         ExtractionConfig(resolution=128, num_points=6_000),
+    ),
+    # tiny: for smoke tests only; quality is poor. The cpu network, fewer samples, a fixed step
+    # budget (no stop condition, no keep_best scoring), a checkpoint every 5 steps (a run killed
+    # mid-way resumes from a step > 0) and a coarse extraction (64³, 3000 points): still one
+    # watertight mesh that stage two accepts. Measured on `fite synth --outfits skirt --frames 6`
+    # (3 training scans, 64³ field, 2 cores): about 8 s of training plus extraction.
+    "tiny": StageOneConfig(
+        TemplateConfig.preset(
+            "cpu",
+            sampling=SamplingConfig(surface_points=2000, uniform_points=250),
+            correspondence=CorrespondenceConfig(resample_every=TINY_RESAMPLE_EVERY),
+        ),
+        TemplateTrainConfig(steps=TINY_STEPS, lr=5e-3, grad_clip_norm=1.0, check_every=50, checkpoint_every=5),
+        ExtractionConfig(resolution=64, num_points=3_000),
     ),
 }
 

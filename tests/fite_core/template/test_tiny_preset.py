@@ -1,0 +1,112 @@
+"""The ``tiny`` presets (smoke tests of the service): small, fast, checkpointing often, and a
+stage-one template that stage two accepts."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from fite_core.avatar.animate import animate
+from fite_core.avatar.train import AvatarTrainConfig, train_avatar
+from fite_core.avatar.train import load_outfit_scans as load_avatar_scans
+from fite_core.errors import InvalidInputError
+from fite_core.progress import Progress
+from fite_core.template.inputs import load_outfit_scans
+from fite_core.template.train import STAGE_ONE_PRESETS, StageOneConfig, TemplateTask, train_template
+from fite_core.train import checkpoint_step
+from fite_core.train.loop import check_plain
+from tests.fite_core.template import stage_one_fixtures as fx
+
+
+class Killed(BaseException):
+    """Stands for the worker process dying mid-run (no checkpoint on the way out)."""
+
+
+def kill_at(stage: str, step: int) -> Progress:
+    def on_event(ev) -> None:
+        if ev.stage == stage and ev.step == step:
+            raise Killed
+
+    return Progress(callback=on_event)
+
+
+def test_tiny_stage_one_preset_is_small_and_checkpoints_often():
+    cfg = StageOneConfig.preset("tiny")
+    assert 50 <= cfg.train.steps <= 300
+    assert 1 <= cfg.train.checkpoint_every <= 10
+    assert cfg.train.stop_sample_iou is None and not cfg.train.keep_best  # a fixed, short budget
+    assert 48 <= cfg.extraction.resolution <= 64 and 1000 <= cfg.extraction.num_points <= 6000
+    cpu = StageOneConfig.preset("cpu")
+    assert cfg.model.sampling.points_per_scan < cpu.model.sampling.points_per_scan
+    assert "smoke tests only" in StageOneConfig.preset.__doc__
+
+
+def test_stage_one_steps_override():
+    cfg = StageOneConfig.preset("tiny")
+    short = cfg.with_steps(12)
+    assert short.train.steps == 12
+    assert replace(short.train, steps=cfg.train.steps) == cfg.train
+    assert short.model == cfg.model and short.extraction == cfg.extraction
+    assert StageOneConfig.preset("tiny").train.steps == cfg.train.steps, "the preset itself is unchanged"
+    with pytest.raises(InvalidInputError, match="steps=0"):
+        cfg.with_steps(0)
+    with pytest.raises(InvalidInputError, match=r"unknown stage-one preset 'small'.*tiny"):
+        StageOneConfig.preset("small")
+
+
+def test_every_stage_one_preset_round_trips_to_json():
+    assert {"paper", "cpu", "tiny"} <= set(STAGE_ONE_PRESETS)
+    for name in STAGE_ONE_PRESETS:
+        json.dumps(StageOneConfig.preset(name).to_dict())
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return fx.synth_data(tmp_path_factory.mktemp("synth"))
+
+
+@pytest.mark.slow
+def test_tiny_presets_end_to_end_with_a_kill_and_resume_in_each_stage(data, tmp_path):
+    """Stage one (tiny) killed at step 12 resumes from step 10 and gives one watertight template;
+    stage two (tiny) on that template, killed the same way, resumes and finishes; both fast."""
+    body, field = fx.body(), fx.coarse_field()
+    scans = load_outfit_scans(data / "skirt", body)
+    cfg = StageOneConfig.preset("tiny")
+    ckpt = tmp_path / "template.ckpt.pt"
+    with pytest.raises(Killed):
+        train_template(scans, body, field, cfg, kill_at("template.train", 12), checkpoint_path=ckpt)
+    assert checkpoint_step(ckpt) == 10
+    t0 = time.perf_counter()
+    one = train_template(scans, body, field, cfg, checkpoint_path=ckpt, resume_from=ckpt)
+    stage_one_s = time.perf_counter() - t0
+    assert one.train.steps_done == cfg.train.steps == checkpoint_step(ckpt)
+    assert len(one.train.history) == cfg.train.steps
+    assert stage_one_s < 60, f"tiny stage one took {stage_one_s:.0f} s"
+    template = one.template
+    mesh = trimesh.Trimesh(template.vertices, template.faces)
+    assert mesh.is_watertight and len(mesh.split(only_watertight=False)) == 1
+    assert 500 < template.vertices.shape[0] < 20_000
+    assert template.points.shape == (cfg.extraction.num_points, 3)
+    check_plain(TemplateTask(scans, body, field, cfg).extra_state())
+
+    acfg = AvatarTrainConfig.preset("tiny")
+    outfits = [load_avatar_scans(data / "skirt")]
+    ackpt = tmp_path / "avatar.ckpt"
+    with pytest.raises(Killed):
+        train_avatar(outfits, [template], acfg, body, kill_at("avatar.train", 12), checkpoint_path=ackpt)
+    assert checkpoint_step(ackpt) == 10
+    t0 = time.perf_counter()
+    two = train_avatar(outfits, [template], acfg, body, checkpoint_path=ackpt, resume_from=ackpt)
+    stage_two_s = time.perf_counter() - t0
+    assert two.train.steps_done == acfg.steps == checkpoint_step(ackpt)
+    assert stage_two_s < 60, f"tiny stage two took {stage_two_s:.0f} s"
+    assert np.isfinite(two.train.final_loss)
+    frames = animate(two.avatar, "skirt", scans.poses[:2], np.zeros((2, 3)))
+    assert frames.points.shape == (2, cfg.extraction.num_points, 3) and np.isfinite(frames.points).all()
+    assert torch.load(ackpt, weights_only=True)["meta"]["config"]["render"]["backend"] == "reference"
