@@ -253,8 +253,8 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 def _old_format_error(source: str) -> InvalidInputError:
     return InvalidInputError(
-        f"checkpoint written by an older version ({_OLD_FORMAT}); retrain",
-        f"a {CHECKPOINT_FORMAT} checkpoint (resume is not possible from this file: start the training again)",
+        f"checkpoint written by an older version; retrain (its format {_OLD_FORMAT} cannot be resumed)",
+        f"a {CHECKPOINT_FORMAT} checkpoint (start the training again without resuming)",
         source,
     )
 

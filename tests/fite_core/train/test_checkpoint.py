@@ -157,11 +157,11 @@ def test_a_version_1_checkpoint_says_retrain(tmp_path):
     payload["format"] = "fite-train-checkpoint/1"
     payload["rng"] = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
     torch.save(payload, tmp_path / "v1.pt")  # what version 1 wrote (the numpy state pickled)
-    with pytest.raises(InvalidInputError, match=r"written by an older version.*retrain"):
+    with pytest.raises(InvalidInputError, match="written by an older version; retrain"):
         load_checkpoint(tmp_path / "v1.pt")
     payload["rng"] = {}
     torch.save(payload, tmp_path / "v1-plain.pt")  # even one that would load
-    with pytest.raises(InvalidInputError, match=r"written by an older version.*retrain"):
+    with pytest.raises(InvalidInputError, match="written by an older version; retrain"):
         checkpoint_step(tmp_path / "v1-plain.pt")
 
 
