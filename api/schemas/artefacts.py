@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Any
 
 from pydantic import BaseModel
+
+from api.schemas.common import UtcDateTime
 
 
 class ArtefactOut(BaseModel):
@@ -19,5 +20,5 @@ class ArtefactOut(BaseModel):
     sha256: str
     job_id: str | None
     meta: dict[str, Any]
-    created_at: datetime
+    created_at: UtcDateTime
     download_url: str

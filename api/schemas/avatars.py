@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Literal
 
 from pydantic import BaseModel, Field
+
+from api.schemas.common import UtcDateTime
 
 
 class AvatarOut(BaseModel):
@@ -17,7 +18,7 @@ class AvatarOut(BaseModel):
     baseline: str | None
     artefact_id: str | None = Field(description="the avatar .pt, once trained")
     job_id: str | None
-    created_at: datetime
+    created_at: UtcDateTime
 
 
 class AnimationOut(BaseModel):
@@ -30,7 +31,7 @@ class AnimationOut(BaseModel):
     points: int | None
     fps: float | None
     job_id: str | None
-    created_at: datetime
+    created_at: UtcDateTime
 
 
 class PoseRequest(BaseModel):

@@ -2,14 +2,25 @@
 
 from __future__ import annotations
 
-from typing import Generic, TypeVar
+from datetime import UTC, datetime
+from typing import Annotated, Generic, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 T = TypeVar("T")
 
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$"
 NAME_ACCEPTED = "1-100 characters: letters, digits, '_', '.', '-' (starting with a letter or digit)"
+PROBLEM_SCHEMA = {"$ref": "#/components/schemas/Problem"}
+
+
+def _utc(value: datetime) -> datetime:
+    """Times are UTC; SQLite gives the stored times back without their zone, so a naive one is UTC."""
+    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+#: A timestamp of a response, always with its zone (UTC, written with a ``Z``), whatever the database.
+UtcDateTime = Annotated[datetime, AfterValidator(_utc)]
 
 
 class Problem(BaseModel):
@@ -36,7 +47,9 @@ class Page(BaseModel, Generic[T]):
 
 
 def problems(*codes: int) -> dict[int | str, dict]:
-    """The ``responses=`` entry declaring these error statuses as problem+json."""
+    """The ``responses=`` entry declaring these error statuses (and 422, which every route with
+    parameters can answer) as problem+json with the :class:`Problem` schema. Without 422 here FastAPI
+    would document its own ``HTTPValidationError`` body, which this API never sends."""
     descriptions = {
         400: "Malformed request",
         404: "Not found",
@@ -49,6 +62,10 @@ def problems(*codes: int) -> dict[int | str, dict]:
         504: "The worker did not answer in time",
     }
     return {
-        c: {"model": Problem, "description": descriptions.get(c, "Error"), "content": {"application/problem+json": {}}}
-        for c in codes
+        c: {
+            "model": Problem,
+            "description": descriptions.get(c, "Error"),
+            "content": {"application/problem+json": {"schema": PROBLEM_SCHEMA}},
+        }
+        for c in sorted({*codes, 422})
     }

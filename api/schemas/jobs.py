@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Any, Literal
 
 from pydantic import AnyHttpUrl, BaseModel, Field
 
 from api.db.models import JobKind, JobState
+from api.schemas.common import UtcDateTime
 
 
 class Progress(BaseModel):
@@ -33,10 +33,10 @@ class JobOut(BaseModel):
     subject_id: str | None
     params: dict[str, Any]
     progress: Progress
-    created_at: datetime
-    started_at: datetime | None
-    finished_at: datetime | None
-    updated_at: datetime | None = Field(description="last write of the worker (heartbeat)")
+    created_at: UtcDateTime
+    started_at: UtcDateTime | None
+    finished_at: UtcDateTime | None
+    updated_at: UtcDateTime | None = Field(description="last write of the worker (heartbeat)")
     error: JobError | None
     log_tail: list[str]
     cancel_requested: bool

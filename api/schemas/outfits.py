@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
-from api.schemas.common import NAME_PATTERN
+from api.schemas.common import NAME_PATTERN, UtcDateTime
 
 Split = Literal["train", "test"]
 
@@ -23,7 +22,7 @@ class OutfitOut(BaseModel):
     train_scans: int
     test_scans: int
     template_id: str | None = Field(description="artefact id of the stage-one template, once trained")
-    created_at: datetime
+    created_at: UtcDateTime
 
 
 class ScanOut(BaseModel):
@@ -34,7 +33,7 @@ class ScanOut(BaseModel):
     sha256: str = Field(description="of the stored (validated, normalised) FITE scan npz")
     size: int
     summary: dict[str, Any]
-    created_at: datetime
+    created_at: UtcDateTime
 
 
 class ScanUploadOut(BaseModel):

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from datetime import datetime
-
 from pydantic import BaseModel, Field
+
+from api.schemas.common import UtcDateTime
 
 
 class BodyOut(BaseModel):
@@ -29,4 +29,4 @@ class SubjectOut(BaseModel):
     body: str
     betas: list[float] | None
     body_fingerprint: str
-    created_at: datetime
+    created_at: UtcDateTime
