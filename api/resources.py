@@ -41,6 +41,8 @@ def delete_avatar_files(services: Services, session: Session, avatar: Avatar) ->
 def delete_outfit_files(services: Services, session: Session, outfit: Outfit) -> None:
     for scan in list(outfit.scans):
         delete_scan_blob(services, session, scan)
+    session.flush()
+    session.expire(outfit, ["scans"])  # gone already: the outfit's delete cascade must not delete them again
     outfit.template_id = None
     session.flush()
     _delete_artefacts(services, session, [outfit.id])
