@@ -2,8 +2,8 @@
 
 The job row is the source of truth. Creation checks the broker first (so that a job is not
 stored when it cannot be queued), commits the row (and the resource it makes), then sends the
-task by name; should sending still fail, the job is marked failed with the reason and the
-request answers 503.
+task by name; should sending still fail, the job is marked failed with the reason, gives up its
+Idempotency-Key (so that the retry the 503 asks for makes a new job) and the request answers 503.
 """
 
 from __future__ import annotations
@@ -119,6 +119,7 @@ def create_job(
         job.error_what = "the job could not be queued"
         job.error_why = f"broker error: {type(err).__name__}: {err}"[:2000]
         job.finished_at = utcnow()
+        job.idempotency_key = None  # never queued: a retry with the same key must make a new job, not get this one
         session.commit()
         raise ApiError(
             503,
