@@ -1,5 +1,5 @@
-"""Deleting resources and the files they own (scan blobs are shared by content: a blob goes when
-no scan refers to it any more)."""
+"""Deleting resources and the files they own (scan blobs and uploaded pose sequences are shared by
+content: a blob goes when no scan, or no animation, refers to it any more)."""
 
 from __future__ import annotations
 
@@ -32,9 +32,13 @@ def delete_avatar_files(services: Services, session: Session, avatar: Avatar) ->
     for ani in session.scalars(select(Animation).where(Animation.avatar_id == avatar.id)).all():
         if ani.prefix:
             services.store.delete_prefix(ani.prefix)
-        if ani.poses_key:
+        shared = ani.poses_key and session.scalar(
+            select(func.count()).where(Animation.poses_key == ani.poses_key, Animation.id != ani.id)
+        )
+        if ani.poses_key and not shared:
             services.store.delete(ani.poses_key)
         session.delete(ani)
+        session.flush()  # so that the next animation with the same poses does not count this one
     _delete_artefacts(services, session, [avatar.id])
 
 
