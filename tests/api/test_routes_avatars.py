@@ -5,6 +5,7 @@ them (frames are real binary PLY files written by fite_core)."""
 
 from __future__ import annotations
 
+import base64
 import io
 import time
 import zipfile
@@ -16,6 +17,7 @@ from fastapi.testclient import TestClient
 
 from api import pointbin
 from api.db.models import Animation, Artefact, Avatar
+from api.queue import ANIMATE_QUEUE, POSE_TASK
 from api.services import Services
 from tests.api.test_routes_support import (  # noqa: F401
     add_animation,
@@ -105,6 +107,40 @@ def test_pose_refusals(client: TestClient, trained, untrained) -> None:
     assert_problem(r, 422, "transl")
     body = assert_problem(client.post(url, json={"outfit": "dress", "poses": [POSE]}), 422, "no outfit 'dress'")
     assert "skirt" in body["accepted"]
+
+
+def test_pose_answered_by_an_animation_worker(client: TestClient, services: Services, trained) -> None:
+    """An in-process worker stands in for the animation worker: it gets the avatar's file and sha, the
+    outfit and the poses; its frames come back as the compact binary, its refusals as 422."""
+    from celery.contrib.testing.worker import start_worker
+
+    avatar_id, art_id = trained
+    calls = []
+
+    @services.celery.task(name=POSE_TASK, acks_late=False)
+    def pose(key, sha, outfit, poses, transl, encoding):
+        calls.append((key, sha, outfit, len(poses), transl, encoding))
+        if outfit == "skirt" and poses[0][0] > 3:
+            return {"error": "pose 0 bends the hips beyond reach"}
+        pts = np.zeros((len(poses), 8, 3), np.float32)
+        pts[..., 0] = np.arange(len(poses))[:, None]
+        nrm = np.zeros_like(pts)
+        nrm[..., 2] = 1
+        return {"data": base64.b64encode(pointbin.encode_frames(pts, nrm, encoding=encoding)).decode()}
+
+    url = f"/v1/avatars/{avatar_id}/pose"
+    with start_worker(services.celery, pool="solo", perform_ping_check=False, queues=[ANIMATE_QUEUE]):
+        r = client.post(url, json={"outfit": "skirt", "poses": [POSE] * 3, "transl": [[0, 0, 1]] * 3})
+        refused = client.post(url, json={"outfit": "skirt", "poses": [[4.0] + POSE[1:]]})
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == pointbin.MEDIA_TYPE
+    decoded = pointbin.decode(r.content)
+    assert decoded.frames == 3 and decoded.n_points == 8 and decoded.header["encoding"] == "float32"
+    np.testing.assert_array_equal(decoded.points[:, 0, 0], [0, 1, 2])
+    with services.db.session() as s:
+        art = s.get(Artefact, art_id)
+        assert calls[0] == (art.key, art.sha256, "skirt", 3, [[0, 0, 1]] * 3, "float32")
+    assert_problem(refused, 422, "posing failed", "beyond reach")
 
 
 def test_pose_without_an_animation_worker_is_504(make_services, redis_url: str) -> None:
