@@ -1,0 +1,107 @@
+"""Fixtures shared by the service's tests (tests/api, tests/worker, tests/e2e).
+
+- ``synth_root``: `fite synth` data (outfit ``skirt``, 6 frames: 3 train + 3 test scans), made once.
+- ``db_url``: a fresh database per test, on SQLite (a file) and, with ``params``, on PostgreSQL
+  (the machine's server, database ``test``, one schema per test).
+- ``redis_url``: the machine's Redis (FITE_TEST_REDIS_URL, default db 9), flushed per test.
+- ``make_services``: Services for a data dir + database + broker.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import redis
+from sqlalchemy import create_engine, text
+
+from api.db.migrate import upgrade
+from api.services import Services
+from api.settings import Settings
+
+TEST_REDIS_URL = os.environ.get("FITE_TEST_REDIS_URL", "redis://127.0.0.1:6379/9")
+TEST_PG_URL = os.environ.get("FITE_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+
+
+def make_synth(out: Path, outfits: tuple[str, ...] = ("skirt",), frames: int = 6) -> Path:
+    from fite_core.data.synthetic import generate
+
+    generate(out, list(outfits), frames=frames, seed=0)
+    return out
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_synth(tmp_path_factory.mktemp("synth"))
+
+
+def pg_available() -> bool:
+    try:
+        with create_engine(TEST_PG_URL).connect() as conn:
+            conn.execute(text("SELECT 1"))
+        return True
+    except Exception:
+        return False
+
+
+def pg_schema_url(schema: str) -> str:
+    return f"{TEST_PG_URL}?options=-csearch_path%3D{schema}"
+
+
+def _fresh_db(kind: str, tmp_path: Path) -> Iterator[str]:
+    if kind == "sqlite":
+        url = f"sqlite:///{tmp_path / 'fite.db'}"
+        upgrade(url)
+        yield url
+        return
+    if not pg_available():
+        pytest.fail(f"PostgreSQL is not reachable at {TEST_PG_URL} (the service tests need it)")
+    schema = f"fite_test_{secrets.token_hex(4)}"
+    admin = create_engine(TEST_PG_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f"CREATE SCHEMA {schema}"))
+    url = pg_schema_url(schema)
+    try:
+        upgrade(url)
+        yield url
+    finally:
+        with admin.connect() as conn:
+            conn.execute(text(f"DROP SCHEMA {schema} CASCADE"))
+        admin.dispose()
+
+
+@pytest.fixture(params=["sqlite"])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """A migrated empty database (SQLite by default; parametrize indirectly with "postgresql")."""
+    yield from _fresh_db(request.param, tmp_path)
+
+
+@pytest.fixture
+def redis_url() -> Iterator[str]:
+    client = redis.Redis.from_url(TEST_REDIS_URL)
+    client.flushdb()
+    yield TEST_REDIS_URL
+    client.flushdb()
+    client.close()
+
+
+def test_settings(data_dir: Path, db_url: str, redis_url: str | None, **overrides: object) -> Settings:
+    return Settings(data_dir=data_dir, database_url=db_url, redis_url=redis_url, **overrides)
+
+
+@pytest.fixture
+def make_services(tmp_path: Path, db_url: str, redis_url: str) -> Iterator:
+    made: list[Services] = []
+
+    def make(**overrides: object) -> Services:
+        settings = test_settings(tmp_path / "data", db_url, overrides.pop("redis_url", redis_url), **overrides)
+        services = Services.from_settings(settings)
+        made.append(services)
+        return services
+
+    yield make
+    for s in made:
+        s.close()
