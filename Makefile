@@ -7,7 +7,7 @@ PIP := $(VENV)/bin/pip
 STAMP := $(VENV)/.installed
 export PYOPENGL_PLATFORM := osmesa
 
-.PHONY: install system-deps test test-quick bench demo lint format clean
+.PHONY: install system-deps test test-quick bench demo demo-cli serve openapi lint format clean
 
 install: $(STAMP)
 
@@ -44,22 +44,35 @@ test-quick: install
 bench: install
 	$(PY) -m bench
 
-# The main job end to end on the built-in body and data, with short cpu-preset runs (10-20 min
-# on 2 cores): synthetic skirt scans -> diffused skinning -> stage one (template) -> stage two
-# (avatar) -> the built-in dance animated as PLY point clouds in out/demo/dance/.
+# The main job through the service (10-20 min on 2 cores): `fite serve` (API, a worker per queue,
+# an embedded Redis), synthetic skirt scans uploaded with the Python client, stage one and stage
+# two with short cpu-preset runs, the built-in dance animated and its 127 frames downloaded to
+# out/demo/dance/, the service stopped.
 FITE := $(VENV)/bin/fite
 DEMO := out/demo
 DEMO_STEPS ?= 300
 DANCE := fite_core/data/assets/motions/dance_127f.npz
 demo: install
-	$(FITE) synth $(DEMO)/data --outfits skirt --frames 24 --seed 0
-	$(FITE) skinning default $(DEMO)/skinning.npz --res 64 --float16
-	$(FITE) template $(DEMO)/data/skirt --skinning $(DEMO)/skinning.npz --preset cpu --steps $(DEMO_STEPS) \
-	  --out $(DEMO)/skirt_template.npz
-	$(FITE) avatar train $(DEMO)/data/skirt --templates $(DEMO)/skirt_template.npz --preset cpu \
-	  --steps $(DEMO_STEPS) --out $(DEMO)/avatar.pt
-	$(FITE) animate $(DEMO)/avatar.pt --outfit skirt --poses $(DANCE) --out $(DEMO)/dance
-	@echo "demo done: $(DEMO)/dance/frame_*.ply (127 frames, x y z nx ny nz)"
+	$(PY) tools/service_demo.py --out $(DEMO) --steps $(DEMO_STEPS)
+
+# The same science with the command line only, no service.
+demo-cli: install
+	$(FITE) synth $(DEMO)-cli/data --outfits skirt --frames 24 --seed 0
+	$(FITE) skinning default $(DEMO)-cli/skinning.npz --res 64 --float16
+	$(FITE) template $(DEMO)-cli/data/skirt --skinning $(DEMO)-cli/skinning.npz --preset cpu --steps $(DEMO_STEPS) \
+	  --out $(DEMO)-cli/skirt_template.npz
+	$(FITE) avatar train $(DEMO)-cli/data/skirt --templates $(DEMO)-cli/skirt_template.npz --preset cpu \
+	  --steps $(DEMO_STEPS) --out $(DEMO)-cli/avatar.pt
+	$(FITE) animate $(DEMO)-cli/avatar.pt --outfit skirt --poses $(DANCE) --out $(DEMO)-cli/dance
+	@echo "demo done: $(DEMO)-cli/dance/frame_*.ply (127 frames, x y z nx ny nz)"
+
+# The service for real use: REDIS_URL and DATABASE_URL from the environment (see README).
+serve: install
+	$(FITE) serve $(SERVE_ARGS)
+
+# openapi/openapi.json from the app (tests/api/test_openapi.py fails when it drifts).
+openapi: install
+	$(PY) -m api.openapi_doc
 
 lint: install
 	$(VENV)/bin/ruff check .

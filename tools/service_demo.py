@@ -1,0 +1,119 @@
+"""`make demo`: the main job through the service, as a user's script would do it.
+
+Starts `fite serve` (API, a worker per queue, an embedded Redis), makes synthetic skirt scans
+(`fite synth`), uploads them with the Python client, trains the template (stage one) and the
+avatar (stage two) with short cpu-preset runs, animates the built-in dance, downloads its frames
+and stops the service. Progress is printed throughout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+from api.client import FiteClient
+
+
+def fite(*args: str) -> list[str]:
+    return [str(Path(sys.executable).with_name("fite")), *args]
+
+
+class ProgressPrinter:
+    def __init__(self, label: str) -> None:
+        self.label = label
+        self.last = None
+        self.t0 = time.monotonic()
+
+    def __call__(self, job: dict) -> None:
+        p = job["progress"]
+        key = (job["state"], p["stage"], p["step"])
+        if key == self.last:
+            return
+        self.last = key
+        step = f" {p['step']}/{p['total']}" if p["total"] else ""
+        loss = f" loss {p['loss']:.4g}" if p["loss"] is not None else ""
+        eta = f" eta {p['eta_s']:.0f}s" if p["eta_s"] is not None else ""
+        stage = p["stage"] or ""
+        print(
+            f"  [{time.monotonic() - self.t0:6.1f}s] {self.label}: {job['state']} {stage}{step}{loss}{eta}", flush=True
+        )
+
+
+def wait_ready(url: str, proc: subprocess.Popen, timeout_s: float = 120) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SystemExit(f"fite serve exited with code {proc.returncode}")
+        try:
+            if httpx.get(url + "/readyz", timeout=2).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.5)
+    raise SystemExit("the service did not become ready")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--out", type=Path, default=Path("out/demo"))
+    parser.add_argument("--steps", type=int, default=300, help="optimizer steps of each stage")
+    parser.add_argument("--frames", type=int, default=24, help="synthetic frames (half are training scans)")
+    parser.add_argument("--port", type=int, default=8123)
+    args = parser.parse_args()
+    t_start = time.monotonic()
+    out: Path = args.out
+    data_dir = out / "service"
+    shutil.rmtree(data_dir, ignore_errors=True)
+    synth = out / "data"
+    if not (synth / "skirt" / "train").is_dir():
+        print("== making synthetic skirt scans (fite synth)", flush=True)
+        subprocess.run(
+            fite("synth", str(synth), "--outfits", "skirt", "--frames", str(args.frames), "--seed", "0"), check=True
+        )
+    env = {k: v for k, v in os.environ.items() if k not in ("REDIS_URL", "DATABASE_URL")}
+    url = f"http://127.0.0.1:{args.port}"
+    print(f"== starting the service (fite serve on {url}, embedded Redis, data in {data_dir})", flush=True)
+    serve = subprocess.Popen(fite("serve", "--port", str(args.port), "--data-dir", str(data_dir)), env=env)
+    try:
+        wait_ready(url, serve)
+        with FiteClient(url, timeout=120) as c:
+            subject = c.create_subject("demo")
+            outfit = c.create_outfit(subject["id"], "skirt")
+            scans = sorted((synth / "skirt" / "train").glob("*.npz"))
+            print(f"== uploading {len(scans)} training scans", flush=True)
+            for path in scans:
+                c.upload_scan(outfit["id"], path)
+            print(f"== stage one: the skirt's template ({args.steps} steps; the skinning field first)", flush=True)
+            job = c.start_template(outfit["id"], preset="cpu", steps=args.steps)
+            c.wait(job["id"], on_progress=ProgressPrinter("template"), poll_s=2)
+            print(f"== stage two: the avatar ({args.steps} steps)", flush=True)
+            job = c.start_avatar(subject["id"], [outfit["id"]], preset="cpu", steps=args.steps)
+            job = c.wait(job["id"], on_progress=ProgressPrinter("avatar"), poll_s=2)
+            avatar_id = job["target_id"]
+            print("== animating the built-in dance", flush=True)
+            job = c.wait(c.start_animation(avatar_id, "skirt")["id"], on_progress=ProgressPrinter("dance"), poll_s=1)
+            frames_dir = out / "dance"
+            shutil.rmtree(frames_dir, ignore_errors=True)
+            paths = c.download_frames(job["target_id"], frames_dir)
+    finally:
+        print("== stopping the service", flush=True)
+        serve.send_signal(signal.SIGINT)
+        try:
+            serve.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            serve.kill()
+    minutes = (time.monotonic() - t_start) / 60
+    print(f"demo done in {minutes:.1f} min: {len(paths)} frames (binary PLY, x y z nx ny nz) in {frames_dir}/")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
