@@ -5,8 +5,8 @@ created job stays ``queued`` and its task message waits in Redis."""
 from __future__ import annotations
 
 import json
+import queue
 import threading
-import time
 from datetime import datetime
 from http.server import BaseHTTPRequestHandler, HTTPServer
 from pathlib import Path
@@ -15,6 +15,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from api.db.models import Avatar, Job, JobState
+from api.routes import jobs as jobs_routes
 from api.services import Services
 from api.webhooks import SIGNATURE_HEADER, verify
 from tests.api.test_routes_support import (  # noqa: F401
@@ -226,31 +227,45 @@ def test_events_of_a_finished_job_is_one_end_event(client: TestClient, services:
     assert name == "end" and data["id"] == job_id and data["state"] == "cancelled"
 
 
-def test_events_follow_a_job_until_it_ends(client: TestClient, services: Services) -> None:
+def test_events_follow_a_job_until_it_ends(
+    client: TestClient, services: Services, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The job moves on only after the stream has read its current state (a spy on the stream's reads),
+    so the test does not depend on timing: queued, then running (with its progress), then succeeded."""
     job_id = add_job(services, state="queued")
+    reads: queue.Queue[str] = queue.Queue()
+    real_snapshot = jobs_routes._snapshot
 
-    def finish() -> None:
+    def spy(services_: Services, job_id_: str) -> dict | None:
+        snap = real_snapshot(services_, job_id_)
+        reads.put(snap["state"])
+        return snap
+
+    def wait_for(state: str) -> None:
+        while reads.get(timeout=10) != state:
+            pass
+
+    def drive() -> None:
+        wait_for("queued")
         with services.db.transaction() as s:
             job = s.get(Job, job_id)
             job.state, job.stage, job.step, job.total = JobState.RUNNING.value, "template.train", 3, 10
-        time.sleep(0.8)
+        wait_for("running")
         with services.db.transaction() as s:
             s.get(Job, job_id).state = JobState.SUCCEEDED.value
 
-    timer = threading.Timer(0.3, finish)
-    timer.start()
-    try:
-        t0 = time.monotonic()
-        with client.stream("GET", f"/v1/jobs/{job_id}/events") as r:
-            events = sse_events(r.read().decode())
-        assert time.monotonic() - t0 < 10
-    finally:
-        timer.join()
-    names = [n for n, _ in events]
-    assert names[0] == "progress" and names[-1] == "end" and names.count("end") == 1
-    assert events[0][1]["state"] == "queued" and events[-1][1]["state"] == "succeeded"
-    running = [d for n, d in events if d["state"] == "running"]
-    assert running and running[0]["progress"]["step"] == 3
+    monkeypatch.setattr(jobs_routes, "_snapshot", spy)
+    driver = threading.Thread(target=drive, daemon=True)
+    driver.start()
+    with client.stream("GET", f"/v1/jobs/{job_id}/events") as r:
+        events = sse_events(r.read().decode())
+    driver.join(timeout=10)
+    assert [(n, d["state"]) for n, d in events] == [
+        ("progress", "queued"),
+        ("progress", "running"),
+        ("end", "succeeded"),
+    ]
+    assert events[1][1]["progress"]["step"] == 3 and events[1][1]["progress"]["stage"] == "template.train"
 
 
 class _Hook(BaseHTTPRequestHandler):
