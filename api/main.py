@@ -69,5 +69,11 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
 
 
 def app_from_env() -> FastAPI:
-    """Entry point for uvicorn (``uvicorn --factory api.main:app_from_env``)."""
-    return create_app()
+    """Entry point for uvicorn (``uvicorn --factory api.main:app_from_env``); a bad setting stops
+    start-up with the message naming it."""
+    from api.settings import SettingsError
+
+    try:
+        return create_app()
+    except SettingsError as err:
+        raise SystemExit(f"fite api: {err}") from None

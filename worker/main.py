@@ -16,7 +16,7 @@ from celery.signals import worker_process_init, worker_ready  # noqa: E402
 from api.db.models import JobKind  # noqa: E402
 from api.queue import POSE_TASK, make_celery  # noqa: E402
 from api.services import Services  # noqa: E402
-from api.settings import get_settings  # noqa: E402
+from api.settings import SettingsError, get_settings  # noqa: E402
 from worker.runner import run_job  # noqa: E402
 from worker.tasks.animation import AvatarCache, pose_points, run_animation  # noqa: E402
 from worker.tasks.avatar import run_avatar, run_fit_scan  # noqa: E402
@@ -24,8 +24,11 @@ from worker.tasks.template import run_template  # noqa: E402
 
 log = logging.getLogger(__name__)
 
-settings = get_settings()
-app = make_celery(settings)
+try:
+    settings = get_settings()
+    app = make_celery(settings)
+except SettingsError as _err:
+    raise SystemExit(f"fite worker: {_err}") from None
 _services: Services | None = None
 _pose_cache = AvatarCache(settings.pose_cache_size)
 

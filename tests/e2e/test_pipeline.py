@@ -75,6 +75,13 @@ def run_pipeline(stack, synth_root: Path, webhook: tuple[str, list] | None = Non
         assert decoded.points.shape == (1, ani["points"], 3) and np.isfinite(decoded.points).all()
         np.testing.assert_allclose(decoded.points[0], points[:, :3], atol=1e-6)
         assert np.allclose(np.linalg.norm(decoded.normals[0], axis=1), 1.0, atol=1e-3)
+        # posing on demand (the animation worker, its avatar cache warm after the first call)
+        poses = np.zeros((2, 72))
+        poses[1, 3 * 18 + 2] = -1.2  # left elbow
+        for _ in range(2):
+            posed = pointbin.decode(c.pose(avatar["id"], "skirt", poses.tolist(), encoding="int16"))
+        assert posed.points.shape == (2, ani["points"], 3) and np.isfinite(posed.points).all()
+        assert not np.allclose(posed.points[0], posed.points[1], atol=1e-3)
     if webhook:
         (headers, body) = webhook[1][0]
         assert verify(WEBHOOK_SECRET, body, headers[SIGNATURE_HEADER])
