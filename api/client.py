@@ -213,9 +213,10 @@ class FiteClient:
             paths.append(path)
         return paths
 
-    def download_archive(self, animation_id: str, path: str | Path) -> Path:
+    def _download(self, url: str, path: str | Path) -> Path:
+        """Stream ``url`` into ``path`` (the body is never held whole in memory)."""
         path = Path(path)
-        with self.http.stream("GET", f"/v1/animations/{animation_id}/archive") as r:
+        with self.http.stream("GET", url) as r:
             if r.status_code >= 400:
                 r.read()
                 self._check(r)
@@ -223,6 +224,9 @@ class FiteClient:
                 for chunk in r.iter_bytes():
                     f.write(chunk)
         return path
+
+    def download_archive(self, animation_id: str, path: str | Path) -> Path:
+        return self._download(f"/v1/animations/{animation_id}/archive", path)
 
     def pose(
         self,
@@ -240,12 +244,4 @@ class FiteClient:
         return self._json("GET", "/v1/artefacts", params=params)["items"]
 
     def download_artefact(self, artefact_id: str, path: str | Path) -> Path:
-        path = Path(path)
-        with self.http.stream("GET", f"/v1/artefacts/{artefact_id}/content") as r:
-            if r.status_code >= 400:
-                r.read()
-                self._check(r)
-            with path.open("wb") as f:
-                for chunk in r.iter_bytes():
-                    f.write(chunk)
-        return path
+        return self._download(f"/v1/artefacts/{artefact_id}/content", path)

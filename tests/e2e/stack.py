@@ -14,6 +14,8 @@ from pathlib import Path
 
 import httpx
 
+from api.serve import worker_args
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -86,27 +88,7 @@ class ServiceStack:
 
     def start_worker(self, queue: str, name: str | None = None) -> subprocess.Popen:
         name = name or f"worker-{queue}-{len(self.workers)}"
-        proc = self._spawn(
-            name,
-            [
-                "-m",
-                "celery",
-                "-A",
-                "worker.main",
-                "worker",
-                "-Q",
-                queue,
-                "--pool",
-                "solo",
-                "-n",
-                f"{name}@%h",
-                "--loglevel",
-                "INFO",
-                "--without-gossip",
-                "--without-mingle",
-                "--without-heartbeat",
-            ],
-        )
+        proc = self._spawn(name, worker_args(queue, f"{name}@%h"))
         self.workers[name] = proc
         return proc
 
