@@ -1,0 +1,760 @@
+"""Service figures on the real stack, started here on loopback: the API (uvicorn) and one Celery
+worker per queue (``train``, ``animate``, ``--pool solo``) as child processes, a SQLite database in a
+temporary FITE_DATA_DIR, and the machine's Redis (db :data:`REDIS_DB`, flushed before and after).
+
+1. Status polling: :data:`POLL_CLIENTS` asyncio clients (httpx.AsyncClient, one connection each)
+   each GET ``/v1/jobs/{id}`` :data:`POLL_REQUESTS` times, back to back ("closed loop", the stress
+   case: latency is then clients / throughput) and at one request per :data:`POLL_INTERVAL_S` each
+   ("paced"); p50 / p99; the same against ``/healthz`` (the HTTP floor) and with ``--workers 2``;
+   the server's and the clients' CPU time per request; and a breakdown of one request's server time
+   measured in this process on the same SQLite file (database session, ``job_out``, pydantic, the
+   whole ASGI call, its threadpool hand-offs and what one costs).
+2. Upload of a ~200 MiB FITE scan npz (a synth scan resampled to :data:`BIG_SCAN_POINTS` points,
+   cached under ``.bench/service/``), streamed by httpx from the file: MB/s over the whole request
+   (validation included) and the API process's RSS before and at its peak (VmRSS sampled every
+   20 ms, and VmHWM after resetting it), with (peak - before) / file size.
+3. Enqueue to running with an idle train worker: template jobs (preset ``tiny``) created, watched
+   at 10 ms until ``running``, then cancelled and waited for; ``started_at - created_at`` and the wall
+   time from the POST's answer.
+4. Posing one pose on demand with a warm animation worker (a ``tiny`` avatar trained through the
+   API first; its template with :data:`TEMPLATE_STEPS` steps): p50 / p95 of :data:`POSE_SAMPLES` calls
+   after :data:`POSE_WARMUP`, with the task's own run time from the animation worker's log.
+
+Every child is stopped (and the Redis db flushed) whatever happens. The child processes' logs go to
+files in the temporary folder, never to this process's stdout (which carries the JSON figures).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import re
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import anyio.to_thread
+import httpx
+import numpy as np
+import redis
+
+REDIS_DB = 12
+REDIS_URL = f"redis://127.0.0.1:6379/{REDIS_DB}"
+CACHE = Path(__file__).resolve().parents[1] / ".bench" / "service"
+SKINNING_RESOLUTION = 32
+# Template steps: posing cost depends on the avatar's sizes (the tiny preset's), not on how well it is
+# trained; 20 steps keep the template job at ~20-40 s instead of the preset's 150 (~2 min on a busy box).
+TEMPLATE_STEPS = 20
+READY_TIMEOUT_S = 120.0
+JOB_TIMEOUT_S = 300.0
+STOP_TIMEOUT_S = 15.0
+
+POLL_CLIENTS = 50
+POLL_REQUESTS = 40
+POLL_INTERVAL_S = 0.5  # paced: 50 clients at 2 Hz, 100 requests/s offered
+POLL_P99_TARGET_MS = 25.0
+BREAKDOWN_REPEATS = 400
+
+BIG_SCAN_POINTS = 8_700_000  # 24 bytes a point: ~200 MiB
+BIG_SCAN_CHUNK = 1_000_000
+RSS_SAMPLE_S = 0.02
+RSS_RATIO_TARGET = 2.0
+
+ENQUEUE_SAMPLES = 6
+ENQUEUE_POLL_S = 0.01
+ENQUEUE_TARGET_S = 1.0
+
+POSE_WARMUP = 3
+POSE_SAMPLES = 30
+POSE_P50_TARGET_MS = 500.0
+POSE_ANGLE_SD = 0.15
+
+MIB = 1024 * 1024
+
+
+# ---------------------------------------------------------------------------------------------- data
+
+
+def _synth_root() -> Path:
+    """`fite synth` skirt data (6 frames: 3 train + 3 test scans), made once under .bench/."""
+    from fite_core.data.synthetic import generate
+
+    root = CACHE / "synth"
+    if not (root / "skirt" / "manifest.json").is_file():
+        generate(root, ["skirt"], frames=6, seed=0)
+    return root
+
+
+def _big_scan(synth: Path) -> Path:
+    """A valid FITE scan npz of ~200 MiB: a synth scan's mesh and fit with BIG_SCAN_POINTS surface samples."""
+    from fite_core.data import load_scan
+    from fite_core.data.sampling import sample_surface
+
+    path = CACHE / f"scan_{BIG_SCAN_POINTS}.npz"
+    marker = path.with_suffix(".ok")
+    if path.is_file() and marker.is_file() and marker.read_text() == str(path.stat().st_size):
+        return path
+    src = np.load(synth / "skirt" / "train" / "frame_0002.npz")
+    v, f = src["scan_v"].astype(np.float64), src["scan_f"]
+    points = np.empty((BIG_SCAN_POINTS, 3), np.float32)
+    normals = np.empty((BIG_SCAN_POINTS, 3), np.float32)
+    for i, start in enumerate(range(0, BIG_SCAN_POINTS, BIG_SCAN_CHUNK)):
+        n = min(BIG_SCAN_CHUNK, BIG_SCAN_POINTS - start)
+        s = sample_surface(v, f, n, seed=i)
+        points[start : start + n], normals[start : start + n] = s.points, s.normals
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    arrays = {k: src[k] for k in src.files if k not in ("scan_pc", "scan_n")}
+    np.savez(tmp, **arrays, scan_pc=points, scan_n=normals)
+    del points, normals
+    load_scan(tmp)  # the service's own reader must accept it
+    os.replace(tmp, path)
+    marker.write_text(str(path.stat().st_size))
+    return path
+
+
+# ---------------------------------------------------------------------------------------------- processes
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _proc_status_kib(pid: int, key: str) -> int:
+    with open(f"/proc/{pid}/status") as fh:
+        for line in fh:
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    raise KeyError(key)
+
+
+def _descendants(pid: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as fh:
+                    ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry))
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo.extend(children.get(p, []))
+    return out
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of ``pid`` and its descendants (the live ones)."""
+    total = 0
+    for p in _descendants(pid):
+        try:
+            with open(f"/proc/{p}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+            total += int(fields[11]) + int(fields[12])
+        except (OSError, IndexError, ValueError):
+            continue
+    return total / os.sysconf("SC_CLK_TCK")
+
+
+@dataclass
+class Child:
+    name: str
+    popen: subprocess.Popen
+    log: Path
+
+    def tail(self, lines: int = 30) -> str:
+        try:
+            return "\n".join(self.log.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+@dataclass
+class Stack:
+    """The service's processes on loopback, sharing a data dir, a SQLite file and a Redis db."""
+
+    root: Path
+    children: list[Child] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.data_dir = self.root / "data"
+        self.db_url = f"sqlite:///{self.data_dir / 'fite.db'}"
+        self.env = dict(os.environ)
+        self.env.update(
+            FITE_DATA_DIR=str(self.data_dir),
+            REDIS_URL=REDIS_URL,
+            DATABASE_URL=self.db_url,
+            FITE_SKINNING_RESOLUTION=str(SKINNING_RESOLUTION),
+            PYOPENGL_PLATFORM="osmesa",
+            PYTHONUNBUFFERED="1",
+        )
+
+    def prepare(self) -> None:
+        from api.db.migrate import upgrade
+
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        upgrade(self.db_url)
+
+    def spawn(self, name: str, args: list[str]) -> Child:
+        log = self.root / f"{name}.log"
+        with log.open("wb") as out:
+            popen = subprocess.Popen(
+                [sys.executable, *args],
+                env=self.env,
+                cwd=Path(__file__).resolve().parents[1],
+                stdin=subprocess.DEVNULL,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        child = Child(name, popen, log)
+        self.children.append(child)
+        return child
+
+    def start_api(self, workers: int = 1) -> tuple[Child, str]:
+        port = _free_port()
+        args = ["-m", "uvicorn", "--factory", "api.main:app_from_env", "--host", "127.0.0.1", "--port", str(port)]
+        args += ["--log-level", "warning", "--no-access-log", "--workers", str(workers)]
+        child = self.spawn(f"api-w{workers}-{port}", args)
+        url = f"http://127.0.0.1:{port}"
+        self._wait(child, lambda: _ready(url), "GET /readyz answering 200")
+        return child, url
+
+    def start_worker(self, queue: str) -> Child:
+        args = ["-m", "celery", "-A", "worker.main", "worker", "-Q", queue, "--pool", "solo"]
+        args += ["-n", f"bench-{queue}-{os.getpid()}@%h", "--loglevel", "INFO"]
+        args += ["--without-gossip", "--without-mingle", "--without-heartbeat"]
+        return self.spawn(f"worker-{queue}", args)
+
+    def wait_worker(self, child: Child) -> None:
+        self._wait(child, lambda: " ready." in child.log.read_text(errors="replace"), "the worker's 'ready.' line")
+
+    def _wait(self, child: Child, ok: Callable[[], bool], what: str) -> None:
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while time.monotonic() < deadline:
+            if child.popen.poll() is not None:
+                raise RuntimeError(f"{child.name} exited with code {child.popen.returncode}:\n{child.tail()}")
+            if ok():
+                return
+            time.sleep(0.2)
+        raise RuntimeError(f"{child.name}: no {what} within {READY_TIMEOUT_S:.0f} s:\n{child.tail()}")
+
+    def stop(self, child: Child) -> None:
+        """SIGTERM to the API's process group, SIGQUIT (cold shutdown) to a worker's; SIGKILL after a while."""
+        if child.popen.poll() is None:
+            sig = signal.SIGTERM if child.name.startswith("api") else signal.SIGQUIT
+            try:
+                os.killpg(child.popen.pid, sig)
+            except ProcessLookupError:
+                pass
+            try:
+                child.popen.wait(timeout=STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                os.killpg(child.popen.pid, signal.SIGKILL)
+                child.popen.wait()
+        if child in self.children:
+            self.children.remove(child)
+
+    def stop_all(self) -> None:
+        for child in list(self.children):
+            try:
+                self.stop(child)
+            except Exception as err:  # keep stopping the others
+                sys.stderr.write(f"[bench service] stopping {child.name}: {err}\n")
+
+
+def _ready(url: str) -> bool:
+    try:
+        return httpx.get(url + "/readyz", timeout=2).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
+def _flush_redis() -> None:
+    client = redis.Redis.from_url(REDIS_URL)
+    try:
+        client.flushdb()
+    finally:
+        client.close()
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+
+
+def _pct(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q))
+
+
+def _fig(name: str, value: float, unit: str, samples: int, target: float | None = None, **extra: Any) -> dict:
+    fig: dict[str, Any] = {"name": f"service.{name}", "value": round(value, 3), "unit": unit, "samples": samples}
+    fig["loadavg_1m"] = round(os.getloadavg()[0], 2)  # the machine is shared: how busy it was just then
+    if target is not None:
+        fig["target"] = target
+        fig["meets_target"] = bool(value <= target)
+    return {**fig, **extra}
+
+
+def _ok(r: httpx.Response) -> Any:
+    if r.status_code >= 400:
+        raise RuntimeError(f"{r.request.method} {r.request.url.path}: HTTP {r.status_code}: {r.text[:500]}")
+    return r.json() if r.headers.get("content-type", "").startswith(("application/json", "application/problem")) else r
+
+
+def _wait_job(c: httpx.Client, job_id: str, poll_s: float = 0.5, timeout_s: float = JOB_TIMEOUT_S) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        job = _ok(c.get(f"/v1/jobs/{job_id}"))
+        if job["state"] in ("succeeded", "failed", "cancelled"):
+            return job
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"job {job_id} still {job['state']} after {timeout_s:.0f} s")
+        time.sleep(poll_s)
+
+
+def _upload_small(c: httpx.Client, outfit_id: str, path: Path) -> None:
+    with path.open("rb") as f:
+        _ok(c.post(f"/v1/outfits/{outfit_id}/scans", files={"file": (path.name, f)}, data={"split": "train"}))
+
+
+def _ts(text: str) -> datetime:
+    return datetime.fromisoformat(text)
+
+
+# ---------------------------------------------------------------------------------------------- 1. polling
+
+
+async def _poll_clients(url: str, path: str, clients: int, count: int, interval_s: float) -> list[float]:
+    latencies: list[float] = []
+    errors: list[str] = []
+    start = asyncio.Event()
+
+    async def client(i: int) -> None:
+        async with httpx.AsyncClient(base_url=url, timeout=30) as c:
+            await c.get(path)  # opens the connection (not counted)
+            await start.wait()
+            t_first = time.perf_counter() + interval_s * i / clients
+            for k in range(count):
+                if interval_s:
+                    await asyncio.sleep(max(0.0, t_first + k * interval_s - time.perf_counter()))
+                t0 = time.perf_counter()
+                r = await c.get(path)
+                latencies.append(time.perf_counter() - t0)
+                if r.status_code != 200:
+                    errors.append(f"HTTP {r.status_code}")
+
+    tasks = [asyncio.create_task(client(i)) for i in range(clients)]
+    await asyncio.sleep(0.5)
+    start.set()
+    await asyncio.gather(*tasks)
+    if errors:
+        raise RuntimeError(f"{len(errors)} polls failed, e.g. {errors[0]}")
+    return latencies
+
+
+def _poll_figures(label: str, url: str, pid: int, path: str, interval_s: float, target: float | None) -> list[dict]:
+    cpu0, client0, t0 = _cpu_s(pid), time.process_time(), time.perf_counter()
+    lat = asyncio.run(_poll_clients(url, path, POLL_CLIENTS, POLL_REQUESTS, interval_s))
+    wall = time.perf_counter() - t0 - 0.5  # less the start-up pause
+    n = len(lat)
+    extra = {
+        "clients": POLL_CLIENTS,
+        "requests_per_client": POLL_REQUESTS,
+        "interval_s": interval_s or None,
+        "throughput_rps": round(n / wall, 1),
+        "server_cpu_ms_per_request": round((_cpu_s(pid) - cpu0 - 0.0) * 1000 / n, 3),
+        "client_cpu_ms_per_request": round((time.process_time() - client0) * 1000 / n, 3),
+    }
+    ms = [x * 1000 for x in lat]
+    return [
+        _fig(f"{label}.p50_ms", _pct(ms, 50), "ms", n, target, **extra),
+        _fig(f"{label}.p99_ms", _pct(ms, 99), "ms", n, target, **extra),
+    ]
+
+
+def _median_us(fn: Callable[[], object], repeats: int = BREAKDOWN_REPEATS) -> float:
+    for _ in range(20):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e6
+
+
+def _breakdown(stack: Stack, job_id: str) -> dict:
+    """One status request's server time, piece by piece, in this process (same SQLite file)."""
+    from pydantic import TypeAdapter
+
+    from api.db.models import Job
+    from api.jobs import job_out
+    from api.main import create_app
+    from api.schemas.jobs import JobOut
+    from api.services import Services
+    from api.settings import Settings
+
+    services = Services.from_settings(Settings(data_dir=stack.data_dir, database_url=stack.db_url, redis_url=REDIS_URL))
+    try:
+        app = create_app(services=services)
+
+        def session_get() -> Job:
+            with services.db.session() as s:
+                return s.get(Job, job_id)
+
+        job = session_get()
+        out = job_out(job)
+        adapter = TypeAdapter(JobOut)
+
+        def pydantic_round() -> bytes:
+            return adapter.dump_json(adapter.validate_python(out, from_attributes=True))
+
+        loop = asyncio.new_event_loop()
+
+        def asgi(path: str) -> Callable[[], None]:
+            scope = {
+                "type": "http",
+                "asgi": {"version": "3.0"},
+                "http_version": "1.1",
+                "method": "GET",
+                "scheme": "http",
+                "path": path,
+                "raw_path": path.encode(),
+                "query_string": b"",
+                "root_path": "",
+                "headers": [(b"host", b"127.0.0.1")],
+                "client": ("127.0.0.1", 50000),
+                "server": ("127.0.0.1", 80),
+            }
+
+            async def receive() -> dict:
+                return {"type": "http.request", "body": b"", "more_body": False}
+
+            async def send(message: dict) -> None:
+                if message["type"] == "http.response.start" and message["status"] != 200:
+                    raise RuntimeError(f"{path}: HTTP {message['status']}")
+
+            return lambda: loop.run_until_complete(app(dict(scope), receive, send))
+
+        try:
+            parts = {
+                "db_session_get_us": _median_us(session_get),
+                "job_out_us": _median_us(lambda: job_out(job)),
+                "pydantic_validate_dump_us": _median_us(pydantic_round),
+                "asgi_get_job_us": _median_us(asgi(f"/v1/jobs/{job_id}")),
+                "asgi_healthz_us": _median_us(asgi("/healthz")),
+                "threadpool_hop_us": _median_us(lambda: loop.run_until_complete(anyio.to_thread.run_sync(int))),
+            }
+            hops = {
+                "threadpool_hops_get_job": _count_hops(asgi(f"/v1/jobs/{job_id}")),
+                "threadpool_hops_healthz": _count_hops(asgi("/healthz")),
+            }
+        finally:
+            loop.close()
+    finally:
+        services.close()
+    return {**{k: round(v, 1) for k, v in parts.items()}, **hops}
+
+
+def _count_hops(call: Callable[[], None]) -> int:
+    """How many times one request hands work to the threadpool (sync dependencies, sync endpoints,
+    the response validation of a sync endpoint: Starlette/FastAPI call ``anyio.to_thread.run_sync``)."""
+    original = anyio.to_thread.run_sync
+    count = 0
+
+    async def counting(*args: Any, **kwargs: Any) -> Any:
+        nonlocal count
+        count += 1
+        return await original(*args, **kwargs)
+
+    anyio.to_thread.run_sync = counting
+    try:
+        call()
+    finally:
+        anyio.to_thread.run_sync = original
+    return count
+
+
+# ---------------------------------------------------------------------------------------------- 2. upload
+
+
+class _TimedFile:
+    """A read-only file that remembers when its last byte was read (the body is then sent)."""
+
+    def __init__(self, path: Path) -> None:
+        self._f = path.open("rb")
+        self.size = path.stat().st_size
+        self.done_at: float | None = None
+
+    def read(self, n: int = -1) -> bytes:
+        data = self._f.read(n)
+        if self._f.tell() >= self.size and self.done_at is None:
+            self.done_at = time.perf_counter()
+        return data
+
+    def seek(self, *args: int) -> int:
+        return self._f.seek(*args)
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def fileno(self) -> int:
+        return self._f.fileno()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+class _RssSampler(threading.Thread):
+    def __init__(self, pid: int) -> None:
+        super().__init__(daemon=True)
+        self.pid = pid
+        self.peak_kib = 0
+        self.series: list[tuple[float, int]] = []
+        self._halt = threading.Event()
+
+    def run(self) -> None:
+        while not self._halt.is_set():
+            kib = _proc_status_kib(self.pid, "VmRSS")
+            self.peak_kib = max(self.peak_kib, kib)
+            self.series.append((time.perf_counter(), kib))
+            self._halt.wait(RSS_SAMPLE_S)
+
+    def stop(self) -> None:
+        self._halt.set()
+        self.join()
+
+    def peak_until(self, t: float) -> int:
+        return max((kib for ts, kib in self.series if ts <= t), default=0)
+
+
+def _upload_figures(c: httpx.Client, pid: int, outfit_id: str, path: Path) -> list[dict]:
+    before_kib = _proc_status_kib(pid, "VmRSS")
+    try:  # reset VmHWM to the current RSS (Linux: "5" to clear_refs), so VmHWM is this upload's peak
+        Path(f"/proc/{pid}/clear_refs").write_text("5")
+        hwm_reset = True
+    except OSError:
+        hwm_reset = False
+    sampler = _RssSampler(pid)
+    sampler.start()
+    body = _TimedFile(path)
+    try:
+        t0 = time.perf_counter()
+        r = c.post(
+            f"/v1/outfits/{outfit_id}/scans",
+            files={"file": (path.name, body, "application/octet-stream")},
+            data={"split": "train"},
+            timeout=600,
+        )
+        total = time.perf_counter() - t0
+    finally:
+        body.close()
+        sampler.stop()
+    scans = _ok(r)["scans"]
+    hwm_kib = _proc_status_kib(pid, "VmHWM")
+    peak_kib = max(sampler.peak_kib, hwm_kib) if hwm_reset else sampler.peak_kib
+    size_mib = body.size / MIB
+    sent = (body.done_at or t0 + total) - t0
+    common = {
+        "file_mib": round(size_mib, 1),
+        "points": scans[0]["summary"]["points"],
+        "send_s": round(sent, 2),
+        "after_send_s": round(total - sent, 2),
+        "total_s": round(total, 2),
+    }
+    rss = {
+        "rss_before_mib": round(before_kib / 1024, 1),
+        "rss_peak_mib": round(peak_kib / 1024, 1),
+        "rss_peak_sampled_mib": round(sampler.peak_kib / 1024, 1),
+        "vmhwm_mib": round(hwm_kib / 1024, 1) if hwm_reset else None,
+        "rss_peak_while_receiving_mib": round(sampler.peak_until(t0 + sent) / 1024, 1),
+        "rss_samples": len(sampler.series),
+        **common,
+    }
+    delta = (peak_kib - before_kib) / 1024
+    return [
+        _fig("upload_200mib.throughput_mib_s", size_mib / total, "MiB/s", 1, None, **common),
+        _fig("upload_200mib.peak_rss_mib", peak_kib / 1024, "MiB", 1, None, **rss),
+        _fig("upload_200mib.rss_growth_over_file_size", delta / size_mib, "x", 1, RSS_RATIO_TARGET, **rss),
+    ]
+
+
+# ---------------------------------------------------------------------------------------------- 3. enqueue
+
+
+def _enqueue_figures(c: httpx.Client, outfit_id: str) -> list[dict]:
+    rows, walls, posts, seen = [], [], [], []
+    for _ in range(ENQUEUE_SAMPLES):
+        time.sleep(0.5)  # the worker is back waiting on the queue
+        t0 = time.perf_counter()
+        job = _ok(c.post(f"/v1/outfits/{outfit_id}/template-jobs", json={"preset": "tiny"}))
+        t_resp = time.perf_counter()
+        deadline = t_resp + 60
+        while job["state"] == "queued" and time.perf_counter() < deadline:
+            time.sleep(ENQUEUE_POLL_S)
+            job = _ok(c.get(f"/v1/jobs/{job['id']}"))
+        t_run = time.perf_counter()
+        _ok(c.post(f"/v1/jobs/{job['id']}/cancel"))
+        end = _wait_job(c, job["id"], poll_s=0.1)
+        if end["started_at"] is None:
+            raise RuntimeError(f"job {job['id']} never started ({end['state']})")
+        seen.append(job["state"])
+        posts.append(t_resp - t0)
+        walls.append(t_run - t_resp)
+        rows.append((_ts(end["started_at"]) - _ts(end["created_at"])).total_seconds())
+    extra = {"states_seen": sorted(set(seen)), "post_ms_median": round(statistics.median(posts) * 1000, 1)}
+    return [
+        _fig("enqueue_to_running.row_s.median", statistics.median(rows), "s", len(rows), ENQUEUE_TARGET_S,
+             max_s=round(max(rows), 3), **extra),
+        _fig("enqueue_to_running.wall_s.median", statistics.median(walls), "s", len(walls), ENQUEUE_TARGET_S,
+             max_s=round(max(walls), 3), poll_s=ENQUEUE_POLL_S, **extra),
+    ]  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------- 4. posing
+
+
+def _task_seconds(worker: Child, task: str) -> list[float]:
+    """Run times of ``task`` as the worker logged them ("Task NAME[id] succeeded in 0.02s")."""
+    pattern = re.compile(re.escape(task) + r"\[[^\]]+\] succeeded in ([0-9.]+)s")
+    return [float(x) for x in pattern.findall(worker.log.read_text(errors="replace"))]
+
+
+def _pose_figures(c: httpx.Client, avatar_id: str, outfit: str, worker: Child) -> list[dict]:
+    rng = np.random.default_rng(0)
+    times, sizes = [], set()
+    for i in range(POSE_WARMUP + POSE_SAMPLES):
+        pose = np.zeros(72)
+        pose[3:] = rng.normal(0.0, POSE_ANGLE_SD, 69)
+        t0 = time.perf_counter()
+        r = c.post(f"/v1/avatars/{avatar_id}/pose", json={"outfit": outfit, "poses": [pose.tolist()]})
+        dt = time.perf_counter() - t0
+        _ok(r)
+        sizes.add(len(r.content))
+        if i >= POSE_WARMUP:
+            times.append(dt * 1000)
+    time.sleep(0.5)  # the worker's log lines
+    in_worker = [x * 1000 for x in _task_seconds(worker, "fite.pose")[-POSE_SAMPLES:]]
+    extra = {
+        "warmup": POSE_WARMUP,
+        "response_bytes": sorted(sizes),
+        "worker_task_ms_p50": round(_pct(in_worker, 50), 1) if in_worker else None,
+        "worker_task_ms_p95": round(_pct(in_worker, 95), 1) if in_worker else None,
+    }
+    return [
+        _fig("pose_one.p50_ms", _pct(times, 50), "ms", len(times), POSE_P50_TARGET_MS, **extra),
+        _fig("pose_one.p95_ms", _pct(times, 95), "ms", len(times), None, **extra),
+    ]
+
+
+# ---------------------------------------------------------------------------------------------- run
+
+
+def _log(msg: str) -> None:
+    sys.stderr.write(f"[bench service] {msg}\n")
+    sys.stderr.flush()
+
+
+def run() -> list[dict]:
+    t_data = time.perf_counter()
+    synth = _synth_root()
+    big = _big_scan(synth)
+    figures: list[dict] = []
+    _log(f"data ready in {time.perf_counter() - t_data:.1f} s ({big.stat().st_size / MIB:.0f} MiB scan)")
+    _flush_redis()
+    with tempfile.TemporaryDirectory(prefix="fite-bench-service-") as tmp:
+        stack = Stack(Path(tmp))
+        try:
+            stack.prepare()
+            train = stack.start_worker("train")
+            animate = stack.start_worker("animate")
+            api, url = stack.start_api(workers=1)
+            pid = api.popen.pid
+            with httpx.Client(base_url=url, timeout=120) as c:
+                figures += _scenario(stack, c, url, pid, synth, big, (train, animate))
+        finally:
+            stack.stop_all()
+            _flush_redis()
+    return figures
+
+
+def _scenario(
+    stack: Stack, c: httpx.Client, url: str, pid: int, synth: Path, big: Path, workers: tuple[Child, Child]
+) -> list[dict]:
+    figures: list[dict] = []
+    subject = _ok(c.post("/v1/subjects", json={"name": "bench", "body": "default"}))
+    outfits = {
+        n: _ok(c.post(f"/v1/subjects/{subject['id']}/outfits", json={"name": n}))["id"]
+        for n in ("skirt", "probe", "big")
+    }
+    train_files = sorted((synth / "skirt" / "train").glob("*.npz"))
+    for path in train_files:
+        _upload_small(c, outfits["skirt"], path)
+    for path in train_files[:2]:
+        _upload_small(c, outfits["probe"], path)
+
+    _log("uploading the 200 MiB scan")
+    figures += _upload_figures(c, pid, outfits["big"], big)
+
+    for w in workers:
+        stack.wait_worker(w)
+    t0 = time.perf_counter()
+    body = {"preset": "tiny", "steps": TEMPLATE_STEPS}
+    template_job = _ok(c.post(f"/v1/outfits/{outfits['skirt']}/template-jobs", json=body))
+    done = _wait_job(c, template_job["id"])
+    if done["state"] != "succeeded":
+        raise RuntimeError(f"template job {done['state']}: {done.get('error')}")
+    train_s = done["result"].get("train_seconds")
+    figures.append(_fig("setup.template_tiny_job_s", time.perf_counter() - t0, "s", 1, steps=TEMPLATE_STEPS,
+                        train_seconds=train_s))  # fmt: skip
+    _log("template trained; polling")
+
+    job_path = f"/v1/jobs/{template_job['id']}"
+    figures += _poll_figures("status_poll.w1.closed_loop", url, pid, job_path, 0.0, POLL_P99_TARGET_MS)
+    figures += _poll_figures("status_poll.w1.paced", url, pid, job_path, POLL_INTERVAL_S, POLL_P99_TARGET_MS)
+    figures += _poll_figures("healthz_poll.w1.closed_loop", url, pid, "/healthz", 0.0, None)
+    figures.append(_fig("status_poll.server_breakdown.asgi_get_job_us", 0, "us", BREAKDOWN_REPEATS))
+    figures[-1].update(_breakdown(stack, template_job["id"]))
+    figures[-1]["value"] = figures[-1]["asgi_get_job_us"]
+
+    api2, url2 = stack.start_api(workers=2)
+    try:
+        pid2 = api2.popen.pid
+        figures += _poll_figures("status_poll.w2.closed_loop", url2, pid2, job_path, 0.0, POLL_P99_TARGET_MS)
+        figures += _poll_figures("status_poll.w2.paced", url2, pid2, job_path, POLL_INTERVAL_S, POLL_P99_TARGET_MS)
+    finally:
+        stack.stop(api2)
+
+    _log("enqueue-to-running samples")
+    figures += _enqueue_figures(c, outfits["probe"])
+
+    t0 = time.perf_counter()
+    body = {"subject_id": subject["id"], "outfit_ids": [outfits["skirt"]], "name": "bench", "preset": "tiny"}
+    avatar_job = _ok(c.post("/v1/avatars", json=body))
+    done = _wait_job(c, avatar_job["id"])
+    if done["state"] != "succeeded":
+        raise RuntimeError(f"avatar job {done['state']}: {done.get('error')}")
+    figures.append(_fig("setup.avatar_tiny_job_s", time.perf_counter() - t0, "s", 1))
+    avatar = _ok(c.get(f"/v1/avatars/{done['target_id']}"))
+    _log("avatar trained; posing")
+    figures += _pose_figures(c, avatar["id"], avatar["outfits"][0], workers[1])
+    return figures
+
+
+if __name__ == "__main__":
+    for fig in run():
+        sys.stdout.write(json.dumps(fig) + "\n")
