@@ -11,7 +11,8 @@ from sqlalchemy.orm import Session
 from api.services import Services
 
 
-def get_services(request: Request) -> Services:
+async def get_services(request: Request) -> Services:
+    # async: an attribute lookup needs no hop to the threadpool (each hop costs ~0.2 ms)
     return request.app.state.services
 
 

@@ -53,9 +53,15 @@ def list_jobs(
     return paginate(session, stmt.order_by(Job.created_at.desc(), Job.id), limit, offset, job_out)
 
 
+def _read_job(services: Services, job_id: str) -> JobOut:
+    with services.db.session() as session:
+        return job_out(get_job(session, job_id))
+
+
 @router.get("/{job_id}", operation_id="getJob", response_model=JobOut, responses=problems(404))
-def read_job(job_id: str, session: SessionDep) -> JobOut:
-    return job_out(get_job(session, job_id))
+async def read_job(job_id: str, services: ServicesDep) -> JobOut:
+    """The job (the route clients poll: one hop to the threadpool for the database, nothing else)."""
+    return await run_in_threadpool(_read_job, services, job_id)
 
 
 def _notify(services: Services, job_id: str) -> None:

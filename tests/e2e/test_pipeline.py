@@ -52,6 +52,22 @@ def read_ply_points(data: bytes) -> np.ndarray:
     return np.frombuffer(body, dtype="<f4").reshape(count, 6)
 
 
+def check_downloads(c: FiteClient, stack, outfit: dict, avatar: dict, ani: dict) -> None:
+    import zipfile
+
+    from fite_core.avatar.artefact import load_avatar
+    from fite_core.template.artefact import load_template
+
+    archive = c.download_archive(ani["id"], stack.data_dir / "frames.zip")
+    with zipfile.ZipFile(archive) as zf:
+        assert len(zf.namelist()) == ani["frames"]
+    (tpl,) = c.artefacts(outfit["id"])
+    assert tpl["kind"] == "template"
+    assert load_template(c.download_artefact(tpl["id"], stack.data_dir / "t.npz")).points.shape[0] > 0
+    (pt,) = c.artefacts(avatar["id"])
+    assert load_avatar(c.download_artefact(pt["id"], stack.data_dir / "a.pt")).outfit_names == ["skirt"]
+
+
 def run_pipeline(stack, synth_root: Path, webhook: tuple[str, list] | None = None) -> None:
     stack.start_api()
     stack.start_worker("train")
@@ -82,6 +98,18 @@ def run_pipeline(stack, synth_root: Path, webhook: tuple[str, list] | None = Non
             posed = pointbin.decode(c.pose(avatar["id"], "skirt", poses.tolist(), encoding="int16"))
         assert posed.points.shape == (2, ani["points"], 3) and np.isfinite(posed.points).all()
         assert not np.allclose(posed.points[0], posed.points[1], atol=1e-3)
+        check_downloads(c, stack, outfit, avatar, ani)
+        # an uploaded pose sequence (JSON) and a novel scan fitted as a new outfit
+        seq = stack.data_dir / "three_poses.json"
+        seq.write_text(json.dumps({"poses": poses[[0, 1, 1]].tolist(), "transl": [[0, 0, 0]] * 3, "fps": 30}))
+        job = c.wait(c.start_animation(avatar["id"], "skirt", poses=seq)["id"], timeout_s=300)
+        assert c.animation(job["target_id"])["frames"] == 3
+        new_outfit = c.create_outfit(subject["id"], "skirt2")
+        test_scan = sorted((synth_root / "skirt" / "test").glob("*.npz"))[0]
+        scan = c.upload_scan(new_outfit["id"], test_scan, split="test")[0]
+        job = c.wait(c.start_fit_scan(avatar["id"], scan["id"], "skirt", steps=10)["id"], timeout_s=300)
+        assert job["result"]["outfits"] == ["skirt", "skirt2"]
+        assert c.avatar(avatar["id"])["outfits"] == ["skirt", "skirt2"]
     if webhook:
         (headers, body) = webhook[1][0]
         assert verify(WEBHOOK_SECRET, body, headers[SIGNATURE_HEADER])
