@@ -19,6 +19,7 @@ def template(
         str, typer.Option("--preset", help="cpu | paper | tiny (smoke tests only; quality is poor)")
     ] = "cpu",
     steps: Annotated[int | None, typer.Option("--steps", help="optimizer steps (default: the preset's)")] = None,
+    threads: Annotated[int | None, typer.Option("--threads", help="torch threads (default: the preset's)")] = None,
     mode: Annotated[
         str | None, typer.Option("--mode", help="correspondences: cached | recompute (default: cached)")
     ] = None,
@@ -41,6 +42,8 @@ def template(
         config = StageOneConfig.preset(preset)
         if steps is not None:
             config = config.with_steps(steps)
+        if threads is not None:
+            config = replace(config, train=replace(config.train, num_threads=threads))
         if mode is not None:
             corr = replace(config.model.correspondence, mode=mode)
             config = replace(config, model=replace(config.model, correspondence=corr))

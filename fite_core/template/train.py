@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from dataclasses import field as dataclass_field
 from pathlib import Path
@@ -78,6 +80,8 @@ class TemplateTrainConfig:
             trained longer); between checks of equal quality the score varies by ~0.01-0.02.
         fidelity_resolution: marching-cubes grid of that score's coarse extraction.
         fidelity_points: uniform points per scan of that score's volumetric IoUs.
+        num_threads: torch threads during training and extraction (``None``: leave torch's
+            setting); restored afterwards.
     """
 
     steps: int = 8001
@@ -91,8 +95,12 @@ class TemplateTrainConfig:
     keep_best_tolerance: float = 0.02
     fidelity_resolution: int = 64
     fidelity_points: int = 20_000
+    num_threads: int | None = None
 
     def __post_init__(self) -> None:
+        n = self.num_threads
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+            raise InvalidInputError(f"num_threads={n!r}", "a positive number of threads, or None")
         if self.steps < 1 or self.batch_scans < 1 or self.check_every < 1:
             raise InvalidInputError(
                 f"steps={self.steps}, batch_scans={self.batch_scans}, check_every={self.check_every}",
@@ -152,15 +160,19 @@ STAGE_ONE_PRESETS: dict[str, StageOneConfig] = {
     # tiny: for smoke tests only; quality is poor. The cpu network, fewer samples, a fixed step
     # budget (no stop condition, no keep_best scoring), a checkpoint every 5 steps (a run killed
     # mid-way resumes from a step > 0) and a coarse extraction (64³, 3000 points): still one
-    # watertight mesh that stage two accepts. Measured on `fite synth --outfits skirt --frames 6`
-    # (3 training scans, 64³ field, 2 cores): about 8 s of training plus extraction.
+    # watertight mesh that stage two accepts. One torch thread: beside other busy processes (a
+    # service and its tests on 2 cores) two threads took 3x the wall time and 4x the CPU time.
+    # Measured on `fite synth --outfits skirt --frames 6` (3 training scans, 64³ field, 2 cores):
+    # about 8 s of training plus extraction on an idle machine.
     "tiny": StageOneConfig(
         TemplateConfig.preset(
             "cpu",
             sampling=SamplingConfig(surface_points=2000, uniform_points=250),
             correspondence=CorrespondenceConfig(resample_every=TINY_RESAMPLE_EVERY),
         ),
-        TemplateTrainConfig(steps=TINY_STEPS, lr=5e-3, grad_clip_norm=1.0, check_every=50, checkpoint_every=5),
+        TemplateTrainConfig(
+            steps=TINY_STEPS, lr=5e-3, grad_clip_norm=1.0, check_every=50, checkpoint_every=5, num_threads=1
+        ),
         ExtractionConfig(resolution=64, num_points=3_000),
     ),
 }
@@ -465,6 +477,31 @@ def train_template(
     resume_from: str | Path | None = None,
 ) -> StageOneResult:
     """Train stage one on ``outfit`` and extract its template."""
+    with torch_threads(config.train.num_threads):
+        return _train_template(outfit, body, field, config, progress, checkpoint_path, resume_from)
+
+
+@contextmanager
+def torch_threads(num_threads: int | None) -> Iterator[None]:
+    """Run the block with ``num_threads`` torch threads (``None``: unchanged), then restore."""
+    before = torch.get_num_threads()
+    if num_threads is not None:
+        torch.set_num_threads(num_threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _train_template(
+    outfit: OutfitScans,
+    body: BodyModel,
+    field: SkinningField,
+    config: StageOneConfig,
+    progress: Progress,
+    checkpoint_path: str | Path | None,
+    resume_from: str | Path | None,
+) -> StageOneResult:
     task = TemplateTask(outfit, body, field, config, progress)
     tcfg = config.train
     callbacks = []

@@ -18,7 +18,13 @@ from fite_core.avatar.train import load_outfit_scans as load_avatar_scans
 from fite_core.errors import InvalidInputError
 from fite_core.progress import Progress
 from fite_core.template.inputs import load_outfit_scans
-from fite_core.template.train import STAGE_ONE_PRESETS, StageOneConfig, TemplateTask, train_template
+from fite_core.template.train import (
+    STAGE_ONE_PRESETS,
+    StageOneConfig,
+    TemplateTask,
+    TemplateTrainConfig,
+    train_template,
+)
 from fite_core.train import checkpoint_step
 from fite_core.train.loop import check_plain
 from tests.fite_core.template import stage_one_fixtures as fx
@@ -28,8 +34,10 @@ class Killed(BaseException):
     """Stands for the worker process dying mid-run (no checkpoint on the way out)."""
 
 
-def kill_at(stage: str, step: int) -> Progress:
+def kill_at(stage: str, step: int, threads: list[int] | None = None) -> Progress:
     def on_event(ev) -> None:
+        if threads is not None:
+            threads.append(torch.get_num_threads())
         if ev.stage == stage and ev.step == step:
             raise Killed
 
@@ -45,6 +53,14 @@ def test_tiny_stage_one_preset_is_small_and_checkpoints_often():
     cpu = StageOneConfig.preset("cpu")
     assert cfg.model.sampling.points_per_scan < cpu.model.sampling.points_per_scan
     assert "smoke tests only" in StageOneConfig.preset.__doc__
+    assert cfg.train.num_threads == 1  # on a busy 2-core box two threads were 3x slower
+
+
+def test_num_threads_is_checked():
+    assert TemplateTrainConfig().num_threads is None
+    for bad in (0, -1, True, 1.5):
+        with pytest.raises(InvalidInputError, match="num_threads"):
+            TemplateTrainConfig(num_threads=bad)
 
 
 def test_stage_one_steps_override():
@@ -79,9 +95,11 @@ def test_tiny_presets_end_to_end_with_a_kill_and_resume_in_each_stage(data, tmp_
     scans = load_outfit_scans(data / "skirt", body)
     cfg = StageOneConfig.preset("tiny")
     ckpt = tmp_path / "template.ckpt.pt"
+    threads_before, threads_during = torch.get_num_threads(), []
     with pytest.raises(Killed):
-        train_template(scans, body, field, cfg, kill_at("template.train", 12), checkpoint_path=ckpt)
+        train_template(scans, body, field, cfg, kill_at("template.train", 12, threads_during), checkpoint_path=ckpt)
     assert checkpoint_step(ckpt) == 10
+    assert set(threads_during) == {1} and torch.get_num_threads() == threads_before  # restored, even on a kill
     t0 = time.perf_counter()
     one = train_template(scans, body, field, cfg, checkpoint_path=ckpt, resume_from=ckpt)
     stage_one_s = time.perf_counter() - t0
