@@ -45,8 +45,9 @@ class Scan:
         transl: body translation, metres.
         vertices: closed scan mesh vertices (``scan_v``), metres, in the posed space.
         faces: scan mesh triangles (``scan_f``).
-        points: uniform surface samples (``scan_pc``).
-        normals: unit normals at ``points`` (``scan_n``).
+        points: uniform surface samples (``scan_pc``); :func:`load_scan` keeps the float32 arrays of a
+            scan file as they are (no float64 copy of millions of points), other sources give float64.
+        normals: unit normals at ``points`` (``scan_n``), float32 or float64 as ``points``.
         repairs: what the loader repaired in the mesh, in words (not saved; empty when nothing was).
     """
 
@@ -59,13 +60,14 @@ class Scan:
     repairs: tuple[str, ...] = ()
 
     def to_npz_dict(self) -> dict[str, np.ndarray]:
+        """The arrays of a scan file (float32, int32 faces); arrays already of that dtype are not copied."""
         return {
-            "pose": self.pose.astype(np.float32),
-            "transl": self.transl.astype(np.float32),
-            "scan_v": self.vertices.astype(np.float32),
-            "scan_f": self.faces.astype(np.int32),
-            "scan_pc": self.points.astype(np.float32),
-            "scan_n": self.normals.astype(np.float32),
+            "pose": self.pose.astype(np.float32, copy=False),
+            "transl": self.transl.astype(np.float32, copy=False),
+            "scan_v": self.vertices.astype(np.float32, copy=False),
+            "scan_f": self.faces.astype(np.int32, copy=False),
+            "scan_pc": self.points.astype(np.float32, copy=False),
+            "scan_n": self.normals.astype(np.float32, copy=False),
         }
 
 
@@ -81,6 +83,9 @@ def load_scan(path: str | Path, config: MeshCheckConfig | None = None) -> Scan:
     (indices in range, not degenerate, a person's size in metres, closed: repaired when that
     provably closes it, see :attr:`Scan.repairs`), unit normals, one normal per point, points on
     the mesh (same units). ``config`` relaxes the mesh checks (default: :class:`MeshCheckConfig`).
+
+    The points and normals of a float32 file stay float32 and are checked in blocks, so a file costs
+    about its own size in memory (plus the mesh in float64).
     """
     src = str(path)
     arrays = read_npz(path, _ACCEPTED, src).arrays
@@ -90,8 +95,8 @@ def load_scan(path: str | Path, config: MeshCheckConfig | None = None) -> Scan:
     pose = check_pose(arrays["pose"], src)
     transl = check_transl(arrays["transl"], src)
     mesh = validate_mesh(arrays["scan_v"], arrays["scan_f"], src, config)
-    points = check_vectors("scan_pc", arrays["scan_pc"], src)
-    normals = check_vectors("scan_n", arrays["scan_n"], src)
+    points = check_vectors("scan_pc", arrays.pop("scan_pc"), src, keep_float32=True)
+    normals = check_vectors("scan_n", arrays.pop("scan_n"), src, keep_float32=True)
     if points.shape != normals.shape:
         raise ShapeError(f"scan_pc {points.shape} and scan_n {normals.shape} differ", "one normal per point", src)
     check_normals(normals, src, "scan_n normals")

@@ -16,6 +16,7 @@ Rules (shared by every reader of fite_core.data):
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -43,26 +44,48 @@ NORMAL_LENGTH_TOLERANCE = 1e-2
 DEGENERATE_AREA_RTOL = 1e-14
 # Points farther out than this fraction of the mesh's bounding-box diagonal are "outside" it.
 POINTS_OUTSIDE_MESH_TOLERANCE = 0.1
+# Large arrays (a scan's millions of points) are checked this many rows at a time, so that no check
+# makes a temporary of the input's size (a validated upload costs about its own size in memory).
+CHECK_CHUNK_ROWS = 1 << 17
 
 
-def check_numeric(name: str, value: object, source: str | None, accepted: str) -> np.ndarray:
-    """``value`` as a float64 array; a non-numeric value raises."""
+def _row_chunks(arr: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
+    """``(first row, rows)`` blocks of at most :data:`CHECK_CHUNK_ROWS` rows (views, no copies)."""
+    for start in range(0, max(len(arr), 1), CHECK_CHUNK_ROWS):
+        yield start, arr[start : start + CHECK_CHUNK_ROWS]
+
+
+def check_numeric(
+    name: str, value: object, source: str | None, accepted: str, keep_float32: bool = False
+) -> np.ndarray:
+    """``value`` as a float64 array (float32 arrays kept as they are with ``keep_float32``, without a
+    copy); a non-numeric value raises."""
     try:
         arr = np.asarray(value)
     except (TypeError, ValueError):
         raise InvalidInputError(f"{name} is not an array of numbers (ragged?)", accepted, source=source) from None
     if arr.dtype.kind not in "iuf":
         raise InvalidInputError(f"{name} is not an array of numbers (dtype {arr.dtype})", accepted, source=source)
+    if keep_float32 and arr.dtype == np.float32:
+        return arr
     return arr.astype(np.float64, copy=False)
 
 
 def check_finite(name: str, arr: np.ndarray, source: str | None = None) -> None:
-    """Raise if ``arr`` holds NaN or Inf; the message gives how many and where the first one is."""
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        first = tuple(int(i) for i in np.argwhere(bad)[0])
+    """Raise if ``arr`` holds NaN or Inf; the message gives how many and where the first one is.
+
+    Checked :data:`CHECK_CHUNK_ROWS` rows at a time (no temporary of the array's size)."""
+    count, first = 0, None
+    for start, rows in _row_chunks(arr.reshape(1) if arr.ndim == 0 else arr):
+        bad = ~np.isfinite(rows)
+        n = int(np.count_nonzero(bad))
+        if n and first is None:
+            idx = [int(i) for i in np.argwhere(bad)[0]]
+            first = () if arr.ndim == 0 else (start + idx[0], *idx[1:])
+        count += n
+    if count:
         raise InvalidInputError(
-            f"{name} contains {int(bad.sum())} NaN/Inf value(s) (first at index {first})",
+            f"{name} contains {count} NaN/Inf value(s) (first at index {first})",
             "finite numbers only",
             source=source,
         )
@@ -114,9 +137,12 @@ def check_translation_units(name: str, transl: Float[np.ndarray, "T 3"], source:
         )
 
 
-def check_vectors(name: str, arr: object, source: str | None = None, min_rows: int = 1) -> Float[np.ndarray, "K 3"]:
-    """A finite K x 3 float array with at least ``min_rows`` rows."""
-    a = check_numeric(name, arr, source, f"{name} of shape K x 3 (numbers)")
+def check_vectors(
+    name: str, arr: object, source: str | None = None, min_rows: int = 1, keep_float32: bool = False
+) -> Float[np.ndarray, "K 3"]:
+    """A finite K x 3 float array with at least ``min_rows`` rows: float64, or the float32 input itself
+    with ``keep_float32`` (for large point sets: no float64 copy)."""
+    a = check_numeric(name, arr, source, f"{name} of shape K x 3 (numbers)", keep_float32)
     if a.ndim != 2 or a.shape[1] != 3:
         raise ShapeError(f"{name} has shape {a.shape}", f"{name} of shape K x 3", source=source)
     if a.shape[0] < min_rows:
@@ -190,13 +216,21 @@ def check_person_size(vertices: Float[np.ndarray, "V 3"], source: str | None = N
 
 
 def check_normals(normals: Float[np.ndarray, "N 3"], source: str | None = None, name: str = "normals") -> None:
-    """Raise unless every normal has unit length (within :data:`NORMAL_LENGTH_TOLERANCE`)."""
-    lengths = np.linalg.norm(normals, axis=1)
-    bad = np.abs(lengths - 1.0) > NORMAL_LENGTH_TOLERANCE
-    if bad.any():
-        i = int(np.argmax(bad))
+    """Raise unless every normal has unit length (within :data:`NORMAL_LENGTH_TOLERANCE`).
+
+    Lengths are computed in float64, :data:`CHECK_CHUNK_ROWS` normals at a time."""
+    count, first, first_length = 0, -1, 0.0
+    for start, rows in _row_chunks(normals):
+        lengths = np.linalg.norm(rows.astype(np.float64, copy=False), axis=1)
+        bad = np.abs(lengths - 1.0) > NORMAL_LENGTH_TOLERANCE
+        n = int(np.count_nonzero(bad))
+        if n and first < 0:
+            i = int(np.argmax(bad))
+            first, first_length = start + i, float(lengths[i])
+        count += n
+    if count:
         raise InvalidInputError(
-            f"{int(bad.sum())} of {len(normals)} {name} are not unit length (e.g. #{i} has length {lengths[i]:.4g})",
+            f"{count} of {len(normals)} {name} are not unit length (e.g. #{first} has length {first_length:.4g})",
             f"unit normals (length 1 +- {NORMAL_LENGTH_TOLERANCE:g})",
             source=source,
         )
@@ -205,13 +239,18 @@ def check_normals(normals: Float[np.ndarray, "N 3"], source: str | None = None, 
 def check_points_near_mesh(
     points: Float[np.ndarray, "N 3"], vertices: Float[np.ndarray, "V 3"], source: str | None, name: str = "points"
 ) -> None:
-    """Raise if samples lie outside the mesh's (enlarged) bounding box, e.g. in other units."""
+    """Raise if samples lie outside the mesh's (enlarged) bounding box, e.g. in other units.
+
+    Checked :data:`CHECK_CHUNK_ROWS` points at a time (compared in float64)."""
     lo, hi = vertices.min(0), vertices.max(0)
     margin = POINTS_OUTSIDE_MESH_TOLERANCE * float(np.linalg.norm(hi - lo))
-    outside = ((points < lo - margin) | (points > hi + margin)).any(1)
-    if outside.any():
+    low, high = np.asarray(lo - margin, np.float64), np.asarray(hi + margin, np.float64)
+    outside = 0
+    for _, rows in _row_chunks(points):
+        outside += int(np.count_nonzero(((rows < low) | (rows > high)).any(1)))
+    if outside:
         raise InvalidInputError(
-            f"{int(outside.sum())} of {len(points)} {name} lie outside the mesh's bounding box (other units or frame?)",
+            f"{outside} of {len(points)} {name} lie outside the mesh's bounding box (other units or frame?)",
             f"samples on the mesh surface, in its units (within {POINTS_OUTSIDE_MESH_TOLERANCE:g} x its diagonal)",
             source=source,
         )

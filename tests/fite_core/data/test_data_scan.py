@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import tracemalloc
+
 import numpy as np
 import pytest
 
+from fite_core.data import validate
 from fite_core.data.fit import Fit
 from fite_core.data.sampling import sample_surface
 from fite_core.data.scan import Scan, load_scan, load_scan_from_mesh, save_scan, scan_from_mesh
@@ -142,3 +145,62 @@ def test_scan_from_open_mesh_reports_repair(tmp_path):
     mesh = person_mesh()
     scan = scan_from_mesh(mesh.vertices, mesh.faces[1:], Fit(np.zeros(72), np.zeros(3)), 50)
     assert scan.repairs == ("filled 1 small hole(s)",)
+
+
+def _big_scan_file(tmp_path, num_points: int = 2_000_000):
+    """A valid float32 scan file of ``num_points`` points (a surface sample tiled), as scan files are written."""
+    mesh = person_mesh()
+    s = sample_surface(mesh.vertices, mesh.faces, 100_000, seed=0)
+    reps = -(-num_points // 100_000)
+    points = np.tile(s.points.astype(np.float32), (reps, 1))[:num_points]
+    normals = np.tile(s.normals.astype(np.float32), (reps, 1))[:num_points]
+    scan = Scan(
+        random_pose(np.random.default_rng(0)), np.array([0.0, 0.9, 0.1]), mesh.vertices, mesh.faces, points, normals
+    )
+    return save_scan(tmp_path / "big.npz", scan)
+
+
+def test_large_scan_load_and_save_memory(tmp_path):
+    # A scan file costs about its own size in memory to validate and to write back: points and normals
+    # stay float32 and are checked in blocks (no float64 copies, no N x 3 temporaries).
+    path = _big_scan_file(tmp_path)
+    size = path.stat().st_size
+    tracemalloc.start()
+    try:
+        scan = load_scan(path)
+        _, load_peak = tracemalloc.get_traced_memory()
+        tracemalloc.reset_peak()
+        save_scan(tmp_path / "again.npz", scan)
+        _, save_peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert load_peak < 1.6 * size, f"load_scan peaked at {load_peak / size:.2f} x the file size"
+    assert save_peak < 1.6 * size, f"save_scan (scan held) peaked at {save_peak / size:.2f} x the file size"
+    assert scan.points.dtype == scan.normals.dtype == np.float32
+    assert scan.points.shape == (2_000_000, 3)
+    with np.load(tmp_path / "again.npz") as back:
+        np.testing.assert_array_equal(back["scan_pc"], scan.points)
+        np.testing.assert_array_equal(back["scan_n"], scan.normals)
+
+
+def test_blockwise_checks_report_as_whole_array_checks(tmp_path, monkeypatch):
+    # Blocks of 7 rows: counts and first indices are those of the whole array.
+    monkeypatch.setattr(validate, "CHECK_CHUNK_ROWS", 7)
+    a = _arrays(num_points=60)
+    pc = a["scan_pc"].astype(np.float32)
+    pc[20, 1] = np.nan
+    pc[50, 2] = np.inf
+    with pytest.raises(InvalidInputError, match=r"scan_pc contains 2 NaN/Inf value\(s\) \(first at index \(20, 1\)\)"):
+        load_scan(_write(tmp_path, num_points=60, scan_pc=pc))
+    n = a["scan_n"].astype(np.float32)
+    n[[15, 16, 44]] *= 2.0
+    with pytest.raises(
+        InvalidInputError, match=r"3 of 60 scan_n normals are not unit length \(e\.g\. #15 has length 2\)"
+    ):
+        load_scan(_write(tmp_path, num_points=60, scan_n=n))
+    pc = a["scan_pc"].astype(np.float32)
+    pc[[6, 7, 59]] += 10.0
+    with pytest.raises(InvalidInputError, match="3 of 60 scan_pc points lie outside the mesh's bounding box"):
+        load_scan(_write(tmp_path, num_points=60, scan_pc=pc))
+    with pytest.raises(InvalidInputError, match=r"contains 1 NaN/Inf value\(s\) \(first at index \(\)\)"):
+        validate.check_finite("x", np.array(np.nan))
