@@ -1,8 +1,8 @@
 """Fixtures shared by the service's tests (tests/api, tests/worker, tests/e2e).
 
 - ``synth_root``: `fite synth` data (outfit ``skirt``, 6 frames: 3 train + 3 test scans), made once.
-- ``db_url``: a fresh database per test, on SQLite (a file) and, with ``params``, on PostgreSQL
-  (the machine's server, database ``test``, one schema per test).
+- ``db_url``: a fresh database per test, on SQLite (a file) and on PostgreSQL (the machine's
+  server, database ``test``, one schema per test): the same tests run on both.
 - ``redis_url``: the machine's Redis (FITE_TEST_REDIS_URL, default db 9), flushed per test.
 - ``make_services``: Services for a data dir + database + broker.
 """
@@ -73,9 +73,9 @@ def _fresh_db(kind: str, tmp_path: Path) -> Iterator[str]:
         admin.dispose()
 
 
-@pytest.fixture(params=["sqlite"])
+@pytest.fixture(params=["sqlite", "postgresql"])
 def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
-    """A migrated empty database (SQLite by default; parametrize indirectly with "postgresql")."""
+    """A migrated empty database: every test that uses it runs on SQLite and on PostgreSQL."""
     yield from _fresh_db(request.param, tmp_path)
 
 

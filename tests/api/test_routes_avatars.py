@@ -109,6 +109,7 @@ def test_pose_refusals(client: TestClient, trained, untrained) -> None:
     assert "skirt" in body["accepted"]
 
 
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)  # one in-process Celery worker per test process
 def test_pose_answered_by_an_animation_worker(client: TestClient, services: Services, trained) -> None:
     """An in-process worker stands in for the animation worker: it gets the avatar's file and sha, the
     outfit and the poses; its frames come back as the compact binary, its refusals as 422."""
