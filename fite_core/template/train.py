@@ -160,10 +160,11 @@ STAGE_ONE_PRESETS: dict[str, StageOneConfig] = {
     # tiny: for smoke tests only; quality is poor. The cpu network, fewer samples, a fixed step
     # budget (no stop condition, no keep_best scoring), a checkpoint every 5 steps (a run killed
     # mid-way resumes from a step > 0) and a coarse extraction (64³, 3000 points): still one
-    # watertight mesh that stage two accepts. One torch thread: beside other busy processes (a
-    # service and its tests on 2 cores) two threads took 3x the wall time and 4x the CPU time.
-    # Measured on `fite synth --outfits skirt --frames 6` (3 training scans, 64³ field, 2 cores):
-    # about 8 s of training plus extraction on an idle machine.
+    # watertight mesh that stage two accepts. Measured on `fite synth --outfits skirt --frames 6`
+    # (3 training scans, 64³ field, 2 cores): 11 s of training, 15 s with the extraction, idle.
+    # One torch thread: two are faster on an idle machine (7 s of training) but beside other busy
+    # processes (a service and its tests on 2 cores, load 7) they took 3x the wall time (136 s
+    # against 48 s) and 4x the CPU time.
     "tiny": StageOneConfig(
         TemplateConfig.preset(
             "cpu",
