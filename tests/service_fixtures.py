@@ -3,7 +3,8 @@
 - ``synth_root``: `fite synth` data (outfit ``skirt``, 6 frames: 3 train + 3 test scans), made once.
 - ``db_url``: a fresh database per test, on SQLite (a file) and on PostgreSQL (the machine's
   server, database ``test``, one schema per test): the same tests run on both.
-- ``redis_url``: the machine's Redis (FITE_TEST_REDIS_URL, default db 9), flushed per test.
+- ``redis_url``: the machine's Redis (FITE_TEST_REDIS_URL, default db 9), flushed per test; the
+  e2e tests use db 10, so that their workers never answer another suite's messages.
 - ``make_services``: Services for a data dir + database + broker.
 """
 
@@ -23,6 +24,7 @@ from api.services import Services
 from api.settings import Settings
 
 TEST_REDIS_URL = os.environ.get("FITE_TEST_REDIS_URL", "redis://127.0.0.1:6379/9")
+TEST_E2E_REDIS_URL = os.environ.get("FITE_TEST_E2E_REDIS_URL", "redis://127.0.0.1:6379/10")  # its own workers
 TEST_PG_URL = os.environ.get("FITE_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 
 
@@ -79,13 +81,17 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
     yield from _fresh_db(request.param, tmp_path)
 
 
-@pytest.fixture
-def redis_url() -> Iterator[str]:
-    client = redis.Redis.from_url(TEST_REDIS_URL)
+def flushed_redis(url: str) -> Iterator[str]:
+    client = redis.Redis.from_url(url)
     client.flushdb()
-    yield TEST_REDIS_URL
+    yield url
     client.flushdb()
     client.close()
+
+
+@pytest.fixture
+def redis_url() -> Iterator[str]:
+    yield from flushed_redis(TEST_REDIS_URL)
 
 
 def test_settings(data_dir: Path, db_url: str, redis_url: str | None, **overrides: object) -> Settings:

@@ -23,6 +23,7 @@ from api.db.models import Job, JobState, utcnow
 from api.jobs import job_out
 from api.services import Services
 from api.webhooks import deliver
+from fite_core.progress import Progress
 from worker.progress import JobReporter
 
 log = logging.getLogger(__name__)
@@ -49,7 +50,7 @@ class JobContext:
     resumed_from: int | None = field(default=None)
 
     @property
-    def progress(self):  # fite_core.progress.Progress
+    def progress(self) -> Progress:
         return self.reporter.progress
 
     def checkpoint(self, name: str = "train.ckpt.pt") -> tuple[Path, Path | None]:

@@ -6,6 +6,7 @@ import base64
 import logging
 from typing import Annotated
 
+from celery.exceptions import TimeoutError as CeleryTimeoutError
 from fastapi import APIRouter, Header, Response
 from sqlalchemy import select
 
@@ -218,13 +219,15 @@ def pose_avatar(avatar_id: str, body: PoseRequest, services: ServicesDep, sessio
             expires=timeout,
         )
         reply = result.get(timeout=timeout, propagate=False)
-    except Exception as err:  # celery.exceptions.TimeoutError and broker errors
-        if type(err).__name__ == "TimeoutError":
-            raise ApiError(504, f"no animation worker answered within {timeout:.0f} s", "a retry later") from None
+    except CeleryTimeoutError:
+        raise ApiError(504, f"no animation worker answered within {timeout:.0f} s", "a retry later") from None
+    except Exception as err:  # kombu/redis errors of the broker or result backend
         raise ApiError(503, f"the animation queue failed ({type(err).__name__})", "a retry later") from None
-    if not isinstance(reply, dict) or "data" not in reply:
-        detail = reply.get("error") if isinstance(reply, dict) else str(reply)
-        raise ApiError(422, f"posing failed: {detail}", "poses the avatar can take (finite numbers)")
+    if isinstance(reply, BaseException) or not isinstance(reply, dict):
+        log.error("posing task of avatar %s failed: %r", avatar.id, reply)
+        raise ApiError(500, "the animation worker failed while posing (it has been logged)")
+    if "data" not in reply:
+        raise ApiError(422, f"posing failed: {reply.get('error')}", "poses the avatar can take (finite numbers)")
     return Response(base64.b64decode(reply["data"]), media_type=pointbin.MEDIA_TYPE)
 
 

@@ -19,6 +19,7 @@ from api.routes.outfits import get_outfit
 from api.scan_intake import ACCEPTED, IntakeScan, check_against_body, read_scans
 from api.schemas.common import Page, problems
 from api.schemas.outfits import ScanOut, ScanUploadOut
+from api.services import Services
 from api.storage import file_sha256
 from api.uploads import receive_form
 
@@ -67,7 +68,7 @@ def _summary(item: IntakeScan) -> dict:
     }
 
 
-def _validate_and_store(services: ServicesDep, outfit: Outfit, form_files: dict, workdir: Path) -> list[tuple]:
+def _validate_and_store(services: Services, outfit: Outfit, form_files: dict, workdir: Path) -> list[tuple]:
     """Validate everything first, then store the normalised npz files; returns (item, stored) pairs."""
     from fite_core.data import save_scan
 

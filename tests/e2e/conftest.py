@@ -9,13 +9,18 @@ import pytest
 
 from api.client import FiteClient
 from tests.e2e.stack import ServiceStack
-from tests.service_fixtures import _fresh_db, redis_url, synth_root  # noqa: F401
+from tests.service_fixtures import TEST_E2E_REDIS_URL, _fresh_db, flushed_redis, synth_root  # noqa: F401
 
 
 @pytest.fixture(params=["sqlite"])
 def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
     """SQLite here (each e2e test is minutes long); tests run on PostgreSQL too with indirect params."""
     yield from _fresh_db(request.param, tmp_path)
+
+
+@pytest.fixture
+def redis_url() -> Iterator[str]:
+    yield from flushed_redis(TEST_E2E_REDIS_URL)
 
 
 @pytest.fixture
