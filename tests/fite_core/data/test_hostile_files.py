@@ -1,0 +1,88 @@
+"""Hostile input files (issue 12, item 5): each is refused with a typed error saying what is wrong and
+what is accepted, never a RecursionError, MemoryError or a silent acceptance.
+
+Every file is generated in the test (a few bytes each)."""
+
+from __future__ import annotations
+
+import io
+import zipfile
+
+import numpy as np
+import pytest
+from numpy.lib import format as npy_format
+
+from fite_core.data import npz as npz_module
+from fite_core.data.check import check_file, detect_kind
+from fite_core.data.fit import load_fit, read_fit_betas
+from fite_core.data.npz import read_npz
+from fite_core.data.poses import load_pose_sequence
+from fite_core.errors import InvalidInputError, ResourceLimitError
+
+DEEP = 100_000
+
+
+def _npy_bytes(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, arr)
+    return buf.getvalue()
+
+
+def _frame_bytes(seed: int = 0) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, pose=np.random.default_rng(seed).normal(0, 0.2, 72), transl=np.zeros(3))
+    return buf.getvalue()
+
+
+# -------------------------------------------------------------- 2. npz headers declaring huge shapes
+
+
+def _forged_npz(path, shape=(100_000, 100_000, 3)) -> None:
+    """An npz whose ``pose`` member declares ``shape`` float64 (224 GiB) and holds 16 bytes."""
+    header = io.BytesIO()
+    npy_format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": shape})
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("pose.npy", header.getvalue() + bytes(16))
+        zf.writestr("transl.npy", _npy_bytes(np.zeros(3)))
+
+
+def test_npz_header_declaring_a_huge_shape_is_refused_before_allocating(tmp_path):
+    path = tmp_path / "forged.npz"
+    _forged_npz(path)
+    message = r"key 'pose' declares shape \(100000, 100000, 3\) of float64 \(223.5 GiB\) but its member holds only 16"
+    for read in (load_fit, load_pose_sequence, read_fit_betas, detect_kind):
+        with pytest.raises(InvalidInputError, match=message):
+            read(path)
+    with pytest.raises(InvalidInputError, match="accepted: x, whole arrays as numpy writes them"):
+        read_npz(path, "x", keys=())  # refused even when the member is not asked for
+    report = check_file(path)
+    assert not report.valid and "declares shape (100000, 100000, 3)" in report.problem
+
+
+def test_npz_array_over_the_size_limit_is_a_resource_limit(tmp_path, monkeypatch):
+    path = tmp_path / "big.npz"
+    np.savez(path, pose=np.zeros(72), transl=np.zeros(3), blob=np.zeros((64, 1024)))  # 512 KiB, really there
+    with pytest.raises(ResourceLimitError, match=r"key 'blob' declares shape \(64, 1024\) of float64 \(512 KiB\)"):
+        read_npz(path, "x", max_array_bytes=100_000)
+    monkeypatch.setattr(npz_module, "MAX_ARRAY_BYTES", 100_000)  # the module-wide default cap
+    with pytest.raises(ResourceLimitError, match=r"over the limit of 97.66 KiB.*arrays of at most 97.66 KiB each"):
+        load_fit(path)
+    monkeypatch.undo()
+    assert load_fit(path).pose.shape == (72,)
+
+
+def test_npz_raw_member_over_the_size_limit_is_refused(tmp_path):
+    # numpy hands back a non-.npy member's raw bytes: held to the same cap (a zip bomb would be one).
+    path = tmp_path / "raw.npz"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("pose.npy", _npy_bytes(np.zeros(72)))
+        zf.writestr("notes", bytes(1 << 20))
+    with pytest.raises(ResourceLimitError, match=r"member 'notes' unpacks to 1 MiB"):
+        read_npz(path, "x", max_array_bytes=1 << 16)
+
+
+def test_pickled_object_array_still_refused(tmp_path):
+    path = tmp_path / "obj.npz"
+    np.savez(path, pose=np.array([{"a": 1}], dtype=object), transl=np.zeros(3))
+    with pytest.raises(InvalidInputError, match="key 'pose' holds an object array"):
+        load_fit(path)
