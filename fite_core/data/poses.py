@@ -7,7 +7,8 @@ Accepted (by :func:`load_pose_sequence`, which picks the reader):
 - a **folder** or a **.zip** of per-frame ``.npz`` files, each with ``pose`` (72) and ``transl`` (3)
   (``trans`` accepted; FITE scan npz files qualify), frames ordered by a natural sort of the file
   names (``frame2`` before ``frame10``); in a zip, members in any sub-folder count, except hidden
-  files and ``__MACOSX/``;
+  files and ``__MACOSX/``; a zip with a member name that escapes its folder (``../``, an absolute
+  path) is refused;
 - an **AMASS-style .npz**: ``poses`` (T x 72, T x 156 SMPL-H, or T x 66), ``trans`` (T x 3; ``transl``
   accepted), optional ``mocap_framerate`` (or ``mocap_frame_rate``/``fps``) and optional ``up_axis``;
 - a **single-frame .npz** with ``pose`` and ``transl`` (a sequence of one frame);
@@ -50,6 +51,7 @@ from fite_core.data.pose_sequence import (
     to_smpl_poses,
     validate_motion,
 )
+from fite_core.data.zips import check_member_names
 from fite_core.errors import InvalidInputError, ResourceLimitError
 
 SEQUENCE_ACCEPTED = (
@@ -165,6 +167,7 @@ def read_frame_zip(
     except (OSError, zipfile.BadZipFile) as err:
         raise InvalidInputError(f"cannot be parsed as a zip archive ({err})", SEQUENCE_ACCEPTED, source) from None
     with archive:
+        check_member_names(archive, SEQUENCE_ACCEPTED, source)
         members = [
             m
             for m in archive.infolist()

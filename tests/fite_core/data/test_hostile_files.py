@@ -6,6 +6,7 @@ Every file is generated in the test (a few bytes each)."""
 from __future__ import annotations
 
 import io
+import re
 import zipfile
 
 import numpy as np
@@ -16,7 +17,8 @@ from fite_core.data import npz as npz_module
 from fite_core.data.check import check_file, detect_kind
 from fite_core.data.fit import load_fit, read_fit_betas
 from fite_core.data.npz import read_npz
-from fite_core.data.poses import load_pose_sequence
+from fite_core.data.poses import load_pose_sequence, read_frame_zip
+from fite_core.data.zips import escaping_name
 from fite_core.errors import InvalidInputError, ResourceLimitError
 
 DEEP = 100_000
@@ -86,3 +88,36 @@ def test_pickled_object_array_still_refused(tmp_path):
     np.savez(path, pose=np.array([{"a": 1}], dtype=object), transl=np.zeros(3))
     with pytest.raises(InvalidInputError, match="key 'pose' holds an object array"):
         load_fit(path)
+
+
+# ------------------------------------------------------------------- 3. zip members escaping the folder
+
+
+@pytest.mark.parametrize(
+    ("member", "why"),
+    [
+        ("../frame_1.npz", "a path leading out of the archive"),
+        ("frames/../../frame_1.npz", "a path leading out of the archive"),
+        ("/tmp/frame_1.npz", "an absolute path"),
+        ("..\\frame_1.npz", "a path leading out of the archive"),
+        ("C:/frame_1.npz", "a path with a drive letter"),
+    ],
+)
+def test_zip_of_frames_with_escaping_member_refused(tmp_path, member, why):
+    path = tmp_path / "seq.zip"
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("frame_0.npz", _frame_bytes(0))
+        zf.writestr(member, _frame_bytes(1))
+    assert escaping_name(member) is not None
+    with pytest.raises(InvalidInputError, match=re.escape(f"member {member!r} is {why}")):
+        read_frame_zip(path)
+    report = check_file(path)
+    assert not report.valid and "not accepted" in report.problem and "no absolute paths" in report.accepted
+
+
+def test_zip_of_frames_with_plain_names_still_read(tmp_path):
+    path = tmp_path / "seq.zip"
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("take/frame_0.npz", _frame_bytes(0))
+        zf.writestr("take/frame..1.npz", _frame_bytes(1))  # '..' inside a name is not a parent folder
+    assert read_frame_zip(path).num_frames == 2
