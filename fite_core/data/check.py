@@ -4,20 +4,21 @@ Kinds and how ``kind="auto"`` recognises them:
 - ``poses``: a folder, a ``.zip``, an ``.npz`` with ``poses``, a ``.json`` with ``poses``/``frames``
   or a top-level list;
 - ``scan``: an ``.npz`` with every scan key (pose, transl, scan_v, scan_f, scan_pc, scan_n);
-- ``fit``: an ``.npz`` with ``pose`` (and not every scan key), or a ``.json`` object with ``pose``;
+- ``fit``: an ``.npz`` with ``pose`` (and none of the scan keys scan_v, scan_f, scan_pc, scan_n: an
+  npz with some but not all of them is refused as an incomplete scan), or a ``.json`` object with ``pose``;
 - ``mesh``: a ``.ply`` or ``.obj``.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
-from fite_core.data.fit import load_fit
+from fite_core.data.fit import incomplete_scan_error, load_fit
+from fite_core.data.json_text import read_json
 from fite_core.data.mesh_io import MESH_SUFFIXES, load_mesh
 from fite_core.data.npz import read_npz
 from fite_core.data.pose_sequence import UpAxis
@@ -80,6 +81,9 @@ def detect_kind(path: str | Path) -> str:
         keys = read_npz(p, ACCEPTED_FILES, str(p), keys=()).keys
         if all(k in keys for k in SCAN_KEYS):
             return "scan"
+        incomplete = incomplete_scan_error(keys, str(p))
+        if incomplete is not None:
+            raise incomplete
         if "poses" in keys:
             return "poses"
         if "pose" in keys:
@@ -88,10 +92,7 @@ def detect_kind(path: str | Path) -> str:
             raise InvalidInputError("a body model file (inspect it with `fite body info`)", ACCEPTED_FILES, str(p))
         raise InvalidInputError(f"an npz with keys {list(keys)[:12]}", ACCEPTED_FILES, str(p))
     if suffix == ".json":
-        try:
-            obj = json.loads(p.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise InvalidInputError(f"cannot be parsed as JSON ({err})", ACCEPTED_FILES, str(p)) from None
+        obj = read_json(p, ACCEPTED_FILES, str(p))
         if isinstance(obj, list) or (isinstance(obj, dict) and ("poses" in obj or "frames" in obj)):
             return "poses"
         if isinstance(obj, dict) and "pose" in obj:

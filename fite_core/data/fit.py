@@ -4,7 +4,8 @@ Accepted files:
 - JSON: ``{"pose": [72 numbers], "transl": [3 numbers]}`` (``"trans"`` is accepted for ``"transl"``;
   other keys are ignored);
 - npz: keys ``pose`` (72 values, any shape holding 72) and ``transl`` (3) (``trans`` accepted too),
-  e.g. a FITE scan npz.
+  e.g. a FITE scan npz; an npz with some but not all of the scan keys (:data:`SCAN_ARRAY_KEYS`) is
+  refused as an incomplete scan.
 The pose is axis-angle in radians (24 joints x 3, joint 0 = global orientation), the translation
 in metres. Written back as JSON by :func:`save_fit`.
 
@@ -23,6 +24,7 @@ import numpy as np
 from jaxtyping import Float
 
 from fite_core.atomic import atomic_open
+from fite_core.data.json_text import nesting_guard, read_json
 from fite_core.data.npz import read_npz
 from fite_core.data.validate import POSE_ACCEPTED, check_finite, check_numeric, check_pose, check_transl
 from fite_core.errors import InvalidInputError, ShapeError
@@ -36,6 +38,13 @@ TRANSL_KEYS = ("transl", "trans")
 BETAS_KEY = "betas"
 MAX_BETAS = 300  # SMPL-X's full shape space; SMPL has 10 (300 in its full release)
 BETAS_ACCEPTED = f"optional betas: a flat list (1-D array) of 1 to {MAX_BETAS} finite shape coefficients"
+# The mesh and samples of a FITE scan npz (fite_core.data.scan): an npz with some but not all of them
+# is an incomplete scan, never read as a fit.
+SCAN_ARRAY_KEYS = ("scan_v", "scan_f", "scan_pc", "scan_n")
+SCAN_ARRAYS_ACCEPTED = (
+    "a complete scan npz (pose, transl, scan_v, scan_f, scan_pc, scan_n), or a fit npz (pose, transl) "
+    "with none of the scan keys"
+)
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,6 +72,24 @@ def _from_mapping(obj: dict[str, Any], source: str) -> Fit:
     return fit_from_arrays(obj["pose"], obj[key], source)
 
 
+def missing_scan_keys(keys: tuple[str, ...] | list[str]) -> list[str]:
+    """The scan keys (:data:`SCAN_ARRAY_KEYS`) an npz lacks when it has some of them (an incomplete
+    scan); empty when it has all or none."""
+    missing = [k for k in SCAN_ARRAY_KEYS if k not in keys]
+    return missing if len(missing) < len(SCAN_ARRAY_KEYS) else []
+
+
+def incomplete_scan_error(keys: tuple[str, ...] | list[str], source: str | None) -> InvalidInputError | None:
+    """The error for an npz that holds some but not all scan keys, else ``None``."""
+    missing = missing_scan_keys(keys)
+    if not missing:
+        return None
+    present = [k for k in SCAN_ARRAY_KEYS if k in keys]
+    return InvalidInputError(
+        f"looks like an incomplete scan: it has {present} but lacks {missing}", SCAN_ARRAYS_ACCEPTED, source
+    )
+
+
 def load_fit(path: str | Path) -> Fit:
     """Read a fit from JSON or npz (see the module docstring); raises one :class:`InvalidInputError`."""
     path = Path(path)
@@ -70,10 +97,14 @@ def load_fit(path: str | Path) -> Fit:
     suffix = path.suffix.lower()
     if suffix == ".npz":
         contents = read_npz(path, FIT_ACCEPTED, source, keys=("pose", *TRANSL_KEYS))
+        incomplete = incomplete_scan_error(contents.keys, source)
+        if incomplete is not None:
+            raise incomplete
         return _from_mapping(contents.arrays, source)
     if suffix != ".json":
         raise InvalidInputError(f"unknown fit file type {suffix or '(no suffix)'!r}", FIT_ACCEPTED, source)
-    return _from_mapping(_read_json_object(path, source), source)
+    with nesting_guard(FIT_ACCEPTED, source):
+        return _from_mapping(_read_json_object(path, source), source)
 
 
 def check_betas(betas: object, source: str | None = None, name: str = BETAS_KEY) -> Float[np.ndarray, " S"]:
@@ -107,21 +138,14 @@ def read_fit_betas(path: str | Path) -> Float[np.ndarray, " S"] | None:
         value = _read_json_object(path, source).get(BETAS_KEY)
     else:
         raise InvalidInputError(f"unknown fit file type {suffix or '(no suffix)'!r}", FIT_ACCEPTED, source)
-    return None if value is None else check_betas(value, source)
+    with nesting_guard(FIT_ACCEPTED, source):
+        return None if value is None else check_betas(value, source)
 
 
 def _read_json_object(path: Path, source: str) -> dict[str, Any]:
-    """The top-level JSON object of a fit file."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InvalidInputError("file not found", FIT_ACCEPTED, source) from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise InvalidInputError(f"cannot read the file as UTF-8 text ({err})", FIT_ACCEPTED, source) from None
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise InvalidInputError(f"cannot be parsed as JSON ({err})", FIT_ACCEPTED, source) from None
+    """The top-level JSON object of a fit file (a too deeply nested file is refused, see
+    :mod:`fite_core.data.json_text`)."""
+    obj = read_json(path, FIT_ACCEPTED, source)
     if not isinstance(obj, dict):
         raise InvalidInputError(f"the JSON top level is a {type(obj).__name__}, not an object", FIT_ACCEPTED, source)
     return obj

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import re
+import reprlib
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,7 @@ from jaxtyping import Float
 from fite_core.atomic import atomic_open, save_npz_atomic
 from fite_core.data.axes import z_up_to_y_up
 from fite_core.data.fit import TRANSL_KEYS, Fit, fit_from_arrays
+from fite_core.data.json_text import nesting_guard, read_json
 from fite_core.data.npz import read_npz
 from fite_core.data.pose_sequence import (
     AMASS_METADATA_KEYS,
@@ -248,14 +250,16 @@ def _json_frames(frames: list[Any], source: str) -> tuple[np.ndarray, np.ndarray
 def read_pose_json(
     path: str | Path, up_axis: UpAxis = "auto", fps: float | None = None, root_joint: np.ndarray | None = None
 ) -> PoseSequence:
-    """A JSON pose sequence (see the module docstring)."""
+    """A JSON pose sequence (see the module docstring); a too deeply nested file is refused (see
+    :mod:`fite_core.data.json_text`)."""
     source = str(path)
-    try:
-        obj = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InvalidInputError("file not found", JSON_ACCEPTED, source) from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise InvalidInputError(f"cannot be parsed as JSON ({err})", JSON_ACCEPTED, source) from None
+    with nesting_guard(JSON_ACCEPTED, source):
+        return _pose_json(read_json(path, JSON_ACCEPTED, source), up_axis, fps, root_joint, source)
+
+
+def _pose_json(
+    obj: Any, up_axis: UpAxis, fps: float | None, root_joint: np.ndarray | None, source: str
+) -> PoseSequence:
     meta: dict[str, Any] = obj if isinstance(obj, dict) else {}
     if isinstance(obj, list):
         poses, transl = _json_frames(obj, source)
@@ -271,7 +275,7 @@ def read_pose_json(
         raise InvalidInputError("neither 'poses' nor a list of frames", JSON_ACCEPTED, source)
     declared = meta.get("up_axis")
     if declared is not None and not isinstance(declared, str):
-        raise InvalidInputError(f"up_axis is {declared!r}", "up_axis 'y' or 'z' (a string)", source)
+        raise InvalidInputError(f"up_axis is {reprlib.repr(declared)}", "up_axis 'y' or 'z' (a string)", source)
     return _finish(poses, transl, fps, meta.get("fps"), up_axis, declared, (), root_joint, source, [])
 
 

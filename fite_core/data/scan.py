@@ -17,7 +17,7 @@ import numpy as np
 from jaxtyping import Float, Int
 
 from fite_core.atomic import save_npz_atomic
-from fite_core.data.fit import Fit, load_fit
+from fite_core.data.fit import SCAN_ARRAY_KEYS, Fit, load_fit
 from fite_core.data.mesh_io import load_mesh
 from fite_core.data.npz import read_npz
 from fite_core.data.sampling import NormalMode, sample_surface
@@ -32,7 +32,7 @@ from fite_core.data.validate import (
 )
 from fite_core.errors import InvalidInputError, ShapeError
 
-SCAN_KEYS = ("pose", "transl", "scan_v", "scan_f", "scan_pc", "scan_n")
+SCAN_KEYS = ("pose", "transl", *SCAN_ARRAY_KEYS)
 _ACCEPTED = "an npz with keys pose (72), transl (3), scan_v (V x 3), scan_f (F x 3), scan_pc (N x 3), scan_n (N x 3)"
 
 

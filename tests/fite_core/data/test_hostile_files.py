@@ -18,6 +18,7 @@ from fite_core.data.check import check_file, detect_kind
 from fite_core.data.fit import load_fit, read_fit_betas
 from fite_core.data.npz import read_npz
 from fite_core.data.poses import load_pose_sequence, read_frame_zip
+from fite_core.data.scan import load_scan
 from fite_core.data.zips import escaping_name
 from fite_core.errors import InvalidInputError, ResourceLimitError
 
@@ -34,6 +35,40 @@ def _frame_bytes(seed: int = 0) -> bytes:
     buf = io.BytesIO()
     np.savez(buf, pose=np.random.default_rng(seed).normal(0, 0.2, 72), transl=np.zeros(3))
     return buf.getvalue()
+
+
+# ------------------------------------------------------------------------ 1. deeply nested JSON
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "[" * DEEP,  # unterminated: the parser recurses before it finds the end
+        '{"pose": ' + "[" * DEEP + "]" * DEEP + ', "transl": [0, 0, 0]}',
+        '{"poses": [[0]], "transl": [[0, 0, 0]], "up_axis": ' + "[" * DEEP + "]" * DEEP + "}",
+    ],
+    ids=["brackets", "in-pose", "in-up-axis"],
+)
+def test_deeply_nested_json_refused_by_every_reader(tmp_path, text):
+    path = tmp_path / "deep.json"
+    path.write_text(text)
+    for read in (load_fit, read_fit_betas, load_pose_sequence, detect_kind):
+        with pytest.raises(InvalidInputError, match=r"JSON nested too deeply.*accepted: .*nested a few levels deep"):
+            read(path)
+    report = check_file(path)
+    assert not report.valid and report.problem.startswith("JSON nested too deeply")
+
+
+def test_json_nested_just_below_the_parser_limit_is_refused_cleanly(tmp_path):
+    # Parsed by json.loads, then walked by the readers (numpy, error messages): still one typed error.
+    depth = 990
+    nested = "[" * depth + "]" * depth
+    path = tmp_path / "deep.json"
+    path.write_text(f'{{"pose": {nested}, "transl": [0, 0, 0], "poses": {nested}, "up_axis": {nested}}}')
+    for read in (load_fit, load_pose_sequence):
+        with pytest.raises(InvalidInputError):
+            read(path)
+    assert not check_file(path).valid
 
 
 # -------------------------------------------------------------- 2. npz headers declaring huge shapes
@@ -121,3 +156,27 @@ def test_zip_of_frames_with_plain_names_still_read(tmp_path):
         zf.writestr("take/frame_0.npz", _frame_bytes(0))
         zf.writestr("take/frame..1.npz", _frame_bytes(1))  # '..' inside a name is not a parent folder
     assert read_frame_zip(path).num_frames == 2
+
+
+# ------------------------------------------------------------------- 4. incomplete scans read as fits
+
+
+def test_npz_with_some_scan_keys_is_an_incomplete_scan_not_a_fit(tmp_path):
+    path = tmp_path / "partial.npz"
+    np.savez(path, pose=np.zeros(72), transl=np.zeros(3), scan_v=np.zeros((4, 3)), scan_f=np.zeros((1, 3), int))
+    message = r"looks like an incomplete scan: it has \['scan_v', 'scan_f'\] but lacks \['scan_pc', 'scan_n'\]"
+    for read in (detect_kind, load_fit):
+        with pytest.raises(InvalidInputError, match=message):
+            read(path)
+    report = check_file(path)
+    assert not report.valid and report.kind == "unknown" and "lacks ['scan_pc', 'scan_n']" in report.problem
+    assert "a complete scan npz" in report.accepted
+    with pytest.raises(InvalidInputError, match=r"missing keys \['scan_pc', 'scan_n'\]"):
+        load_scan(path)
+    assert not check_file(path, kind="fit").valid
+
+
+def test_fit_npz_without_scan_keys_still_a_fit(tmp_path):
+    path = tmp_path / "fit.npz"
+    np.savez(path, pose=np.zeros(72), transl=np.zeros(3), betas=np.zeros(10))
+    assert detect_kind(path) == "fit" and load_fit(path).transl.shape == (3,)
