@@ -28,6 +28,7 @@ from fite_core.data.validate import (
     check_pose,
     check_transl,
     check_vectors,
+    orient_normals,
     validate_mesh,
 )
 from fite_core.errors import InvalidInputError, ShapeError
@@ -82,7 +83,11 @@ def load_scan(path: str | Path, config: MeshCheckConfig | None = None) -> Scan:
     Checks: every key present, numbers finite, pose 72 values (radians), transl 3 (metres), the mesh
     (indices in range, not degenerate, a person's size in metres, closed: repaired when that
     provably closes it, see :attr:`Scan.repairs`), unit normals, one normal per point, points on
-    the mesh (same units). ``config`` relaxes the mesh checks (default: :class:`MeshCheckConfig`).
+    the mesh (same units), normals pointing out of the closed mesh (when the repair turned the faces
+    outward, normals that agreed with the file's inward faces are flipped with them and the repair says
+    so; normals that disagree with the file's mesh are refused, see
+    :func:`fite_core.data.validate.orient_normals`). ``config`` relaxes the mesh checks (default:
+    :class:`MeshCheckConfig`).
 
     The points and normals of a float32 file stay float32 and are checked in blocks, so a file costs
     about its own size in memory (plus the mesh in float64).
@@ -101,6 +106,7 @@ def load_scan(path: str | Path, config: MeshCheckConfig | None = None) -> Scan:
         raise ShapeError(f"scan_pc {points.shape} and scan_n {normals.shape} differ", "one normal per point", src)
     check_normals(normals, src, "scan_n normals")
     check_points_near_mesh(points, mesh.vertices, src, "scan_pc points")
+    normals, flipped = orient_normals(points, normals, mesh, arrays["scan_v"], arrays["scan_f"], src, "scan_n normals")
     return Scan(
         pose=pose,
         transl=transl,
@@ -108,7 +114,7 @@ def load_scan(path: str | Path, config: MeshCheckConfig | None = None) -> Scan:
         faces=mesh.faces,
         points=points,
         normals=normals,
-        repairs=mesh.repairs,
+        repairs=mesh.repairs + flipped,
     )
 
 

@@ -44,6 +44,8 @@ NORMAL_LENGTH_TOLERANCE = 1e-2
 DEGENERATE_AREA_RTOL = 1e-14
 # Points farther out than this fraction of the mesh's bounding-box diagonal are "outside" it.
 POINTS_OUTSIDE_MESH_TOLERANCE = 0.1
+# Scan normals are compared with the mesh's orientation at this many points (evenly spread over the array).
+NORMAL_CHECK_SAMPLES = 10_000
 # Large arrays (a scan's millions of points) are checked this many rows at a time, so that no check
 # makes a temporary of the input's size (a validated upload costs about its own size in memory).
 CHECK_CHUNK_ROWS = 1 << 17
@@ -256,6 +258,36 @@ def check_points_near_mesh(
         )
 
 
+def normals_agreement(
+    points: Float[np.ndarray, "N 3"],
+    normals: Float[np.ndarray, "N 3"],
+    vertices: Float[np.ndarray, "V 3"],
+    faces: Int[np.ndarray, "F 3"],
+) -> float:
+    """Mean cosine between ``normals`` and the mesh's normal at the vertex nearest each point (area-weighted
+    face normals, so following the faces' winding), over at most :data:`NORMAL_CHECK_SAMPLES` points
+    spread evenly over the array: about +1 when the normals agree with the faces' orientation, about -1
+    when they point the other way, about 0 for normals unrelated to the mesh."""
+    from scipy.spatial import cKDTree
+
+    sample = np.unique(np.linspace(0, len(points) - 1, min(len(points), NORMAL_CHECK_SAMPLES)).astype(np.int64))
+    _, nearest = cKDTree(vertices).query(np.asarray(points[sample], np.float64))
+    wanted = np.unique(nearest)
+    local = np.full(len(vertices), -1, dtype=np.int64)
+    local[wanted] = np.arange(len(wanted))
+    around = faces[(local[faces] >= 0).any(1)]  # only the faces touching the vertices needed
+    tri = vertices[around]
+    face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 x area
+    vertex_normals = np.zeros((len(wanted), 3))
+    for corner in range(3):
+        idx = local[around[:, corner]]
+        keep = idx >= 0
+        np.add.at(vertex_normals, idx[keep], face_normals[keep])
+    vertex_normals /= np.maximum(np.linalg.norm(vertex_normals, axis=1, keepdims=True), np.finfo(float).tiny)
+    cosines = np.einsum("ij,ij->i", vertex_normals[local[nearest]], np.asarray(normals[sample], np.float64))
+    return float(cosines.mean())
+
+
 # ---------------------------------------------------------------------------------------------- meshes
 
 
@@ -340,6 +372,48 @@ def validate_mesh(
 
 
 _CLOSED = "a closed (watertight), edge-manifold, consistently oriented triangle mesh"
+NORMALS_FLIPPED = "normals flipped with the faces (they pointed inward, as the file's faces did)"
+OUTWARD_NORMALS_ACCEPTED = "unit normals pointing out of the closed mesh, as its (outward-facing) faces do"
+
+
+def orient_normals(
+    points: Float[np.ndarray, "N 3"],
+    normals: Float[np.ndarray, "N 3"],
+    mesh: ValidMesh,
+    file_vertices: object,
+    file_faces: object,
+    source: str | None = None,
+    name: str = "normals",
+) -> tuple[Float[np.ndarray, "N 3"], tuple[str, ...]]:
+    """Normals at ``points`` (samples of ``mesh``) made to agree with the mesh's orientation.
+
+    :func:`validate_mesh` may turn a closed mesh's faces outward (or re-wind them); normals sampled
+    from the file's own mesh then point inward. They are compared (:func:`normals_agreement`) with
+    ``mesh`` as validated and, when they disagree, with the file's mesh (``file_vertices``,
+    ``file_faces``, already checked by :func:`validate_mesh`):
+
+    - agreeing with ``mesh``: kept as they are;
+    - disagreeing with ``mesh`` but agreeing with the file's faces (which the repair turned): flipped
+      too, in place when the array is writeable, and :data:`NORMALS_FLIPPED` is returned as a repair;
+    - disagreeing with both (normals that point into the mesh the file describes): refused.
+
+    Open meshes (no inside, no outward) are not compared. Returns the normals and the repairs done.
+    """
+    if not mesh.watertight or len(points) == 0:
+        return normals, ()
+    agreement = normals_agreement(points, normals, mesh.vertices, mesh.faces)
+    if agreement >= 0:
+        return normals, ()
+    v_file = np.asarray(file_vertices, dtype=np.float64)
+    f_file = np.asarray(file_faces).astype(np.int64)
+    if mesh.repairs and normals_agreement(points, normals, v_file, f_file) > 0:
+        flipped = np.negative(normals, out=normals) if normals.flags.writeable else -normals
+        return flipped, (NORMALS_FLIPPED,)
+    raise InvalidInputError(
+        f"{name} point into the mesh (mean cosine {agreement:.2f} with the outward mesh normals near the points)",
+        OUTWARD_NORMALS_ACCEPTED,
+        source=source,
+    )
 
 
 def with_config(config: MeshCheckConfig | None, **changes: object) -> MeshCheckConfig:

@@ -9,16 +9,21 @@ import io
 import re
 import zipfile
 
+import igl
 import numpy as np
 import pytest
+import trimesh
 from numpy.lib import format as npy_format
 
+from fite_core.body import load_body
 from fite_core.data import npz as npz_module
 from fite_core.data.check import check_file, detect_kind
 from fite_core.data.fit import load_fit, read_fit_betas
 from fite_core.data.npz import read_npz
-from fite_core.data.poses import load_pose_sequence, read_frame_zip
+from fite_core.data.poses import builtin_motion, load_pose_sequence, read_frame_zip
+from fite_core.data.sampling import sample_surface
 from fite_core.data.scan import load_scan
+from fite_core.data.validate import NORMALS_FLIPPED
 from fite_core.data.zips import escaping_name
 from fite_core.errors import InvalidInputError, ResourceLimitError
 
@@ -180,3 +185,63 @@ def test_fit_npz_without_scan_keys_still_a_fit(tmp_path):
     path = tmp_path / "fit.npz"
     np.savez(path, pose=np.zeros(72), transl=np.zeros(3), betas=np.zeros(10))
     assert detect_kind(path) == "fit" and load_fit(path).transl.shape == (3,)
+
+
+# --------------------------------------------------------------- 5. inward faces with inward normals
+
+
+def _body_scan(tmp_path, reverse_faces: bool, negate_normals: bool):
+    """A synthetic scan of the built-in body in a dance pose (13k vertices, closed, outward), written with
+    its faces reversed (facing inward) and/or its normals negated."""
+    body = load_body("default")
+    pose = builtin_motion("dance").poses[40]
+    vertices = body.pose(pose).vertices[0].numpy().astype(np.float64)
+    faces = np.asarray(body.faces)
+    s = sample_surface(vertices, faces, 3000, seed=0)
+    path = tmp_path / "scan.npz"
+    np.savez(
+        path,
+        pose=pose,
+        transl=np.zeros(3),
+        scan_v=vertices.astype(np.float32),
+        scan_f=(faces[:, ::-1] if reverse_faces else faces).astype(np.int32),
+        scan_pc=s.points.astype(np.float32),
+        scan_n=(-s.normals if negate_normals else s.normals).astype(np.float32),
+    )
+    return path
+
+
+def _mean_cosine_with_outward_faces(scan) -> float:
+    """Mean dot of the scan's normals with the face normal at the nearest surface point (libigl)."""
+    mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+    assert mesh.volume > 0  # the loaded mesh faces outward
+    _, triangles, _ = igl.point_mesh_squared_distance(scan.points.astype(np.float64), scan.vertices, scan.faces)
+    return float(np.einsum("ij,ij->i", mesh.face_normals[triangles], scan.normals).mean())
+
+
+def test_inward_scan_loads_with_its_normals_flipped_with_the_faces(tmp_path):
+    path = _body_scan(tmp_path, reverse_faces=True, negate_normals=True)
+    scan = load_scan(path)
+    assert scan.repairs == ("turned inward-facing faces outward", NORMALS_FLIPPED)
+    assert "normals flipped with the faces" in NORMALS_FLIPPED
+    assert _mean_cosine_with_outward_faces(scan) > 0.9
+    with np.load(path) as raw:  # the same points, the file's normals negated
+        np.testing.assert_array_equal(scan.points, raw["scan_pc"])
+        np.testing.assert_array_equal(scan.normals, -raw["scan_n"])
+    report = check_file(path)
+    assert report.valid and NORMALS_FLIPPED in report.repairs
+
+
+def test_outward_normals_of_an_inward_mesh_are_kept(tmp_path):
+    scan = load_scan(_body_scan(tmp_path, reverse_faces=True, negate_normals=False))
+    assert scan.repairs == ("turned inward-facing faces outward",)
+    assert _mean_cosine_with_outward_faces(scan) > 0.9
+
+
+def test_normals_pointing_into_an_outward_mesh_are_refused(tmp_path):
+    path = _body_scan(tmp_path, reverse_faces=False, negate_normals=True)
+    message = r"scan_n normals point into the mesh \(mean cosine -0.9\d.*accepted: unit normals pointing out"
+    with pytest.raises(InvalidInputError, match=message):
+        load_scan(path)
+    assert not check_file(path).valid
+    assert load_scan(_body_scan(tmp_path, reverse_faces=False, negate_normals=False)).repairs == ()
