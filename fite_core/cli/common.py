@@ -1,9 +1,16 @@
-"""Shared CLI helpers: error display, progress bars."""
+"""Shared CLI helpers: error display, the catch-all for unexpected errors, progress bars.
+
+Exit codes of every ``fite`` command: 0 success; 1 an input found invalid by ``fite data check``;
+2 a usage error (unknown option or value), an input refused by fite_core (its typed error, one
+line), or an unexpected error: one line naming it with a hint to report it; the traceback is only
+shown with the global ``--debug`` option (``fite --debug COMMAND ...``) or ``FITE_DEBUG=1``.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import json
+import os
 import sys
 from collections.abc import Iterator
 from typing import Any
@@ -12,26 +19,78 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.progress import Progress as RichProgress
+from typer.core import TyperGroup
 
 from fite_core.errors import FiteError
 from fite_core.progress import Progress, ProgressEvent
 
 err_console = Console(stderr=True)
+EXIT_ERROR = 2
+DEBUG_ENVVAR = "FITE_DEBUG"
+DEBUG_HELP = f"show the full traceback of an unexpected error (also {DEBUG_ENVVAR}=1)"
+REPORT_HINT = (
+    f"this is a bug in fite: please report it with the command you ran and the traceback that "
+    f"`fite --debug ...` (or {DEBUG_ENVVAR}=1) prints"
+)
+_MAX_MESSAGE_CHARS = 300
+# typer's own exceptions (its click) carry exit codes and usage messages: not errors to catch here.
+_CLI_FLOW = (typer.Exit, typer.Abort, typer.TyperException)
 
 
-def fail(message: str, code: int = 2) -> None:
-    """Print an error to stderr and exit with ``code``."""
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False)
+def fail(message: str, code: int = EXIT_ERROR) -> None:
+    """Print an error to stderr (one line, never wrapped) and exit with ``code``."""
+    err_console.print(f"[bold red]error:[/] {message}", highlight=False, markup=True, soft_wrap=True)
     raise typer.Exit(code)
+
+
+def debug_enabled(ctx: typer.Context | None = None) -> bool:
+    """Whether ``--debug`` (or ``FITE_DEBUG=1``) was given to the ``fite`` command of ``ctx``."""
+    if ctx is not None and ctx.find_root().params.get("debug"):
+        return True
+    return os.environ.get(DEBUG_ENVVAR, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def unexpected_message(err: BaseException) -> str:
+    """One line for an unexpected error: its type, the first line of its message, and :data:`REPORT_HINT`."""
+    text = " ".join(str(err).split())
+    if len(text) > _MAX_MESSAGE_CHARS:
+        text = text[: _MAX_MESSAGE_CHARS - 3] + "..."
+    name = type(err).__name__
+    return f"unexpected error: {name}: {text}; {REPORT_HINT}" if text else f"unexpected error: {name}; {REPORT_HINT}"
+
+
+def handle_error(err: Exception, ctx: typer.Context | None = None) -> None:
+    """Exit with code 2 and one line for ``err`` (a typed fite_core error or an unexpected one); with
+    ``--debug``, an unexpected error is re-raised (its traceback shown). typer's exceptions pass through."""
+    if isinstance(err, _CLI_FLOW):
+        raise err
+    if isinstance(err, FiteError):
+        fail(str(err))
+    if debug_enabled(ctx):
+        raise err
+    fail(unexpected_message(err))
 
 
 @contextlib.contextmanager
 def library_errors() -> Iterator[None]:
-    """Turn fite_core's typed errors into a clean message and exit code 2."""
+    """Turn fite_core's typed errors into a clean message and exit code 2; any other error goes on to
+    the catch-all of the ``fite`` group (:class:`FiteGroup`)."""
     try:
         yield
     except FiteError as err:
         fail(str(err))
+
+
+class FiteGroup(TyperGroup):
+    """The ``fite`` command group, the CLI's catch-all: whatever a command raises goes through
+    :func:`handle_error` (one line, exit code 2), so no command ends in a traceback unless ``--debug``
+    (or ``FITE_DEBUG=1``) is given."""
+
+    def invoke(self, ctx: typer.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except Exception as err:  # the catch-all, see the class docstring
+            handle_error(err, ctx)
 
 
 def print_json(obj: Any) -> None:

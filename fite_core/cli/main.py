@@ -3,17 +3,34 @@
 from __future__ import annotations
 
 import logging
+from typing import Annotated
 
 import typer
 
 from fite_core.cli import avatar_cmd, body_cmd, data_cmd, eval_cmd, skinning_cmd, synth_cmd, template_cmd
+from fite_core.cli.common import DEBUG_ENVVAR, DEBUG_HELP, FiteGroup
 
 app = typer.Typer(
     name="fite",
-    help="FITE avatars from clothed scans: body models, data, skinning, templates, avatars.",
+    help=(
+        "FITE avatars from clothed scans: body models, data, skinning, templates, avatars.\n\n"
+        "Exit codes: 0 success; 1 an invalid input reported by `fite data check`; 2 a usage error, an input "
+        "refused (one line: what is wrong and what is accepted) or an unexpected error (one line and a hint "
+        f"to report it; the traceback only with `fite --debug ...` or {DEBUG_ENVVAR}=1)."
+    ),
     no_args_is_help=True,
     pretty_exceptions_enable=False,
+    cls=FiteGroup,
 )
+
+
+@app.callback()
+def _options(
+    debug: Annotated[bool, typer.Option("--debug", envvar=DEBUG_ENVVAR, help=DEBUG_HELP)] = False,
+) -> None:
+    """Global options (before the command: ``fite --debug data check FILE``)."""
+
+
 app.add_typer(body_cmd.app, name="body")
 app.add_typer(data_cmd.app, name="data")
 # Sub-commands register below, one line each.

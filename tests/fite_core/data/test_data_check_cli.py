@@ -131,6 +131,7 @@ def test_explicit_kind(tmp_path, kind):
 def test_help():
     res = runner.invoke(app, ["data", "check", "--help"])
     assert res.exit_code == 0 and "--json" in res.output and "exit code 1 when invalid" in res.output
+    assert "2 on usage errors" in res.output
 
 
 def test_body_model_file_gets_a_hint(tmp_path):
