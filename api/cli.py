@@ -18,6 +18,7 @@ def serve(
     data_dir: Annotated[
         Path | None, typer.Option("--data-dir", help="artefacts, SQLite file, scratch (default: FITE_DATA_DIR)")
     ] = None,
+    api_workers: Annotated[int, typer.Option("--api-workers", help="API (uvicorn) processes")] = 2,
     train_workers: Annotated[int, typer.Option("--train-workers", help="workers on the train queue")] = 1,
     animate_workers: Annotated[int, typer.Option("--animate-workers", help="workers on the animate queue")] = 1,
 ) -> None:
@@ -31,7 +32,9 @@ def serve(
     except SettingsError as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from None
-    config = ServeConfig(host=host, port=port, train_workers=train_workers, animate_workers=animate_workers)
+    config = ServeConfig(
+        host=host, port=port, api_workers=api_workers, train_workers=train_workers, animate_workers=animate_workers
+    )
     try:
         stack = start(settings, config)
     except RuntimeError as err:

@@ -32,7 +32,9 @@ class Settings(BaseSettings):
             (``fite serve`` starts an embedded Redis and sets it when it is not given).
         upload_limit_mb: largest accepted request body of an upload.
         cors_origins: origins allowed to call the API from a browser (comma-separated or JSON list).
-        torch_threads: torch CPU threads in a worker (None: torch's default).
+        torch_threads: torch CPU threads of training jobs (None: the stage preset's, else torch's default).
+        animate_torch_threads: torch CPU threads of animations and posing (small batches: one thread is
+            as fast and does not stall when the machine is busy).
         broker_timeout_s: connect/read timeout towards Redis from the API (job creation answers 503
             after at most about twice this when the broker is down).
         visibility_timeout_s: how long a task taken by a worker that died stays invisible before Redis
@@ -58,6 +60,7 @@ class Settings(BaseSettings):
     upload_limit_mb: float = Field(default=512.0, gt=0)
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
     torch_threads: int | None = Field(default=None, ge=1)
+    animate_torch_threads: int = Field(default=1, ge=1)
     broker_timeout_s: float = Field(default=0.8, gt=0)
     visibility_timeout_s: float = Field(default=7200.0, gt=0)
     progress_interval_s: float = Field(default=1.0, ge=0)

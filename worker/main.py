@@ -77,4 +77,6 @@ for _kind in BODIES:
 
 @app.task(name=POSE_TASK, acks_late=False)
 def pose_task(key: str, sha: str, outfit: str, poses: list, transl: list | None, encoding: str) -> dict:
-    return pose_points(_pose_cache, services().store, key, sha, outfit, poses, transl, encoding)
+    return pose_points(
+        _pose_cache, services().store, key, sha, outfit, poses, transl, encoding, settings.animate_torch_threads
+    )

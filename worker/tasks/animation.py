@@ -24,11 +24,14 @@ BATCH = 8
 
 
 def run_animation(ctx: JobContext) -> dict[str, Any]:
+    import torch
+
     from fite_core.avatar.animate import animate, write_animation
     from fite_core.avatar.artefact import load_avatar
     from fite_core.avatar.baselines import animate_lbs
     from fite_core.data import builtin_motion, load_pose_sequence
 
+    torch.set_num_threads(ctx.services.settings.animate_torch_threads)
     ani = row(ctx, Animation, ctx.target_id, "animation")
     avatar = row(ctx, Avatar, ani.avatar_id, "avatar")
     if avatar.artefact_id is None:
@@ -98,7 +101,15 @@ class AvatarCache:
 
 
 def pose_points(
-    cache: AvatarCache, store: Any, key: str, sha: str, outfit: str, poses: list, transl: list | None, encoding: str
+    cache: AvatarCache,
+    store: Any,
+    key: str,
+    sha: str,
+    outfit: str,
+    poses: list,
+    transl: list | None,
+    encoding: str,
+    threads: int = 1,
 ) -> dict[str, Any]:
     """The body of the posing task: ``{"data": base64 compact binary}`` or ``{"error": why}``."""
     import numpy as np
@@ -107,6 +118,8 @@ def pose_points(
     from fite_core.avatar.animate import animate_entry
     from fite_core.avatar.artefact import load_avatar
     from fite_core.errors import InvalidInputError
+
+    torch.set_num_threads(threads)
 
     def load() -> _Loaded:
         avatar = load_avatar(store.local_path(key))
