@@ -46,7 +46,14 @@ def _zip_members(path: Path, limit_bytes: int) -> list[zipfile.ZipInfo]:
         archive = zipfile.ZipFile(path)
     except (OSError, zipfile.BadZipFile) as err:
         raise ApiError(422, f"cannot be read as a zip archive ({err})", ACCEPTED) from None
+    from fite_core.data.zips import check_member_names
+    from fite_core.errors import InvalidInputError
+
     with archive:
+        try:
+            check_member_names(archive, ACCEPTED, None)
+        except InvalidInputError as err:
+            raise ApiError(422, err.problem, err.accepted) from None
         members = [
             m
             for m in archive.infolist()

@@ -275,13 +275,8 @@ def test_zip_entry_with_a_parent_path_writes_nothing_outside(
     )
     before = {p for p in tmp_path.parent.rglob("*") if p.is_file()}
     r = upload(client, outfit["id"], {"file": ("evil.zip", body)})
-    if r.status_code == 201:  # stored safely: under content keys, named by the entries' last part only
-        scans = r.json()["scans"]
-        assert sorted(s["filename"] for s in scans) == ["evil.npz", "evil2.npz"]
-        new = {p for p in tmp_path.parent.rglob("*") if p.is_file()} - before
-        assert {p.relative_to(services.settings.artefact_dir).parts[0] for p in new} == {"scans"}
-    else:
-        assert_problem(r, 422)
+    assert_problem(r, 422, "escape")
+    assert {p for p in tmp_path.parent.rglob("*") if p.is_file()} - before == set()
     assert not any(p.name.startswith("evil") for p in tmp_path.parent.rglob("*"))
     assert not any(services.settings.upload_dir.iterdir())
 
