@@ -11,6 +11,28 @@ from worker.runner import InputMissingError, JobContext
 AVATAR_MEDIA = "application/octet-stream"
 
 
+def publish_avatar(ctx: JobContext, avatar: Avatar, model: Any, meta: dict[str, Any]) -> Artefact:
+    """Store the avatar file (``model``: a fite_core Avatar) as a new version and point the row at it."""
+    path = model.save(ctx.scratch / "avatar.pt")
+    art = store_artefact(
+        ctx,
+        path,
+        f"avatars/{avatar.id}/{ctx.job_id}.pt",
+        kind="avatar",
+        owner_kind="avatar",
+        owner_id=avatar.id,
+        filename=f"{avatar.name}.pt",
+        media_type=AVATAR_MEDIA,
+        meta={"outfits": model.outfit_names, **meta},
+    )
+    with ctx.services.db.transaction() as s:
+        live = s.get(Avatar, avatar.id)
+        if live is None:
+            raise InputMissingError(f"avatar {avatar.id} was deleted while the job ran")
+        live.artefact_id, live.outfit_names = art.id, model.outfit_names
+    return art
+
+
 def run_avatar(ctx: JobContext) -> dict[str, Any]:
     from fite_core.avatar.baselines import train_body_baseline
     from fite_core.avatar.train import AvatarTrainConfig, load_outfit_scans, train_avatar
@@ -41,23 +63,7 @@ def run_avatar(ctx: JobContext) -> dict[str, Any]:
             templates.append(load_template(local_file(ctx, art.key, f"template of outfit {o.name}")))
         result = train_avatar(scans, templates, config, body, ctx.progress, checkpoint_path=ckpt, resume_from=resume)
     ctx.progress.check_cancelled()
-    path = result.avatar.save(ctx.scratch / "avatar.pt")
-    art = store_artefact(
-        ctx,
-        path,
-        f"avatars/{avatar.id}/{ctx.job_id}.pt",
-        kind="avatar",
-        owner_kind="avatar",
-        owner_id=avatar.id,
-        filename=f"{avatar.name}.pt",
-        media_type=AVATAR_MEDIA,
-        meta={"outfits": result.avatar.outfit_names, "steps": result.train.steps_done},
-    )
-    with ctx.services.db.transaction() as s:
-        live = s.get(Avatar, avatar.id)
-        if live is None:
-            raise InputMissingError(f"avatar {avatar.id} was deleted during training")
-        live.artefact_id, live.outfit_names = art.id, result.avatar.outfit_names
+    art = publish_avatar(ctx, avatar, result.avatar, {"steps": result.train.steps_done})
     return {
         "artefact_id": art.id,
         "outfits": result.avatar.outfit_names,
@@ -90,23 +96,7 @@ def run_fit_scan(ctx: JobContext) -> dict[str, Any]:
     if latest.artefact_id != base_art.id:  # another job changed the avatar meanwhile: add to the newest version
         newest = row(ctx, Artefact, latest.artefact_id, "avatar artefact")
         fitted = load_avatar(local_file(ctx, newest.key, "the avatar file")).with_outfit(result.avatar.outfit(name))
-    path = fitted.save(ctx.scratch / "avatar.pt")
-    art = store_artefact(
-        ctx,
-        path,
-        f"avatars/{avatar.id}/{ctx.job_id}.pt",
-        kind="avatar",
-        owner_kind="avatar",
-        owner_id=avatar.id,
-        filename=f"{avatar.name}.pt",
-        media_type=AVATAR_MEDIA,
-        meta={"outfits": fitted.outfit_names},
-    )
-    with ctx.services.db.transaction() as s:
-        live = s.get(Avatar, avatar.id)
-        if live is None:
-            raise InputMissingError(f"avatar {avatar.id} was deleted during the fit")
-        live.artefact_id, live.outfit_names = art.id, fitted.outfit_names
+    art = publish_avatar(ctx, avatar, fitted, {})
     return {
         "artefact_id": art.id,
         "outfit": name,
