@@ -53,6 +53,30 @@ class Stack:
         return f"http://{self.config.host}:{self.config.port}"
 
 
+def api_args(host: str, port: int, workers: int = 1) -> list[str]:
+    """``python`` arguments of the API (uvicorn, ``workers`` processes)."""
+    return [
+        "-m", "uvicorn", "--factory", "api.main:app_from_env", "--host", host, "--port", str(port),
+        "--log-level", "warning", "--no-access-log", "--workers", str(workers),
+    ]  # fmt: skip
+
+
+def wait_until_ok(url: str, procs: list[tuple[str, subprocess.Popen]], timeout_s: float, poll_s: float = 0.3) -> None:
+    """Wait until GET ``url`` answers 200; RuntimeError when one of ``procs`` exits first or time runs out."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for name, proc in procs:
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} exited with code {proc.returncode} during start-up")
+        try:
+            if httpx.get(url, timeout=2).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(poll_s)
+    raise RuntimeError(f"{url} did not answer within {timeout_s:.0f} s")
+
+
 def worker_args(queue: str, name: str) -> list[str]:
     """``python`` arguments of one Celery worker on ``queue`` (solo pool: one job at a time)."""
     return [
@@ -102,25 +126,7 @@ def start(settings: Settings, config: ServeConfig) -> Stack:
 
 def _start_children(stack: Stack) -> None:
     config = stack.config
-    _spawn(
-        stack,
-        "api",
-        [
-            "-m",
-            "uvicorn",
-            "--factory",
-            "api.main:app_from_env",
-            "--host",
-            config.host,
-            "--port",
-            str(config.port),
-            "--log-level",
-            "warning",
-            "--no-access-log",
-            "--workers",
-            str(config.api_workers),
-        ],
-    )
+    _spawn(stack, "api", api_args(config.host, config.port, config.api_workers))
     for queue, count in ((TRAIN_QUEUE, config.train_workers), (ANIMATE_QUEUE, config.animate_workers)):
         for i in range(count):
             _spawn(stack, f"worker-{queue}-{i}", worker_args(queue, f"{queue}{i}@%h"))
@@ -129,18 +135,7 @@ def _start_children(stack: Stack) -> None:
 
 
 def wait_ready(stack: Stack, timeout_s: float = READY_TIMEOUT_S) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        for name, proc in stack.procs:
-            if proc.poll() is not None:
-                raise RuntimeError(f"{name} exited with code {proc.returncode} during start-up")
-        try:
-            if httpx.get(stack.url + "/readyz", timeout=2).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.3)
-    raise RuntimeError(f"the API did not become ready at {stack.url} within {timeout_s:.0f} s")
+    wait_until_ok(stack.url + "/readyz", stack.procs, timeout_s)
 
 
 def requeue_unfinished(stack: Stack) -> int:

@@ -49,6 +49,8 @@ import httpx
 import numpy as np
 import redis
 
+from api.serve import api_args, worker_args
+
 REDIS_DB = 12
 REDIS_URL = f"redis://127.0.0.1:6379/{REDIS_DB}"
 CACHE = Path(__file__).resolve().parents[1] / ".bench" / "service"
@@ -228,18 +230,13 @@ class Stack:
 
     def start_api(self, workers: int = 1) -> tuple[Child, str]:
         port = _free_port()
-        args = ["-m", "uvicorn", "--factory", "api.main:app_from_env", "--host", "127.0.0.1", "--port", str(port)]
-        args += ["--log-level", "warning", "--no-access-log", "--workers", str(workers)]
-        child = self.spawn(f"api-w{workers}-{port}", args)
+        child = self.spawn(f"api-w{workers}-{port}", api_args("127.0.0.1", port, workers))
         url = f"http://127.0.0.1:{port}"
         self._wait(child, lambda: _ready(url), "GET /readyz answering 200")
         return child, url
 
     def start_worker(self, queue: str) -> Child:
-        args = ["-m", "celery", "-A", "worker.main", "worker", "-Q", queue, "--pool", "solo"]
-        args += ["-n", f"bench-{queue}-{os.getpid()}@%h", "--loglevel", "INFO"]
-        args += ["--without-gossip", "--without-mingle", "--without-heartbeat"]
-        return self.spawn(f"worker-{queue}", args)
+        return self.spawn(f"worker-{queue}", worker_args(queue, f"bench-{queue}-{os.getpid()}@%h"))
 
     def wait_worker(self, child: Child) -> None:
         self._wait(child, lambda: " ready." in child.log.read_text(errors="replace"), "the worker's 'ready.' line")

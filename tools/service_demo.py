@@ -17,9 +17,8 @@ import sys
 import time
 from pathlib import Path
 
-import httpx
-
 from api.client import FiteClient
+from api.serve import wait_until_ok
 
 
 def fite(*args: str) -> list[str]:
@@ -47,20 +46,6 @@ class ProgressPrinter:
         )
 
 
-def wait_ready(url: str, proc: subprocess.Popen, timeout_s: float = 120) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise SystemExit(f"fite serve exited with code {proc.returncode}")
-        try:
-            if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.5)
-    raise SystemExit("the service did not become ready")
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("out/demo"))
@@ -83,7 +68,10 @@ def main() -> int:
     print(f"== starting the service (fite serve on {url}, embedded Redis, data in {data_dir})", flush=True)
     serve = subprocess.Popen(fite("serve", "--port", str(args.port), "--data-dir", str(data_dir)), env=env)
     try:
-        wait_ready(url, serve)
+        try:
+            wait_until_ok(url + "/readyz", [("fite serve", serve)], timeout_s=120, poll_s=0.5)
+        except RuntimeError as err:
+            raise SystemExit(f"the service did not start: {err}") from None
         with FiteClient(url, timeout=120) as c:
             subject = c.create_subject("demo")
             outfit = c.create_outfit(subject["id"], "skirt")

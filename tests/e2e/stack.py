@@ -8,13 +8,10 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import httpx
-
-from api.serve import worker_args
+from api.serve import api_args, wait_until_ok, worker_args
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -70,21 +67,11 @@ class ServiceStack:
             )
 
     def start_api(self) -> None:
-        self.api = self._spawn(
-            "api",
-            ["-m", "uvicorn", "--factory", "api.main:app_from_env", "--port", str(self.port), "--log-level", "warning"],
-        )
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if self.api.poll() is not None:
-                raise RuntimeError(f"the API exited: {self.tail('api')}")
-            try:
-                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        raise RuntimeError("the API did not start")
+        self.api = self._spawn("api", api_args("127.0.0.1", self.port))
+        try:
+            wait_until_ok(self.url + "/healthz", [("api", self.api)], timeout_s=60, poll_s=0.2)
+        except RuntimeError as err:
+            raise RuntimeError(f"{err}: {self.tail('api')}") from None
 
     def start_worker(self, queue: str, name: str | None = None) -> subprocess.Popen:
         name = name or f"worker-{queue}-{len(self.workers)}"
