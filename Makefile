@@ -11,13 +11,19 @@ export PYOPENGL_PLATFORM := osmesa
 
 install: $(STAMP)
 
-# Debian packages the project needs at run time: OSMesa for off-screen float rendering;
-# libGL and libOpenGL, which pymeshlab loads at import.
+# Debian packages the project needs: OSMesa for off-screen rendering; libGL and libOpenGL, which
+# pymeshlab loads at import; Chromium for the viewer's browser test; Node.js and npm, which build
+# the viewer's bundle.
 SYSTEM_LIBS := libOSMesa.so.8:libosmesa6 libGL.so.1:libgl1 libOpenGL.so.0:libopengl0
+SYSTEM_BINS := chromium:chromium npm:npm
 system-deps:
 	@missing=""; for pair in $(SYSTEM_LIBS); do \
 	  lib=$${pair%%:*}; pkg=$${pair##*:}; \
 	  ldconfig -p | grep -q "$$lib" || missing="$$missing $$pkg"; \
+	done; \
+	for pair in $(SYSTEM_BINS); do \
+	  bin=$${pair%%:*}; pkg=$${pair##*:}; \
+	  command -v "$$bin" >/dev/null || missing="$$missing $$pkg"; \
 	done; \
 	if [ -n "$$missing" ]; then \
 	  echo "installing$$missing (apt-get)"; \
@@ -25,14 +31,14 @@ system-deps:
 	fi
 
 # torch==2.13.0 first: it resolves to the local CPU build (an unpinned torch pulls CUDA).
-# pyrender 0.1.45 pins PyOpenGL 3.1.0, which lacks OSMesaCreateContextAttribs: install
-# pyrender, then PyOpenGL 3.1.10 over it.
+# pyrender 0.1.45 pins PyOpenGL 3.1.0, which lacks OSMesaCreateContextAttribs: pyproject.toml lists
+# pyrender's other requirements with PyOpenGL 3.1.10, and pyrender goes in last without its pin
+# (--no-deps), so that pip has no conflict to report.
 $(STAMP): pyproject.toml | system-deps
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install -q torch==2.13.0
 	$(PIP) install -q -e '.[dev]'
-	$(PIP) install -q pyrender==0.1.45
-	$(PIP) install -q PyOpenGL==3.1.10
+	$(PIP) install -q --no-deps pyrender==0.1.45
 	touch $(STAMP)
 
 test: install
