@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from fite_core.cli import avatar_cmd, body_cmd, data_cmd, eval_cmd, skinning_cmd, synth_cmd, template_cmd
+from fite_core.cli import avatar_cmd, body_cmd, data_cmd, eval_cmd, export_cmd, skinning_cmd, synth_cmd, template_cmd
 from fite_core.cli.common import DEBUG_ENVVAR, DEBUG_HELP, FiteGroup
 
 app = typer.Typer(
@@ -42,6 +42,8 @@ app.command("fit-scan")(avatar_cmd.fit_scan)
 app.command("template")(template_cmd.template)
 app.command("template-quality")(template_cmd.template_quality)
 app.command("eval")(eval_cmd.evaluate)
+app.command("export")(export_cmd.export)
+app.command("preview")(export_cmd.preview)
 
 
 def main() -> None:
