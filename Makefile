@@ -30,14 +30,18 @@ system-deps:
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
 	fi
 
-# torch==2.13.0 first: it resolves to the local CPU build (an unpinned torch pulls CUDA).
+# torch==2.13.0 first: it resolves to the local CPU build (an unpinned torch pulls CUDA). TORCH_INDEX
+# (empty: pip's configured indexes) is where it comes from instead; the Dockerfile sets PyTorch's CPU index
+# (https://download.pytorch.org/whl/cpu). INSTALL_EXTRAS: the optional dependencies (the image has none).
+TORCH_INDEX ?=
+INSTALL_EXTRAS ?= dev
 # pyrender 0.1.45 pins PyOpenGL 3.1.0, which lacks OSMesaCreateContextAttribs: pyproject.toml lists
 # pyrender's other requirements with PyOpenGL 3.1.10, and pyrender goes in last without its pin
 # (--no-deps), so that pip has no conflict to report.
 $(STAMP): pyproject.toml | system-deps
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PIP) install -q torch==2.13.0
-	$(PIP) install -q -e '.[dev]'
+	$(PIP) install -q torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
+	$(PIP) install -q -e '.$(if $(INSTALL_EXTRAS),[$(INSTALL_EXTRAS)])'
 	$(PIP) install -q --no-deps pyrender==0.1.45
 	touch $(STAMP)
 
