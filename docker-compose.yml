@@ -60,6 +60,13 @@ services:
   api:
     <<: *fite-image
     command: ["python", "-m", "uvicorn", "--factory", "api.main:app_from_env", "--host", "0.0.0.0", "--port", "8000", "--log-level", "warning", "--no-access-log", "--workers", "2"]
+    environment:
+      <<: *fite-env
+      # prometheus-client's multiprocess mode: the API's processes sum their /metrics through files in
+      # this folder, a tmpfs so that it is empty at every start (api/metrics.py)
+      PROMETHEUS_MULTIPROC_DIR: /run/fite-metrics
+    tmpfs:
+      - /run/fite-metrics
     ports:
       - "${FITE_PORT:-8000}:8000"
     volumes:

@@ -67,7 +67,10 @@ THIRD_PARTY_ENV = {
     "AWS_ACCESS_KEY_ID": "boto3's credential chain (the S3 store)",
     "AWS_SECRET_ACCESS_KEY": "boto3's credential chain (the S3 store)",
     "PYOPENGL_PLATFORM": "PyOpenGL (off-screen rendering)",
+    "PROMETHEUS_MULTIPROC_DIR": "prometheus-client's multiprocess mode (the API's processes, api/metrics.py)",
 }
+# Of those, the ones that belong to one process kind (the rest must be the same for every FITE process).
+PER_PROCESS_ENV = frozenset({"PROMETHEUS_MULTIPROC_DIR"})
 SECRET_WORDS = ("PASSWORD", "SECRET")
 
 
@@ -207,6 +210,14 @@ def named_mounts(service: Mapping[str, Any]) -> dict[str, str]:
         if rest and not src.startswith((".", "/", "~", "$")):
             mounts[rest.split(":")[0]] = src
     return mounts
+
+
+def tmpfs_mounts(service: Mapping[str, Any]) -> set[str]:
+    """Container paths of the service's tmpfs mounts (empty at every start of the container)."""
+    short = service.get("tmpfs") or []
+    paths = {str(p).split(":")[0] for p in ([short] if isinstance(short, str) else short)}
+    long = service.get("volumes") or []
+    return paths | {str(v["target"]) for v in long if isinstance(v, dict) and v.get("type") == "tmpfs"}
 
 
 def is_one_shot(service: Mapping[str, Any]) -> bool:
@@ -381,10 +392,10 @@ def _check_environment(raw: Mapping[str, Any], services: Mapping[str, Any], fite
         for var in env:
             if var.upper() not in known and var not in THIRD_PARTY_ENV:
                 problems.append(f"{name}: {var} is not a setting of api.settings.Settings (nor a known library's)")
-        if env != envs["api"]:
-            problems.append(
-                f"{name}: its environment differs from the API's: {sorted(set(env.items()) ^ set(envs['api'].items()))}"
-            )
+        shared, api_shared = _shared(env), _shared(envs["api"])
+        if shared != api_shared:
+            diff = sorted(set(shared.items()) ^ set(api_shared.items()))
+            problems.append(f"{name}: its environment differs from the API's: {diff}")
     for field_name in DEPLOYMENT_SETTINGS:
         if field_name not in Settings.model_fields:
             problems.append(f"Settings has no field {field_name!r} any more (update the deployment)")
@@ -394,6 +405,10 @@ def _check_environment(raw: Mapping[str, Any], services: Mapping[str, Any], fite
             if not names & {v.upper() for v in envs.get(name, {})}:
                 problems.append(f"{name}: does not set {field_name} ({' or '.join(sorted(names))})")
     return problems + _check_values(services)
+
+
+def _shared(env: Mapping[str, str]) -> dict[str, str]:
+    return {k: v for k, v in env.items() if k not in PER_PROCESS_ENV}
 
 
 def _check_values(services: Mapping[str, Any]) -> list[str]:
@@ -456,6 +471,13 @@ def _check_commands(services: Mapping[str, Any], fite: list[str], dockerfile_tex
     problems += check_api_command(api_cmd, "api")
     if image_cmd is not None and api_cmd != image_cmd:
         problems.append("api: its command differs from the Dockerfile's CMD")
+    workers = flag_value(api_cmd, "--workers")
+    mp_dir = service_env(services["api"]).get("PROMETHEUS_MULTIPROC_DIR")
+    if workers and workers.isdigit() and int(workers) > 1:
+        if not mp_dir:
+            problems.append(f"api: {workers} processes without PROMETHEUS_MULTIPROC_DIR: /metrics shows one of them")
+        elif mp_dir not in tmpfs_mounts(services["api"]):
+            problems.append(f"api: PROMETHEUS_MULTIPROC_DIR={mp_dir} is not a tmpfs (it must be empty at each start)")
     port = flag_value(api_cmd, "--port")
     if not any(str(p).split(":")[-1] == port for p in services["api"].get("ports") or []):
         problems.append(f"api: its port {port} is not published")

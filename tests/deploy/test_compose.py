@@ -163,6 +163,8 @@ BROKEN = [
     (_replace_in_command("api", "8000", "8001"), "differs from the Dockerfile's CMD"),
     (_replace_in_command("api", "0.0.0.0", "127.0.0.1"), "must listen on 0.0.0.0"),
     (_set("api", "ports", ["8000:9000"]), "is not published"),
+    (_set_env("api", "PROMETHEUS_MULTIPROC_DIR", None), "without PROMETHEUS_MULTIPROC_DIR"),
+    (_set("api", "tmpfs", None), "is not a tmpfs"),
     (_replace_in_command("s3-init", "s.s3_bucket", "s.s3_buckett"), "Settings has no 's3_buckett'"),
     (_replace_in_command("migrate", "api.db.migrate", "api.db.migrations_gone"), "api.db.migrations_gone"),
     (_replace_in_command("migrate", "upgrade(", "upgrade(("), "does not compile"),
@@ -173,6 +175,11 @@ BROKEN = [
 def test_a_broken_compose_file_is_caught(edit, expected: str) -> None:
     problems = _mutated(edit)
     assert any(expected in p for p in problems), problems
+
+
+def test_a_per_process_variable_may_differ_but_not_a_setting() -> None:
+    assert _mutated(_set_env("worker-train", "PROMETHEUS_MULTIPROC_DIR", "/run/x")) == []
+    assert _mutated(_set_env("worker-train", "FITE_AUTH_MODE", "open")) != []
 
 
 def test_a_compose_text_without_services_is_caught() -> None:
