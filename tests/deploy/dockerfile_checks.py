@@ -32,12 +32,11 @@ class Makefile:
     text: str
     targets: frozenset[str]
     variables: frozenset[str]
+    default_goal: str  # the first rule's first target (what a bare `make` builds)
 
     def references(self, variable: str) -> bool:
         """Whether ``$(variable)`` (or ``${variable}``) is used anywhere, not only defined."""
-        return re.search(rf"\$[({{]{re.escape(variable)}[)}}]", self.text) is not None or bool(
-            re.search(rf"\$\(if \$\({re.escape(variable)}\)", self.text)
-        )
+        return re.search(rf"\$[({{]{re.escape(variable)}[)}}]", self.text) is not None
 
 
 _MAKE_VAR = re.compile(r"^(?:export\s+|override\s+)?([A-Za-z_][A-Za-z0-9_]*)\s*(?::=|::=|\?=|\+=|=)(.*)$")
@@ -54,8 +53,8 @@ def parse_makefile(text: str) -> Makefile:
         if var:
             values[var.group(1)] = var.group(2).strip()
             continue
-        if _MAKE_RULE.match(line):
-            rule_lines.append(_MAKE_RULE.match(line).group(1))
+        if rule := _MAKE_RULE.match(line):
+            rule_lines.append(rule.group(1))
 
     def expand(word: str) -> str:
         for _ in range(10):
@@ -65,8 +64,9 @@ def parse_makefile(text: str) -> Makefile:
             word = new
         return word
 
-    targets = {expand(t) for line in rule_lines for t in line.split()}
-    return Makefile(text, frozenset(t for t in targets if t), frozenset(values))
+    targets = [expand(t) for line in rule_lines for t in line.split()]
+    goal = next((t for t in targets if t and not t.startswith(".")), "")
+    return Makefile(text, frozenset(t for t in targets if t), frozenset(values), goal)
 
 
 # -------------------------------------------------------------------------------------------- Dockerfile
@@ -165,7 +165,8 @@ class MakeCall:
     line: int
 
 
-def make_calls(stage: Stage) -> list[MakeCall]:
+def make_calls(stage: Stage, default_goal: str = "") -> list[MakeCall]:
+    """The ``make`` commands of the stage's RUN lines (a bare ``make`` builds ``default_goal``)."""
     calls = []
     for ins in stage.all("RUN"):
         argv_list = [ins.exec_form] if ins.exec_form else list(shell_commands(ins.args))
@@ -183,7 +184,7 @@ def make_calls(stage: Stage) -> list[MakeCall]:
                     overrides[key] = value
                 else:
                     targets.append(word)
-            calls.append(MakeCall(tuple(targets) or ("install",), overrides, ins.line))
+            calls.append(MakeCall(tuple(targets) or (default_goal,), overrides, ins.line))
     return calls
 
 
@@ -281,26 +282,33 @@ def check_dockerfile(text: str, makefile: Makefile) -> list[str]:
         return [f"Dockerfile: {err}"]
     if not stages:
         return ["Dockerfile: no FROM"]
-    problems: list[str] = []
+    return [*_check_bases(stages), *_check_installs(stages, makefile), *_check_runtime(stages, text)]
+
+
+def _check_bases(stages: list[Stage]) -> list[str]:
+    """Pinned base images, the same for every stage (the venv moves between them), two stages at least."""
+    problems = []
     names = {s.name for s in stages if s.name}
-    bases = set()
+    bases = {s.image for s in stages if s.image not in names}
     for stage in stages:
-        if stage.image in names:
-            continue
-        bases.add(stage.image)
-        if problem := image_tag_problem(stage.image):
+        if stage.image not in names and (problem := image_tag_problem(stage.image)):
             problems.append(f"FROM (stage {stage.index}): {problem}")
     if len(bases) > 1:
         problems.append(f"the stages start from different images {sorted(bases)}; the venv moves between them")
-    final = stages[-1]
     if len(stages) < 2:
         problems.append("one stage only: the build tools (npm) would stay in the runtime image")
+    return problems
 
-    # --- installs: the Makefile's targets, nothing by hand
+
+def _check_installs(stages: list[Stage], makefile: Makefile) -> list[str]:
+    """Installs only through the Makefile's targets and variables: `make install` (CPU torch, no dev
+    extras) in a build stage, `make system-deps` without the build tools in the runtime stage, which
+    copies the result from the build stage."""
+    problems: list[str] = []
     install_stages = []
     for stage in stages:
         problems += _installs_outside_make(stage)
-        for call in make_calls(stage):
+        for call in make_calls(stage, makefile.default_goal):
             for target in call.targets:
                 if target not in makefile.targets:
                     problems.append(f"line {call.line}: make target {target!r} is not in the Makefile")
@@ -315,11 +323,12 @@ def check_dockerfile(text: str, makefile: Makefile) -> list[str]:
                     problems.append(f"line {call.line}: `make install` must take torch from {CPU_TORCH_INDEX}")
                 if call.overrides.get("INSTALL_EXTRAS", "dev") != "":
                     problems.append(f"line {call.line}: the image must not install the dev extras (INSTALL_EXTRAS=)")
+    final = stages[-1]
     if not install_stages:
         problems.append("no stage runs `make install` (the install steps must be the Makefile's)")
     if final in install_stages:
         problems.append("the runtime stage runs `make install`: build in an earlier stage and copy the venv")
-    final_deps = [c for c in make_calls(final) if "system-deps" in c.targets]
+    final_deps = [c for c in make_calls(final, makefile.default_goal) if "system-deps" in c.targets]
     if not final_deps:
         problems.append("the runtime stage does not run `make system-deps` (OSMesa, libGL)")
     for call in final_deps:
@@ -329,14 +338,21 @@ def check_dockerfile(text: str, makefile: Makefile) -> list[str]:
                 f"line {call.line}: the runtime stage's system-deps would install {BUILD_ONLY_BINS} "
                 "(set SYSTEM_BINS= to the runtime's own binaries)"
             )
+    names = {s.name for s in stages if s.name}
     for ins in final.all("COPY"):
         src = re.search(r"--from=(\S+)", ins.args)
         if src and src.group(1) not in names:
             problems.append(f"line {ins.line}: COPY --from={src.group(1)} names no stage")
     if not any("--from=" in i.args for i in final.all("COPY")):
         problems.append("the runtime stage copies nothing from the build stage (the venv)")
+    return problems
 
-    # --- runtime: environment, user, healthcheck, command
+
+def _check_runtime(stages: list[Stage], text: str) -> list[str]:
+    """The runtime stage: PYOPENGL_PLATFORM, a created non-root USER before the CMD, the CMD as
+    api.serve.api_args, a HEALTHCHECK on /healthz, the port exposed, the worker commands documented."""
+    final = stages[-1]
+    problems = []
     env: dict[str, str] = {}
     for ins in final.all("ENV"):
         env.update(env_pairs(ins.args))
@@ -355,8 +371,8 @@ def check_dockerfile(text: str, makefile: Makefile) -> list[str]:
             problems.append(f"USER {user}: the service must not run as root")
         if users[-1].line > cmd.line:
             problems.append("USER comes after CMD")
-        users_made = " ".join(i.args for i in final.all("RUN"))
-        if not user.isdigit() and not re.search(rf"(useradd|adduser)\b[^&;]*\b{re.escape(user)}\b", users_made):
+        runs = " ".join(i.args for i in final.all("RUN"))
+        if not user.isdigit() and not re.search(rf"(useradd|adduser)\b[^&;]*\b{re.escape(user)}\b", runs):
             problems.append(f"USER {user}: no RUN creates that user")
     argv = cmd.exec_form
     problems += check_api_command(argv, f"CMD (line {cmd.line})")
@@ -398,8 +414,6 @@ DOCKERIGNORE_REQUIRED = {
 def dockerignore_excludes(patterns: Iterable[str], path: str) -> bool:
     """Docker's rule, for the patterns used here: a pattern matches a path or one of its folders
     (relative to the context root; ``**`` any number of folders; ``!`` re-includes)."""
-    from fnmatch import fnmatchcase
-
     parts = path.split("/")
     prefixes = ["/".join(parts[: i + 1]) for i in range(len(parts))]
     excluded = False
@@ -410,7 +424,7 @@ def dockerignore_excludes(patterns: Iterable[str], path: str) -> bool:
         negate = pat.startswith("!")
         pat = pat.lstrip("!").strip("/")
         regex = re.escape(pat).replace(r"\*\*/", "(?:.*/)?").replace(r"\*\*", ".*").replace(r"\*", "[^/]*")
-        if any(re.fullmatch(regex, p) or fnmatchcase(p, pat) for p in prefixes):
+        if any(re.fullmatch(regex, p) for p in prefixes):
             excluded = not negate
     return excluded
 
