@@ -21,6 +21,9 @@ x-fite-env: &fite-env
   AWS_SECRET_ACCESS_KEY: ${S3_SECRET_KEY:?set S3_SECRET_KEY in .env}
   FITE_AUTH_MODE: keys
   FITE_WEBHOOK_SECRET: ${FITE_WEBHOOK_SECRET:?set FITE_WEBHOOK_SECRET in .env}
+  # longer than the longest job's time limit (FITE_TIME_LIMIT_AVATAR_S, 8 h): Redis must not hand a
+  # task that is still running to a second worker
+  FITE_VISIBILITY_TIMEOUT_S: "30600"
 
 # One image for the API, the workers and the one-shot jobs (built from the Dockerfile).
 x-fite-image: &fite-image
