@@ -39,7 +39,6 @@ ENV PATH=/app/.venv/bin:$PATH \
     NUMBA_CACHE_DIR=/home/fite/.cache/numba \
     PYTHONUNBUFFERED=1
 USER fite
-VOLUME ["/data"]
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
   CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"]

@@ -34,7 +34,7 @@ x-fite-image: &fite-image
 
 # What a long-running FITE process waits for: the schema migrated, the bucket there, Redis up.
 x-fite-depends: &fite-depends
-  migrate:
+  db-init:
     condition: service_completed_successfully
   s3-init:
     condition: service_completed_successfully
@@ -94,7 +94,9 @@ services:
       - train-data:/data
     depends_on: *fite-depends
     healthcheck: *worker-healthcheck
-    # a job in flight resumes from its checkpoint (in /data/scratch) after a restart
+    # stopped cold, as `fite serve` stops its workers: the job in flight goes back to the queue and
+    # resumes from its last checkpoint (a warm stop would wait for the end of a training run)
+    stop_signal: SIGQUIT
     stop_grace_period: 30s
     restart: unless-stopped
 
@@ -105,21 +107,34 @@ services:
       - animate-data:/data
     depends_on: *fite-depends
     healthcheck: *worker-healthcheck
+    stop_signal: SIGQUIT
     stop_grace_period: 30s
     restart: unless-stopped
 
-  # One-shot: brings the database to the newest schema (Alembic), then exits.
-  migrate:
+  # One-shot, at every `docker compose up`: brings the database to the newest schema (Alembic), then
+  # sends again the tasks of the jobs an earlier run left queued or running, as `fite serve` does at
+  # start-up (a delivery of a job that a live worker runs, or that has finished, is ignored).
+  db-init:
     <<: *fite-image
     command:
       - python
       - -c
       - |
         from api.db.migrate import upgrade
+        from api.jobs import requeue_orphans
+        from api.services import Services
         from api.settings import get_settings
-        upgrade(get_settings().sqlalchemy_url)
+        settings = get_settings()
+        upgrade(settings.sqlalchemy_url)
+        services = Services.from_settings(settings)
+        try:
+            print("re-queued", requeue_orphans(services), "unfinished job(s)")
+        finally:
+            services.close()
     depends_on:
       postgres:
+        condition: service_healthy
+      redis:
         condition: service_healthy
     restart: "no"
 

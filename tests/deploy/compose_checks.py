@@ -330,6 +330,8 @@ def _check_health_and_order(services: Mapping[str, Any], fite: list[str]) -> lis
     if "/healthz" not in healthcheck_text(services["api"]):
         problems.append("api: its healthcheck must probe /healthz")
     for name in WORKERS:
+        if services[name].get("stop_signal") != "SIGQUIT":
+            problems.append(f"{name}: must stop cold (stop_signal: SIGQUIT), as api.serve.stop stops workers")
         if not services[name].get("healthcheck"):
             problems.append(f"{name}: would inherit the image's HTTP healthcheck; give it its own")
         elif "/healthz" in healthcheck_text(services[name]):

@@ -47,7 +47,7 @@ def test_the_compose_file_passes_every_check() -> None:
 
 def test_it_names_every_part_of_the_deployment() -> None:
     assert set(SERVICES) <= set(DOC["services"])
-    assert {"migrate", "s3-init"} <= set(DOC["services"])  # the one-shot jobs
+    assert {"db-init", "s3-init"} <= set(DOC["services"])  # the one-shot jobs
 
 
 def test_setting_names_come_from_the_settings_class_fields_and_aliases() -> None:
@@ -153,7 +153,7 @@ BROKEN = [
     (_set("redis", "volumes", []), "redis: no named volume at /data"),
     (_set("worker-train", "volumes", ["/tmp/x:/data"]), "worker-train: FITE_DATA_DIR=/data is not on a named volume"),
     (_undeclare_volume("postgres-data"), "'postgres-data' is not declared"),
-    (_set("api", "depends_on", ["redis", "postgres", "s3", "migrate", "s3-init"]), "without conditions"),
+    (_set("api", "depends_on", ["redis", "postgres", "s3", "db-init", "s3-init"]), "without conditions"),
     (_set("worker-train", "depends_on", {"redis": {"condition": "service_started"}}), "needs condition"),
     (_set("worker-train", "depends_on", {"redis": {"condition": "service_healthy"}}), "does not wait for postgres"),
     (_replace_in_command("worker-train", "train", "trian"), "not one of api.queue.QUEUES"),
@@ -167,8 +167,10 @@ BROKEN = [
     (_set_env("api", "PROMETHEUS_MULTIPROC_DIR", None), "without PROMETHEUS_MULTIPROC_DIR"),
     (_set("api", "tmpfs", None), "is not a tmpfs"),
     (_replace_in_command("s3-init", "s.s3_bucket", "s.s3_buckett"), "Settings has no 's3_buckett'"),
-    (_replace_in_command("migrate", "api.db.migrate", "api.db.migrations_gone"), "api.db.migrations_gone"),
-    (_replace_in_command("migrate", "upgrade(", "upgrade(("), "does not compile"),
+    (_replace_in_command("db-init", "api.db.migrate", "api.db.migrations_gone"), "api.db.migrations_gone"),
+    (_replace_in_command("db-init", "import requeue_orphans", "import requeue_orphan"), "no 'requeue_orphan'"),
+    (_replace_in_command("db-init", "upgrade(", "upgrade(("), "does not compile"),
+    (_set("worker-train", "stop_signal", None), "stop cold"),
 ]
 
 
@@ -203,14 +205,15 @@ def _run(service: str, env: dict[str, str]) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, *argv[1:]], env=env, cwd=ROOT, capture_output=True, text=True, timeout=120)
 
 
-def test_the_migrate_job_brings_a_database_to_the_newest_schema(tmp_path: Path) -> None:
+def test_the_db_init_job_brings_a_database_to_the_newest_schema(tmp_path: Path) -> None:
     from alembic.script import ScriptDirectory
 
     from api.db.migrate import alembic_config
 
     db = tmp_path / "fite.db"
-    done = _run("migrate", _process_env("migrate", DATABASE_URL=f"sqlite:///{db}", FITE_DATA_DIR=str(tmp_path)))
+    done = _run("db-init", _process_env("db-init", DATABASE_URL=f"sqlite:///{db}", FITE_DATA_DIR=str(tmp_path)))
     assert done.returncode == 0, done.stderr
+    assert "re-queued 0 unfinished job(s)" in done.stdout  # a new database has none (nothing sent)
     head = ScriptDirectory.from_config(alembic_config(f"sqlite:///{db}")).get_current_head()
     with sqlite3.connect(db) as conn:
         assert conn.execute("select version_num from alembic_version").fetchall() == [(head,)]
