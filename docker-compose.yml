@@ -3,8 +3,9 @@
 #   cp .env.example .env   # then put real secrets in .env (never commit it)
 #   docker compose up -d --build
 #   docker compose run --rm api fite --help          # the command line inside the image
-# More workers: `docker compose up -d --scale worker-train=3`; workers on other machines run the
-# same image with the same environment pointed at this host's Redis, PostgreSQL and S3 store.
+# More workers: `docker compose up -d --scale worker-train=3`. Workers on other machines run the same
+# image with the same environment; they need Redis, PostgreSQL and the S3 store reachable (none of
+# them publishes a port here: publish them in a docker-compose.override.yml, behind a firewall).
 # tests/deploy/ checks this file against api/settings.py, api/serve.py, api/queue.py and the Dockerfile.
 name: fite
 
