@@ -33,6 +33,8 @@ from fite_core.atomic import atomic_open  # noqa: E402
 from fite_core.errors import InvalidInputError, ShapeError  # noqa: E402
 
 MAX_SIDE = 4096
+AUTO_POINT_COVER = 0.4  # about the share of the picture a framed body covers, front and back points together
+AUTO_POINT_SIZE = (2.0, 12.0)
 _LOCK = threading.Lock()
 
 
@@ -46,7 +48,9 @@ class PreviewConfig:
         margin: the bounding box fills at most 1 / margin of the picture's height or width.
         background: RGB in [0, 1].
         mesh_colour: RGB in [0, 1] of a mesh's material.
-        point_size: GL point size of point clouds, pixels.
+        point_size: GL point size of point clouds, pixels (None: from the picture size and the number of
+            points, so that a body's cloud looks closed: ``sqrt(AUTO_POINT_COVER x W x H / N)``, clipped
+            to ``AUTO_POINT_SIZE``).
         light_intensity: the camera light's intensity.
     """
 
@@ -56,7 +60,7 @@ class PreviewConfig:
     margin: float = 1.15
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
     mesh_colour: tuple[float, float, float] = (0.72, 0.68, 0.62)
-    point_size: float = 3.0
+    point_size: float | None = None
     light_intensity: float = 3.0
 
     def __post_init__(self) -> None:
@@ -93,7 +97,15 @@ def _check_points(name: str, a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _render(scene: object, lo: np.ndarray, hi: np.ndarray, config: PreviewConfig, flat: bool) -> np.ndarray:
+def auto_point_size(config: PreviewConfig, num_points: int) -> float:
+    """The point size of :attr:`PreviewConfig.point_size` ``None`` for ``num_points`` points."""
+    size = math.sqrt(AUTO_POINT_COVER * config.width * config.height / max(num_points, 1))
+    return float(min(max(size, AUTO_POINT_SIZE[0]), AUTO_POINT_SIZE[1]))
+
+
+def _render(
+    scene: object, lo: np.ndarray, hi: np.ndarray, config: PreviewConfig, flat: bool, point_size: float = 1.0
+) -> np.ndarray:
     import pyrender
 
     cam = pyrender.PerspectiveCamera(yfov=math.radians(config.yfov_deg), aspectRatio=config.width / config.height)
@@ -103,7 +115,7 @@ def _render(scene: object, lo: np.ndarray, hi: np.ndarray, config: PreviewConfig
         scene.add(pyrender.DirectionalLight(intensity=config.light_intensity), pose=pose)  # type: ignore[attr-defined]
     flags = pyrender.RenderFlags.FLAT if flat else pyrender.RenderFlags.NONE
     with _LOCK:
-        renderer = pyrender.OffscreenRenderer(config.width, config.height, point_size=config.point_size)
+        renderer = pyrender.OffscreenRenderer(config.width, config.height, point_size=point_size)
         try:
             colour, _depth = renderer.render(scene, flags=flags)
         finally:
@@ -144,7 +156,8 @@ def render_points(
     colours = np.clip((n + 1.0) / 2.0, 0.0, 1.0)
     scene = pyrender.Scene(bg_color=(*cfg.background, 1.0))
     scene.add(pyrender.Mesh.from_points(p, colors=colours))
-    return _render(scene, p.min(axis=0), p.max(axis=0), cfg, flat=True)
+    size = cfg.point_size if cfg.point_size is not None else auto_point_size(cfg, len(p))
+    return _render(scene, p.min(axis=0), p.max(axis=0), cfg, flat=True, point_size=size)
 
 
 def png_bytes(image: UInt8[np.ndarray, "H W 3"]) -> bytes:
