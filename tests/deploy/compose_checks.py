@@ -298,8 +298,9 @@ def check_compose(doc: Any, env_file: Mapping[str, str], dockerfile_text: str | 
 def _check_variables(doc: dict[str, Any], env_file: Mapping[str, str]) -> list[str]:
     """Every variable is in .env.example; secrets are required (``:?``), never defaulted, and
     .env.example holds placeholders for them."""
-    problems = []
-    for var, ops in variables_used(doc).items():
+    used = variables_used(doc)
+    problems = [f".env.example's {var} is used nowhere in the compose file" for var in env_file if var not in used]
+    for var, ops in used.items():
         if var not in env_file and not ops & {":-", "-"}:
             problems.append(f"${{{var}}} is used but not in .env.example (and has no default)")
         if any(w in var for w in SECRET_WORDS):

@@ -180,6 +180,12 @@ def test_a_broken_compose_file_is_caught(edit, expected: str) -> None:
     assert any(expected in p for p in problems), problems
 
 
+def test_a_stale_example_variable_is_caught() -> None:
+    assert problems_of(DOC, {**ENV, "FITE_OLD_PORT": "1"}) == [
+        ".env.example's FITE_OLD_PORT is used nowhere in the compose file"
+    ]
+
+
 def test_a_per_process_variable_may_differ_but_not_a_setting() -> None:
     assert _mutated(_set_env("worker-train", "PROMETHEUS_MULTIPROC_DIR", "/run/x")) == []
     assert _mutated(_set_env("worker-train", "FITE_AUTH_MODE", "open")) != []
