@@ -17,7 +17,7 @@ RUN apt-get update -qq \
 WORKDIR /app
 COPY . .
 RUN make install SYSTEM_LIBS= SYSTEM_BINS=npm:npm TORCH_INDEX=https://download.pytorch.org/whl/cpu INSTALL_EXTRAS= \
- && find . -name node_modules -type d -prune -exec rm -rf {} + \
+ && find . -path ./.venv -prune -o -name node_modules -type d -prune -exec rm -rf {} + \
  && .venv/bin/python -m compileall -q api worker fite_core
 
 # ---------------------------------------------------------------- runtime: no compilers, no npm, not root
