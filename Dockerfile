@@ -10,13 +10,15 @@
 
 # ---------------------------------------------------------------- build: the venv and the viewer bundle
 FROM python:3.11-slim-bookworm AS build
-ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_ROOT_USER_ACTION=ignore
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_ROOT_USER_ACTION=ignore
 RUN apt-get update -qq \
  && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends make \
  && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
 COPY . .
-RUN make install SYSTEM_LIBS= SYSTEM_BINS=npm:npm TORCH_INDEX=https://download.pytorch.org/whl/cpu INSTALL_EXTRAS= \
+# pip's and npm's caches are BuildKit cache mounts: a rebuild after a code change downloads nothing
+RUN --mount=type=cache,target=/root/.cache/pip --mount=type=cache,target=/root/.npm \
+    make install SYSTEM_LIBS= SYSTEM_BINS=npm:npm TORCH_INDEX=https://download.pytorch.org/whl/cpu INSTALL_EXTRAS= \
  && find . -path ./.venv -prune -o -name node_modules -type d -prune -exec rm -rf {} + \
  && .venv/bin/python -m compileall -q api worker fite_core
 

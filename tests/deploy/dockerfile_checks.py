@@ -79,9 +79,17 @@ class Instruction:
     line: int  # 1-based line of the keyword
 
     @property
+    def command(self) -> str:
+        """The arguments without the instruction's leading flags (``RUN --mount=... cmd``: ``cmd``)."""
+        words = self.args.split(" ")
+        while words and words[0].startswith("--"):
+            words.pop(0)
+        return " ".join(words).strip()
+
+    @property
     def exec_form(self) -> list[str] | None:
         """The JSON (exec) form's argv, or None for the shell form."""
-        text = self.args.strip()
+        text = self.command
         if text.startswith("["):
             try:
                 value = json.loads(text)
@@ -169,7 +177,7 @@ def make_calls(stage: Stage, default_goal: str = "") -> list[MakeCall]:
     """The ``make`` commands of the stage's RUN lines (a bare ``make`` builds ``default_goal``)."""
     calls = []
     for ins in stage.all("RUN"):
-        argv_list = [ins.exec_form] if ins.exec_form else list(shell_commands(ins.args))
+        argv_list = [ins.exec_form] if ins.exec_form else list(shell_commands(ins.command))
         for argv in argv_list:
             if Path(argv[0]).name not in ("make", "gmake"):
                 continue
@@ -258,7 +266,7 @@ BUILD_ONLY_BINS = ("npm", "node", "chromium")
 def _installs_outside_make(stage: Stage) -> list[str]:
     problems = []
     for ins in stage.all("RUN"):
-        for argv in [ins.exec_form] if ins.exec_form else shell_commands(ins.args):
+        for argv in [ins.exec_form] if ins.exec_form else shell_commands(ins.command):
             prog = Path(argv[0]).name
             if prog in PIP_RUNNERS or (prog.startswith("python") and argv[1:3] == ["-m", "pip"]):
                 problems.append(f"line {ins.line}: `{' '.join(argv)}` installs Python packages outside the Makefile")

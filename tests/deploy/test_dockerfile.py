@@ -34,12 +34,13 @@ def test_the_dockerignore_keeps_environments_outputs_data_and_secrets_out() -> N
 
 def test_the_parser_reads_stages_continuations_and_exec_forms() -> None:
     stages = parse_dockerfile(
-        "# comment\nARG X=1\nFROM a:1 AS one\nRUN echo a \\\n  # inside\n && make install V=1\n"
+        "# comment\nARG X=1\nFROM a:1 AS one\n"
+        "RUN --mount=type=cache,target=/c echo a \\\n  # inside\n && make install V=1\n"
         'FROM a:1\nCMD ["python", "-m", "x"]\n'
     )
     assert [(s.image, s.name) for s in stages] == [("a:1", "one"), ("a:1", None)]
     run = stages[0].all("RUN")[0]
-    assert run.args == "echo a && make install V=1" and run.line == 4
+    assert run.command == "echo a && make install V=1" and run.line == 4
     assert [(c.targets, c.overrides) for c in make_calls(stages[0])] == [(("install",), {"V": "1"})]
     assert stages[1].all("CMD")[0].exec_form == ["python", "-m", "x"]
 
@@ -90,7 +91,7 @@ BROKEN = [
     ("http://127.0.0.1:8000/healthz", "http://127.0.0.1:8000/", "does not probe /healthz"),
     ("FROM python:3.11-slim-bookworm AS runtime", "FROM python:latest AS runtime", "not pinned"),
     ("FROM python:3.11-slim-bookworm AS runtime", "FROM python:3.12-slim-bookworm AS runtime", "different images"),
-    ("RUN make install ", "RUN make install-everything ", "'install-everything' is not in the Makefile"),
+    ("make install SYSTEM_LIBS", "make install-everything SYSTEM_LIBS", "'install-everything' is not in the Makefile"),
     ("TORCH_INDEX=https://download.pytorch.org/whl/cpu", "TORCH_URL=https://download.pytorch.org/whl/cpu", "TORCH_URL"),
     ("TORCH_INDEX=https://download.pytorch.org/whl/cpu", "TORCH_INDEX=", "must take torch from"),
     ("INSTALL_EXTRAS= ", "", "dev extras"),
