@@ -17,7 +17,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from api.db.models import Job, JobKind, JobState, utcnow
+from api.db.models import Job, JobKind, JobState, Tenant, utcnow
 from api.errors import ApiError
 from api.schemas.jobs import JobError, JobOut, Progress
 from api.services import Services
@@ -65,13 +65,14 @@ def job_out(job: Job) -> JobOut:
     )
 
 
-def find_idempotent(session: Session, key: str | None, digest: str) -> Job | None:
-    """The job an earlier request with this Idempotency-Key made (409 when its request differed)."""
+def find_idempotent(session: Session, tenant: Tenant, key: str | None, digest: str) -> Job | None:
+    """The job an earlier request of this tenant with this Idempotency-Key made (409 when its request
+    differed). Keys are per tenant: another tenant's use of the same key is another job."""
     if not key:
         return None
     if len(key) > 200:
         raise ApiError(422, "Idempotency-Key is longer than 200 characters", "a key of at most 200 characters")
-    job = session.scalars(select(Job).where(Job.idempotency_key == key)).first()
+    job = session.scalars(select(Job).where(Job.tenant_id == tenant.id, Job.idempotency_key == key)).first()
     if job is not None and job.request_hash != digest:
         raise ApiError(
             409,
@@ -84,6 +85,7 @@ def find_idempotent(session: Session, key: str | None, digest: str) -> Job | Non
 def create_job(
     services: Services,
     session: Session,
+    tenant: Tenant,
     kind: JobKind,
     target_id: str,
     subject_id: str | None,
@@ -94,9 +96,10 @@ def create_job(
     digest: str,
     add_rows: Callable[[Session, Job], None] | None = None,
 ) -> Job:
-    """Commit the job (and whatever ``add_rows`` adds), then enqueue its task."""
+    """Commit the tenant's job (and whatever ``add_rows`` adds), then enqueue its task."""
     services.require_broker()
     job = Job(
+        tenant_id=tenant.id,
         kind=kind.value,
         state=JobState.QUEUED.value,
         target_id=target_id,

@@ -94,6 +94,14 @@ def embedded_redis(data_dir: Path) -> tuple[object, str]:
     return server, f"redis+socket://{server.socket_file}"
 
 
+def metrics_dir(path: Path) -> Path:
+    """An empty folder for prometheus-client's multiprocess files (an earlier run's would add to this one's)."""
+    path.mkdir(parents=True, exist_ok=True)
+    for f in path.glob("*.db"):
+        f.unlink(missing_ok=True)
+    return path
+
+
 def _spawn(stack: Stack, name: str, args: list[str]) -> None:
     proc = subprocess.Popen([sys.executable, *args], env=stack.env, start_new_session=True)
     stack.procs.append((name, proc))
@@ -108,6 +116,9 @@ def start(settings: Settings, config: ServeConfig) -> Stack:
     env = dict(os.environ)
     env["FITE_DATA_DIR"] = str(settings.data_dir.resolve())
     env.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    if not env.get("PROMETHEUS_MULTIPROC_DIR"):  # the API processes add up their /metrics (api/metrics.py)
+        env["PROMETHEUS_MULTIPROC_DIR"] = str(metrics_dir(settings.data_dir.resolve() / "metrics"))
+    env["FITE_AUTH_MODE"] = settings.auth_mode  # fite serve's own default is open mode (local use)
     stack = Stack(settings, config, env)
     if settings.redis_url:
         env["REDIS_URL"] = settings.redis_url

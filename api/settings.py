@@ -10,9 +10,9 @@ from __future__ import annotations
 import json
 from functools import lru_cache
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
-from pydantic import AliasChoices, Field, ValidationError, field_validator
+from pydantic import AliasChoices, Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 MB = 1024 * 1024
@@ -41,7 +41,8 @@ class Settings(BaseSettings):
             delivers it again (must exceed the longest job; the job resumes from its checkpoint).
         progress_interval_s: at most one progress write to a job row per this many seconds.
         lease_timeout_s: a running job whose worker has not written for this long is presumed dead.
-        webhook_secret: HMAC-SHA256 key of the webhook signature header.
+        webhook_secret: HMAC-SHA256 key of the webhook signature header of the ``local`` tenant (open mode);
+            other tenants sign with their own secret (``fite tenants create`` / ``rotate-webhook-secret``).
         webhook_timeout_s: per-attempt timeout of a webhook call (3 attempts).
         body_models: extra body models by name (JSON object name -> .npz/.pkl path), e.g. SMPL files.
         skinning_resolution: grid resolution of the subjects' diffused skinning fields.
@@ -50,6 +51,26 @@ class Settings(BaseSettings):
         max_poses_per_request: poses in one posing-on-demand request.
         log_tail_lines: lines of worker log kept per job.
         page_size_max: largest page of a list.
+        auth_mode: ``keys`` (every /v1 request needs ``Authorization: Bearer <key>`` of a tenant) or ``open``
+            (no keys, every request acts as the tenant ``local``: for local use only; ``fite serve``'s default).
+        tenant_max_training_jobs: default limit of a tenant's concurrently running train-queue jobs (a
+            tenant's own limit overrides it); jobs over the limit wait ``queued``.
+        store: where artefacts live: ``local`` (``data_dir/artefacts``) or ``s3`` (an S3-compatible bucket
+            shared by several machines; credentials from the usual AWS_* variables).
+        s3_bucket: the bucket (required with ``store=s3``).
+        s3_prefix: a folder inside the bucket for all keys (empty: the bucket's root).
+        s3_endpoint_url: the S3 API's URL for MinIO, moto or another S3-compatible server (None: AWS).
+        s3_region: the bucket's region (None: boto3's default chain, AWS_DEFAULT_REGION).
+        s3_cache_mb: size of each process's local cache of downloaded objects (``data_dir/cache/s3``).
+        json_limit_kb: largest request body of a request that is not an upload (JSON bodies); a larger one
+            answers 413 before it is read.
+        rate_limit_per_min: requests per minute per client (its API key when it sends one, else its IP),
+            counted in Redis across the API processes; 0 turns the limit off (api/limits.py).
+        time_limit_template_s: longest run of a template job (stage one); over it the job fails.
+        time_limit_avatar_s: longest run of an avatar job (stage two).
+        time_limit_fit_scan_s: longest run of a fit-scan job.
+        time_limit_animation_s: longest run of an animation job.
+        time_limit_export_s: longest run of an export job (a mesh file of an animation).
     """
 
     model_config = SettingsConfigDict(env_prefix="FITE_", extra="ignore", populate_by_name=True)
@@ -74,6 +95,21 @@ class Settings(BaseSettings):
     max_poses_per_request: int = Field(default=16, ge=1)
     log_tail_lines: int = Field(default=200, ge=1)
     page_size_max: int = Field(default=200, ge=1)
+    auth_mode: Literal["keys", "open"] = "keys"
+    tenant_max_training_jobs: int = Field(default=2, ge=1)
+    store: Literal["local", "s3"] = "local"
+    s3_bucket: str | None = Field(default=None, min_length=3, max_length=63)
+    s3_prefix: str = ""
+    s3_endpoint_url: str | None = None
+    s3_region: str | None = None
+    s3_cache_mb: float = Field(default=2048.0, gt=0)
+    json_limit_kb: float = Field(default=256.0, gt=0)
+    rate_limit_per_min: int = Field(default=1200, ge=0)
+    time_limit_template_s: float = Field(default=4 * 3600.0, gt=0)
+    time_limit_avatar_s: float = Field(default=8 * 3600.0, gt=0)
+    time_limit_fit_scan_s: float = Field(default=2 * 3600.0, gt=0)
+    time_limit_animation_s: float = Field(default=1800.0, gt=0)
+    time_limit_export_s: float = Field(default=1800.0, gt=0)
 
     @field_validator("cors_origins", mode="before")
     @classmethod
@@ -110,6 +146,24 @@ class Settings(BaseSettings):
                 raise ValueError(f"body model {name!r}: {str(path)!r} is not a .npz or .pkl model file")
         return value
 
+    @field_validator("s3_bucket", "s3_endpoint_url", "s3_region", mode="before")
+    @classmethod
+    def _empty_is_none(cls, value: Any) -> Any:
+        return None if value == "" else value
+
+    @field_validator("s3_endpoint_url")
+    @classmethod
+    def _s3_endpoint(cls, value: str | None) -> str | None:
+        if value is not None and not value.startswith(("http://", "https://")):
+            raise ValueError("accepted: an http:// or https:// URL of an S3-compatible API")
+        return value or None
+
+    @model_validator(mode="after")
+    def _s3_needs_bucket(self) -> Settings:
+        if self.store == "s3" and not self.s3_bucket:
+            raise ValueError("FITE_STORE=s3 needs FITE_S3_BUCKET (the bucket's name)")
+        return self
+
     @field_validator("database_url")
     @classmethod
     def _db(cls, value: str | None) -> str | None:
@@ -132,6 +186,16 @@ class Settings(BaseSettings):
     @property
     def upload_limit_bytes(self) -> int:
         return int(self.upload_limit_mb * MB)
+
+    @property
+    def json_limit_bytes(self) -> int:
+        return int(self.json_limit_kb * 1024)
+
+    def time_limit_s(self, kind: str) -> tuple[float, str]:
+        """The time limit of a job kind (``template``, ``avatar``, ``fit_scan``, ``animation``) and the
+        variable that sets it."""
+        name = f"time_limit_{kind}_s"
+        return float(getattr(self, name)), "FITE_" + name.upper()
 
     @property
     def sqlalchemy_url(self) -> str:

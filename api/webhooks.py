@@ -1,7 +1,9 @@
 """Webhooks: a job's JSON POSTed to its ``webhook_url`` on the terminal state, signed.
 
 The header ``X-Fite-Signature: t=<unix seconds>,v1=<hex HMAC-SHA256 of "<t>.<body>">`` lets the
-receiver check that the call comes from this service (the key is FITE_WEBHOOK_SECRET) and is fresh.
+receiver check that the call comes from this service and is fresh. The key is the job's tenant's
+own webhook secret (shown by ``fite tenants create`` and ``fite tenants rotate-webhook-secret``);
+the tenant ``local`` of open mode, which has none, signs with FITE_WEBHOOK_SECRET.
 """
 
 from __future__ import annotations
@@ -14,11 +16,21 @@ import time
 from typing import Any
 
 import httpx
+from sqlalchemy.orm import Session
+
+from api.db.models import Tenant
+from api.settings import Settings
 
 log = logging.getLogger(__name__)
 
 SIGNATURE_HEADER = "X-Fite-Signature"
 ATTEMPTS = 3
+
+
+def tenant_secret(session: Session, tenant_id: str, settings: Settings) -> str:
+    """The key that signs the webhooks of the tenant's jobs."""
+    tenant = session.get(Tenant, tenant_id)
+    return tenant.webhook_secret if tenant is not None and tenant.webhook_secret else settings.webhook_secret
 
 
 def sign(secret: str, body: bytes, timestamp: int) -> str:

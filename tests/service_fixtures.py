@@ -5,7 +5,9 @@
   server, database ``test``, one schema per test): the same tests run on both.
 - ``redis_url``: the machine's Redis (FITE_TEST_REDIS_URL, default db 9), flushed per test; the
   e2e tests use db 10, so that their workers never answer another suite's messages.
-- ``make_services``: Services for a data dir + database + broker.
+- ``make_services``: Services for a data dir + database + broker (open mode unless ``auth_mode="keys"``
+  is passed: tests about something else than authentication act as the tenant ``local``).
+- ``api_key``: a new API key (for the tenant ``local`` unless another is named) for a keys-mode client.
 """
 
 from __future__ import annotations
@@ -95,7 +97,23 @@ def redis_url() -> Iterator[str]:
 
 
 def test_settings(data_dir: Path, db_url: str, redis_url: str | None, **overrides: object) -> Settings:
+    overrides.setdefault("auth_mode", "open")
     return Settings(data_dir=data_dir, database_url=db_url, redis_url=redis_url, **overrides)
+
+
+def api_key(services: Services, tenant: str = "local", name: str = "test") -> str:
+    """A new key of ``tenant`` (id or name; ``local`` exists in every migrated database)."""
+    from api.auth import create_key
+
+    with services.db.session() as s:
+        return create_key(s, tenant, name).key
+
+
+def auth_headers(services: Services, tenant: str = "local") -> dict[str, str]:
+    """The Authorization header of a new key of ``tenant`` (nothing in open mode)."""
+    if services.settings.auth_mode == "open":
+        return {}
+    return {"Authorization": f"Bearer {api_key(services, tenant)}"}
 
 
 @pytest.fixture

@@ -47,20 +47,56 @@ class JobKind(enum.StrEnum):
     AVATAR = "avatar"  # stage two over outfits of a subject
     FIT_SCAN = "fit_scan"  # a new scan becomes a new outfit of an avatar
     ANIMATION = "animation"  # an outfit of an avatar in a pose sequence
+    EXPORT = "export"  # an animation as a mesh file (glb, PLY mesh zip, Poisson PLY zip)
 
     @property
     def queue(self) -> str:
-        return "animate" if self is JobKind.ANIMATION else "train"
+        return "animate" if self in (JobKind.ANIMATION, JobKind.EXPORT) else "train"
 
     @property
     def task_name(self) -> str:
         return f"fite.{self.value}"
 
 
+LOCAL_TENANT = "local"  # the tenant of open mode and of the rows made before tenants existed (migration 0002)
+
+
+class Tenant(Base):
+    """Who owns resources: every subject (and what hangs off it), job and artefact belongs to one.
+
+    ``webhook_secret`` signs this tenant's webhooks (``None``: the settings' FITE_WEBHOOK_SECRET, as
+    for the ``local`` tenant of open mode); ``max_training_jobs`` overrides the default limit of
+    concurrently running train-queue jobs (FITE_TENANT_MAX_TRAINING_JOBS).
+    """
+
+    __tablename__ = "tenants"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=lambda: new_id("ten"))
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    max_training_jobs: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    webhook_secret: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class ApiKey(Base):
+    """An API key of a tenant. Only the SHA-256 of the key is stored (keys are 32 random bytes, so a
+    plain hash is enough); ``id`` is the key's public part, used to find it and to list or revoke it."""
+
+    __tablename__ = "api_keys"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    name: Mapped[str] = mapped_column(String(100), default="")
+    key_sha256: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(nullable=True)
+
+
 class Subject(Base):
     __tablename__ = "subjects"
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=lambda: new_id("sub"))
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
     name: Mapped[str] = mapped_column(String(200))
     body: Mapped[str] = mapped_column(String(100))
     betas: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
@@ -103,13 +139,15 @@ class Scan(Base):
 class Artefact(Base):
     """A file the service made (or derived from an upload), kept in the artefact store.
 
-    ``cache_key`` identifies shared derived artefacts (a skinning field per shaped body and
-    resolution; a shaped body) so that they are computed once.
+    ``cache_key`` identifies derived artefacts that are computed once per tenant (a skinning field
+    per shaped body and resolution); rows are never shared across tenants (the stored blob may be).
     """
 
     __tablename__ = "artefacts"
+    __table_args__ = (UniqueConstraint("tenant_id", "cache_key", name="uq_artefacts_tenant_cache_key"),)
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=lambda: new_id("art"))
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
     kind: Mapped[str] = mapped_column(String(32))  # body | skinning | template | avatar
     owner_kind: Mapped[str] = mapped_column(String(16))  # subject | outfit | avatar
     owner_id: Mapped[str] = mapped_column(String(32), index=True)
@@ -118,7 +156,7 @@ class Artefact(Base):
     media_type: Mapped[str] = mapped_column(String(100), default="application/octet-stream")
     size: Mapped[int] = mapped_column(BigInteger)
     sha256: Mapped[str] = mapped_column(String(64))
-    cache_key: Mapped[str | None] = mapped_column(String(200), unique=True, nullable=True)
+    cache_key: Mapped[str | None] = mapped_column(String(200), nullable=True)
     job_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
     meta: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
@@ -158,8 +196,10 @@ class Animation(Base):
 
 class Job(Base):
     __tablename__ = "jobs"
+    __table_args__ = (UniqueConstraint("tenant_id", "idempotency_key", name="uq_jobs_tenant_idempotency_key"),)
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=lambda: new_id("job"))
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
     kind: Mapped[str] = mapped_column(String(16))
     state: Mapped[str] = mapped_column(String(16), default=JobState.QUEUED.value, index=True)
     subject_id: Mapped[str | None] = mapped_column(String(32), nullable=True, index=True)
@@ -182,7 +222,7 @@ class Job(Base):
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     webhook_url: Mapped[str | None] = mapped_column(String(2000), nullable=True)
     webhook_status: Mapped[str | None] = mapped_column(String(200), nullable=True)
-    idempotency_key: Mapped[str | None] = mapped_column(String(200), unique=True, nullable=True)
+    idempotency_key: Mapped[str | None] = mapped_column(String(200), nullable=True)  # unique per tenant
     request_hash: Mapped[str | None] = mapped_column(String(64), nullable=True)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     resumed_from_step: Mapped[int | None] = mapped_column(Integer, nullable=True)

@@ -7,13 +7,14 @@ import tempfile
 from pathlib import Path
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Header, Query, Request, Response
+from fastapi import Header, Query, Request, Response
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from api import pointbin
-from api.db.models import Animation, Avatar, JobKind
-from api.deps import ServicesDep, SessionDep
+from api.db.models import Animation, Avatar, JobKind, Subject, Tenant
+from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
 from api.jobs import IDEMPOTENCY_HEADER, create_job, find_idempotent, job_out, request_hash
 from api.pagination import LimitQuery, OffsetQuery, paginate
@@ -25,7 +26,7 @@ from api.schemas.jobs import AnimationCreate, JobOut
 from api.storage import file_sha256
 from api.uploads import receive_form
 
-router = APIRouter(tags=["animations"])
+router = tenant_router(tags=["animations"])
 
 IdempotencyKey = Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER, description="repeat-safe job creation")]
 FRAME_NAME = "frame_{:04d}.ply"
@@ -70,8 +71,12 @@ def animation_out(a: Animation) -> AnimationOut:
     )
 
 
-def get_animation(session: SessionDep, animation_id: str) -> Animation:
-    ani = session.get(Animation, animation_id)
+def get_animation(session: Session, tenant: Tenant, animation_id: str) -> Animation:
+    """The tenant's animation (through its avatar's subject; 404 when it is another tenant's)."""
+    stmt = (
+        select(Animation).join(Avatar).join(Subject).where(Animation.id == animation_id, Subject.tenant_id == tenant.id)
+    )
+    ani = session.scalars(stmt).first()
     if ani is None:
         raise not_found("animation", animation_id)
     return ani
@@ -85,6 +90,7 @@ def _check_outfit(avatar: Avatar, outfit: str) -> None:
 def _start(
     services: ServicesDep,
     session: SessionDep,
+    tenant: Tenant,
     avatar: Avatar,
     outfit: str,
     method: str,
@@ -105,6 +111,7 @@ def _start(
     job = create_job(
         services,
         session,
+        tenant,
         JobKind.ANIMATION,
         ani.id,
         avatar.subject_id,
@@ -129,13 +136,14 @@ def create_animation(
     body: AnimationCreate,
     services: ServicesDep,
     session: SessionDep,
+    tenant: TenantDep,
     response: Response,
     idempotency_key: IdempotencyKey = None,
 ) -> JobOut:
     """Animate an outfit with a built-in motion; the job's ``target_id`` is the animation."""
-    avatar = get_avatar(session, avatar_id)
+    avatar = get_avatar(session, tenant, avatar_id)
     digest = request_hash(JobKind.ANIMATION, avatar.id, body.model_dump(mode="json"))
-    existing = find_idempotent(session, idempotency_key, digest)
+    existing = find_idempotent(session, tenant, idempotency_key, digest)
     if existing is not None:
         out = job_out(existing)
     else:
@@ -143,7 +151,17 @@ def create_animation(
         _check_outfit(avatar, body.outfit)
         webhook = str(body.webhook_url) if body.webhook_url else None
         out = _start(
-            services, session, avatar, body.outfit, body.method, body.motion, None, webhook, idempotency_key, digest
+            services,
+            session,
+            tenant,
+            avatar,
+            body.outfit,
+            body.method,
+            body.motion,
+            None,
+            webhook,
+            idempotency_key,
+            digest,
         )
     response.headers["Location"] = f"/v1/jobs/{out.id}"
     return out
@@ -173,11 +191,12 @@ async def create_animation_upload(
     request: Request,
     services: ServicesDep,
     session: SessionDep,
+    tenant: TenantDep,
     response: Response,
     idempotency_key: IdempotencyKey = None,
 ) -> JobOut:
     """Animate an outfit with an uploaded pose sequence (validated before anything is kept)."""
-    avatar = get_avatar(session, avatar_id)
+    avatar = get_avatar(session, tenant, avatar_id)
     trained_artefact(session, avatar)
     services.settings.upload_dir.mkdir(parents=True, exist_ok=True)
     form = await receive_form(
@@ -208,7 +227,7 @@ async def create_animation_upload(
         digest = request_hash(
             JobKind.ANIMATION, avatar.id, {"outfit": outfit, "method": method, "sha256": upload.sha256}
         )
-        existing = find_idempotent(session, idempotency_key, digest)
+        existing = find_idempotent(session, tenant, idempotency_key, digest)
         if existing is not None:
             response.headers["Location"] = f"/v1/jobs/{existing.id}"
             return job_out(existing)
@@ -226,7 +245,9 @@ async def create_animation_upload(
         key = await run_in_threadpool(normalise)
     finally:
         form.cleanup()
-    out = _start(services, session, avatar, outfit, method, upload.filename, key, webhook, idempotency_key, digest)
+    out = _start(
+        services, session, tenant, avatar, outfit, method, upload.filename, key, webhook, idempotency_key, digest
+    )
     response.headers["Location"] = f"/v1/jobs/{out.id}"
     return out
 
@@ -238,9 +259,9 @@ async def create_animation_upload(
     responses=problems(404, 422),
 )
 def list_animations(
-    avatar_id: str, session: SessionDep, limit: LimitQuery = 50, offset: OffsetQuery = 0
+    avatar_id: str, session: SessionDep, tenant: TenantDep, limit: LimitQuery = 50, offset: OffsetQuery = 0
 ) -> Page[AnimationOut]:
-    get_avatar(session, avatar_id)
+    get_avatar(session, tenant, avatar_id)
     stmt = select(Animation).where(Animation.avatar_id == avatar_id)
     return paginate(session, stmt.order_by(Animation.created_at.desc(), Animation.id), limit, offset, animation_out)
 
@@ -248,8 +269,8 @@ def list_animations(
 @router.get(
     "/v1/animations/{animation_id}", operation_id="getAnimation", response_model=AnimationOut, responses=problems(404)
 )
-def read_animation(animation_id: str, session: SessionDep) -> AnimationOut:
-    return animation_out(get_animation(session, animation_id))
+def read_animation(animation_id: str, session: SessionDep, tenant: TenantDep) -> AnimationOut:
+    return animation_out(get_animation(session, tenant, animation_id))
 
 
 def _done(ani: Animation) -> str:
@@ -289,11 +310,12 @@ def get_frame(
     k: int,
     services: ServicesDep,
     session: SessionDep,
+    tenant: TenantDep,
     request: Request,
     format: Annotated[Literal["ply", "bin"], Query(description="ply, or bin (compact binary)")] = "ply",
     encoding: Annotated[Literal["float32", "int16"], Query(description="of format=bin")] = "float32",
 ) -> Response:
-    ani = get_animation(session, animation_id)
+    ani = get_animation(session, tenant, animation_id)
     path = _frame_path(services, ani, k)
     sha = (ani.frame_sha256 or [])[k] if k < len(ani.frame_sha256 or []) else file_sha256(path)
     if format == "ply":
@@ -321,6 +343,7 @@ def get_points(
     animation_id: str,
     services: ServicesDep,
     session: SessionDep,
+    tenant: TenantDep,
     request: Request,
     start: Annotated[int, Query(ge=0, description="first frame")] = 0,
     count: Annotated[int, Query(ge=1, le=1000, description="frames")] = 1000,
@@ -331,7 +354,7 @@ def get_points(
 
     from fite_core.data import load_points_ply
 
-    ani = get_animation(session, animation_id)
+    ani = get_animation(session, tenant, animation_id)
     _done(ani)
     if start >= ani.frames:
         raise ApiError(404, f"frame {start} of animation {ani.id}", f"a start frame in 0..{ani.frames - 1}")
@@ -362,8 +385,10 @@ def hash_text(text: str) -> str:
         **problems(404, 409, 416),
     },
 )
-def get_archive(animation_id: str, services: ServicesDep, session: SessionDep, request: Request) -> Response:
-    ani = get_animation(session, animation_id)
+def get_archive(
+    animation_id: str, services: ServicesDep, session: SessionDep, tenant: TenantDep, request: Request
+) -> Response:
+    ani = get_animation(session, tenant, animation_id)
     prefix = _done(ani)
     try:
         path = services.store.local_path(f"{prefix}/frames.zip")

@@ -2,18 +2,19 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, Response
+from fastapi import Request, Response
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
-from api.db.models import Artefact
-from api.deps import ServicesDep, SessionDep
+from api.db.models import Artefact, Tenant
+from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
 from api.pagination import LimitQuery, OffsetQuery, paginate
 from api.ranges import download_response
 from api.schemas.artefacts import ArtefactOut
 from api.schemas.common import Page, problems
 
-router = APIRouter(prefix="/v1/artefacts", tags=["artefacts"])
+router = tenant_router(prefix="/v1/artefacts", tags=["artefacts"])
 
 KINDS = ("skinning", "template", "avatar")
 
@@ -35,8 +36,9 @@ def artefact_out(a: Artefact) -> ArtefactOut:
     )
 
 
-def get_artefact(session: SessionDep, artefact_id: str) -> Artefact:
-    art = session.get(Artefact, artefact_id)
+def get_artefact(session: Session, tenant: Tenant, artefact_id: str) -> Artefact:
+    """The tenant's artefact (404, as for a missing one, when it is another tenant's)."""
+    art = session.scalars(select(Artefact).where(Artefact.id == artefact_id, Artefact.tenant_id == tenant.id)).first()
     if art is None:
         raise not_found("artefact", artefact_id)
     return art
@@ -45,13 +47,14 @@ def get_artefact(session: SessionDep, artefact_id: str) -> Artefact:
 @router.get("", operation_id="listArtefacts", response_model=Page[ArtefactOut], responses=problems(422))
 def list_artefacts(
     session: SessionDep,
+    tenant: TenantDep,
     owner_id: str | None = None,
     kind: str | None = None,
     limit: LimitQuery = 50,
     offset: OffsetQuery = 0,
 ) -> Page[ArtefactOut]:
     """Artefacts, optionally of one owner (a subject's skinning field, an outfit's template, an avatar's .pt)."""
-    stmt = select(Artefact)
+    stmt = select(Artefact).where(Artefact.tenant_id == tenant.id)
     if owner_id is not None:
         stmt = stmt.where(Artefact.owner_id == owner_id)
     if kind is not None:
@@ -62,8 +65,8 @@ def list_artefacts(
 
 
 @router.get("/{artefact_id}", operation_id="getArtefact", response_model=ArtefactOut, responses=problems(404))
-def read_artefact(artefact_id: str, session: SessionDep) -> ArtefactOut:
-    return artefact_out(get_artefact(session, artefact_id))
+def read_artefact(artefact_id: str, session: SessionDep, tenant: TenantDep) -> ArtefactOut:
+    return artefact_out(get_artefact(session, tenant, artefact_id))
 
 
 @router.get(
@@ -77,8 +80,10 @@ def read_artefact(artefact_id: str, session: SessionDep) -> ArtefactOut:
         **problems(404, 416),
     },
 )
-def download_artefact(artefact_id: str, services: ServicesDep, session: SessionDep, request: Request) -> Response:
-    art = get_artefact(session, artefact_id)
+def download_artefact(
+    artefact_id: str, services: ServicesDep, session: SessionDep, tenant: TenantDep, request: Request
+) -> Response:
+    art = get_artefact(session, tenant, artefact_id)
     try:
         path = services.store.local_path(art.key)
     except FileNotFoundError:

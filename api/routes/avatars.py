@@ -7,12 +7,13 @@ import logging
 from typing import Annotated
 
 from celery.exceptions import TimeoutError as CeleryTimeoutError
-from fastapi import APIRouter, Header, Response
+from fastapi import Header, Response
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from api import pointbin
-from api.db.models import Artefact, Avatar, JobKind, Outfit, Scan
-from api.deps import ServicesDep, SessionDep
+from api.db.models import Artefact, Avatar, JobKind, Outfit, Scan, Subject, Tenant
+from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
 from api.jobs import IDEMPOTENCY_HEADER, create_job, find_idempotent, job_out, request_hash
 from api.pagination import LimitQuery, OffsetQuery, paginate
@@ -23,7 +24,7 @@ from api.schemas.avatars import AvatarOut, PoseRequest
 from api.schemas.common import Page, problems
 from api.schemas.jobs import AvatarCreate, FitScanJobCreate, JobOut
 
-router = APIRouter(tags=["avatars"])
+router = tenant_router(tags=["avatars"])
 log = logging.getLogger(__name__)
 
 IdempotencyKey = Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER, description="repeat-safe job creation")]
@@ -44,14 +45,16 @@ def avatar_out(a: Avatar) -> AvatarOut:
     )
 
 
-def get_avatar(session: SessionDep, avatar_id: str) -> Avatar:
-    avatar = session.get(Avatar, avatar_id)
+def get_avatar(session: Session, tenant: Tenant, avatar_id: str) -> Avatar:
+    """The tenant's avatar (through its subject; 404, as for a missing one, when it is another tenant's)."""
+    stmt = select(Avatar).join(Subject).where(Avatar.id == avatar_id, Subject.tenant_id == tenant.id)
+    avatar = session.scalars(stmt).first()
     if avatar is None:
         raise not_found("avatar", avatar_id)
     return avatar
 
 
-def trained_artefact(session: SessionDep, avatar: Avatar) -> Artefact:
+def trained_artefact(session: Session, avatar: Avatar) -> Artefact:
     art = session.get(Artefact, avatar.artefact_id) if avatar.artefact_id else None
     if art is None:
         raise ApiError(
@@ -71,13 +74,14 @@ def create_avatar(
     body: AvatarCreate,
     services: ServicesDep,
     session: SessionDep,
+    tenant: TenantDep,
     response: Response,
     idempotency_key: IdempotencyKey = None,
 ) -> JobOut:
     """Stage two over outfits of one subject; answers the job (its ``target_id`` is the new avatar)."""
-    subject = get_subject(session, body.subject_id)
+    subject = get_subject(session, tenant, body.subject_id)
     digest = request_hash(JobKind.AVATAR, subject.id, body.model_dump(mode="json"))
-    job = find_idempotent(session, idempotency_key, digest)
+    job = find_idempotent(session, tenant, idempotency_key, digest)
     if job is None:
         if len(set(body.outfit_ids)) != len(body.outfit_ids):
             raise ApiError(422, "outfit_ids repeat", "distinct outfit ids")
@@ -89,7 +93,7 @@ def create_avatar(
                 raise ApiError(
                     409,
                     f"outfit {oid} ({outfit.name}) has no template yet",
-                    "outfits whose template job succeeded (or baseline: 'body')",
+                    "outfits whose template job succeeded (or baseline: 'pop')",
                 )
         avatar = Avatar(subject_id=subject.id, name=body.name, outfit_ids=list(body.outfit_ids), baseline=body.baseline)
         session.add(avatar)
@@ -102,6 +106,7 @@ def create_avatar(
         job = create_job(
             services,
             session,
+            tenant,
             JobKind.AVATAR,
             avatar.id,
             subject.id,
@@ -117,22 +122,26 @@ def create_avatar(
 
 @router.get("/v1/avatars", operation_id="listAvatars", response_model=Page[AvatarOut], responses=problems(422))
 def list_avatars(
-    session: SessionDep, subject_id: str | None = None, limit: LimitQuery = 50, offset: OffsetQuery = 0
+    session: SessionDep,
+    tenant: TenantDep,
+    subject_id: str | None = None,
+    limit: LimitQuery = 50,
+    offset: OffsetQuery = 0,
 ) -> Page[AvatarOut]:
-    stmt = select(Avatar)
+    stmt = select(Avatar).join(Subject).where(Subject.tenant_id == tenant.id)
     if subject_id is not None:
         stmt = stmt.where(Avatar.subject_id == subject_id)
     return paginate(session, stmt.order_by(Avatar.created_at.desc(), Avatar.id), limit, offset, avatar_out)
 
 
 @router.get("/v1/avatars/{avatar_id}", operation_id="getAvatar", response_model=AvatarOut, responses=problems(404))
-def read_avatar(avatar_id: str, session: SessionDep) -> AvatarOut:
-    return avatar_out(get_avatar(session, avatar_id))
+def read_avatar(avatar_id: str, session: SessionDep, tenant: TenantDep) -> AvatarOut:
+    return avatar_out(get_avatar(session, tenant, avatar_id))
 
 
 @router.delete("/v1/avatars/{avatar_id}", operation_id="deleteAvatar", status_code=204, responses=problems(404))
-def delete_avatar(avatar_id: str, services: ServicesDep, session: SessionDep) -> Response:
-    avatar = get_avatar(session, avatar_id)
+def delete_avatar(avatar_id: str, services: ServicesDep, session: SessionDep, tenant: TenantDep) -> Response:
+    avatar = get_avatar(session, tenant, avatar_id)
     delete_avatar_files(services, session, avatar)
     session.delete(avatar)
     session.commit()
@@ -151,14 +160,15 @@ def create_fit_scan_job(
     body: FitScanJobCreate,
     services: ServicesDep,
     session: SessionDep,
+    tenant: TenantDep,
     response: Response,
     idempotency_key: IdempotencyKey = None,
 ) -> JobOut:
     """Fit an uploaded scan on one of the avatar's outfits' templates (networks frozen, paper 4.4): the
     avatar gains a new outfit."""
-    avatar = get_avatar(session, avatar_id)
+    avatar = get_avatar(session, tenant, avatar_id)
     digest = request_hash(JobKind.FIT_SCAN, avatar.id, body.model_dump(mode="json"))
-    job = find_idempotent(session, idempotency_key, digest)
+    job = find_idempotent(session, tenant, idempotency_key, digest)
     if job is None:
         trained_artefact(session, avatar)
         scan = session.get(Scan, body.scan_id)
@@ -173,6 +183,7 @@ def create_fit_scan_job(
         job = create_job(
             services,
             session,
+            tenant,
             JobKind.FIT_SCAN,
             avatar.id,
             avatar.subject_id,
@@ -194,10 +205,12 @@ def create_fit_scan_job(
         **problems(404, 409, 422, 503, 504),
     },
 )
-def pose_avatar(avatar_id: str, body: PoseRequest, services: ServicesDep, session: SessionDep) -> Response:
+def pose_avatar(
+    avatar_id: str, body: PoseRequest, services: ServicesDep, session: SessionDep, tenant: TenantDep
+) -> Response:
     """Posing on demand: up to 16 poses in, the outfit's posed points and normals out (one frame per
     pose, compact binary), computed by an animation worker that keeps recent avatars in memory."""
-    avatar = get_avatar(session, avatar_id)
+    avatar = get_avatar(session, tenant, avatar_id)
     art = trained_artefact(session, avatar)
     limit = services.settings.max_poses_per_request
     if len(body.poses) > limit:
@@ -238,6 +251,6 @@ def pose_avatar(avatar_id: str, body: PoseRequest, services: ServicesDep, sessio
     response_class=Response,
     responses={307: {"description": "redirect to the avatar .pt download"}, **problems(404, 409)},
 )
-def avatar_artefact(avatar_id: str, session: SessionDep) -> Response:
-    art = trained_artefact(session, get_avatar(session, avatar_id))
+def avatar_artefact(avatar_id: str, session: SessionDep, tenant: TenantDep) -> Response:
+    art = trained_artefact(session, get_avatar(session, tenant, avatar_id))
     return Response(status_code=307, headers={"Location": f"/v1/artefacts/{art.id}/content"})

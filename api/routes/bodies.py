@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
 from starlette.concurrency import run_in_threadpool
 
 from api.bodies import _load, body_names, body_spec, num_betas
-from api.deps import ServicesDep
+from api.deps import ServicesDep, tenant_router
 from api.schemas.subjects import BodyOut
 
-router = APIRouter(prefix="/v1/bodies", tags=["bodies"])
+router = tenant_router(prefix="/v1/bodies", tags=["bodies"])
 
 
 @router.get("", operation_id="listBodies", response_model=list[BodyOut])

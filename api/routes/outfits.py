@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Response
+from fastapi import Header, Response
 from sqlalchemy import func, select
+from sqlalchemy.orm import Session
 
-from api.db.models import JobKind, Outfit, Scan, Subject
-from api.deps import ServicesDep, SessionDep
+from api.db.models import JobKind, Outfit, Scan, Subject, Tenant
+from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
 from api.jobs import IDEMPOTENCY_HEADER, create_job, find_idempotent, job_out, request_hash
 from api.pagination import LimitQuery, OffsetQuery, paginate
@@ -18,7 +19,7 @@ from api.schemas.common import Page, problems
 from api.schemas.jobs import JobOut, TemplateJobCreate
 from api.schemas.outfits import OutfitCreate, OutfitOut
 
-router = APIRouter(tags=["outfits"])
+router = tenant_router(tags=["outfits"])
 
 MIN_TRAIN_SCANS = 2
 IdempotencyKey = Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER, description="repeat-safe job creation")]
@@ -39,8 +40,10 @@ def outfit_out(session: SessionDep, o: Outfit) -> OutfitOut:
     )
 
 
-def get_outfit(session: SessionDep, outfit_id: str) -> Outfit:
-    outfit = session.get(Outfit, outfit_id)
+def get_outfit(session: Session, tenant: Tenant, outfit_id: str) -> Outfit:
+    """The tenant's outfit (through its subject; 404 as for a missing one when it is another tenant's)."""
+    stmt = select(Outfit).join(Subject).where(Outfit.id == outfit_id, Subject.tenant_id == tenant.id)
+    outfit = session.scalars(stmt).first()
     if outfit is None:
         raise not_found("outfit", outfit_id)
     return outfit
@@ -53,8 +56,10 @@ def get_outfit(session: SessionDep, outfit_id: str) -> Outfit:
     response_model=OutfitOut,
     responses=problems(404, 409, 422),
 )
-def create_outfit(subject_id: str, body: OutfitCreate, session: SessionDep, response: Response) -> OutfitOut:
-    subject = get_subject(session, subject_id)
+def create_outfit(
+    subject_id: str, body: OutfitCreate, session: SessionDep, tenant: TenantDep, response: Response
+) -> OutfitOut:
+    subject = get_subject(session, tenant, subject_id)
     if session.scalars(select(Outfit).where(Outfit.subject_id == subject.id, Outfit.name == body.name)).first():
         raise ApiError(409, f"subject {subject.id} already has an outfit {body.name!r}", "a new outfit name")
     outfit = Outfit(subject_id=subject.id, name=body.name)
@@ -71,21 +76,21 @@ def create_outfit(subject_id: str, body: OutfitCreate, session: SessionDep, resp
     responses=problems(404, 422),
 )
 def list_outfits(
-    subject_id: str, session: SessionDep, limit: LimitQuery = 50, offset: OffsetQuery = 0
+    subject_id: str, session: SessionDep, tenant: TenantDep, limit: LimitQuery = 50, offset: OffsetQuery = 0
 ) -> Page[OutfitOut]:
-    get_subject(session, subject_id)
+    get_subject(session, tenant, subject_id)
     stmt = select(Outfit).where(Outfit.subject_id == subject_id).order_by(Outfit.created_at.desc(), Outfit.id)
     return paginate(session, stmt, limit, offset, lambda o: outfit_out(session, o))
 
 
 @router.get("/v1/outfits/{outfit_id}", operation_id="getOutfit", response_model=OutfitOut, responses=problems(404))
-def read_outfit(outfit_id: str, session: SessionDep) -> OutfitOut:
-    return outfit_out(session, get_outfit(session, outfit_id))
+def read_outfit(outfit_id: str, session: SessionDep, tenant: TenantDep) -> OutfitOut:
+    return outfit_out(session, get_outfit(session, tenant, outfit_id))
 
 
 @router.delete("/v1/outfits/{outfit_id}", operation_id="deleteOutfit", status_code=204, responses=problems(404))
-def delete_outfit(outfit_id: str, services: ServicesDep, session: SessionDep) -> Response:
-    outfit = get_outfit(session, outfit_id)
+def delete_outfit(outfit_id: str, services: ServicesDep, session: SessionDep, tenant: TenantDep) -> Response:
+    outfit = get_outfit(session, tenant, outfit_id)
     delete_outfit_files(services, session, outfit)
     session.delete(outfit)
     session.commit()
@@ -104,13 +109,14 @@ def create_template_job(
     body: TemplateJobCreate,
     services: ServicesDep,
     session: SessionDep,
+    tenant: TenantDep,
     response: Response,
     idempotency_key: IdempotencyKey = None,
 ) -> JobOut:
     """Stage one of the outfit (the subject's diffused skinning field is computed first when missing)."""
-    outfit = get_outfit(session, outfit_id)
+    outfit = get_outfit(session, tenant, outfit_id)
     digest = request_hash(JobKind.TEMPLATE, outfit.id, body.model_dump(mode="json"))
-    existing = find_idempotent(session, idempotency_key, digest)
+    existing = find_idempotent(session, tenant, idempotency_key, digest)
     if existing is None:
         n = session.scalar(select(func.count()).where(Scan.outfit_id == outfit.id, Scan.split == "train")) or 0
         if n < MIN_TRAIN_SCANS:
@@ -122,6 +128,7 @@ def create_template_job(
         existing = create_job(
             services,
             session,
+            tenant,
             JobKind.TEMPLATE,
             outfit.id,
             subject.id,

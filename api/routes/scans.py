@@ -5,13 +5,14 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
-from fastapi import APIRouter, Request, Response
+from fastapi import Request, Response
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from api.bodies import subject_body
-from api.db.models import Outfit, Scan
-from api.deps import ServicesDep, SessionDep
+from api.db.models import Outfit, Scan, Subject, Tenant
+from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
 from api.pagination import LimitQuery, OffsetQuery, paginate
 from api.resources import delete_scan_blob
@@ -23,7 +24,7 @@ from api.services import Services
 from api.storage import file_sha256
 from api.uploads import receive_form
 
-router = APIRouter(tags=["scans"])
+router = tenant_router(tags=["scans"])
 
 SPLITS = ("train", "test")
 UPLOAD_DOC = {
@@ -93,8 +94,10 @@ def _validate_and_store(services: Services, outfit: Outfit, form_files: dict, wo
     description=f"Upload one scan, or a zip of scan frames. Accepted: {ACCEPTED}. Nothing is kept when any part "
     "is refused.",
 )
-async def upload_scans(outfit_id: str, request: Request, services: ServicesDep, session: SessionDep) -> ScanUploadOut:
-    outfit = get_outfit(session, outfit_id)
+async def upload_scans(
+    outfit_id: str, request: Request, services: ServicesDep, session: SessionDep, tenant: TenantDep
+) -> ScanUploadOut:
+    outfit = get_outfit(session, tenant, outfit_id)
     services.settings.upload_dir.mkdir(parents=True, exist_ok=True)
     form = await receive_form(
         request,
@@ -136,9 +139,14 @@ async def upload_scans(outfit_id: str, request: Request, services: ServicesDep, 
     responses=problems(404, 422),
 )
 def list_scans(
-    outfit_id: str, session: SessionDep, split: str | None = None, limit: LimitQuery = 50, offset: OffsetQuery = 0
+    outfit_id: str,
+    session: SessionDep,
+    tenant: TenantDep,
+    split: str | None = None,
+    limit: LimitQuery = 50,
+    offset: OffsetQuery = 0,
 ) -> Page[ScanOut]:
-    get_outfit(session, outfit_id)
+    get_outfit(session, tenant, outfit_id)
     stmt = select(Scan).where(Scan.outfit_id == outfit_id)
     if split is not None:
         if split not in SPLITS:
@@ -147,20 +155,22 @@ def list_scans(
     return paginate(session, stmt.order_by(Scan.created_at.desc(), Scan.id), limit, offset, scan_out)
 
 
-def get_scan(session: SessionDep, scan_id: str) -> Scan:
-    scan = session.get(Scan, scan_id)
+def get_scan(session: Session, tenant: Tenant, scan_id: str) -> Scan:
+    """The tenant's scan (through its outfit's subject; 404 when it is another tenant's)."""
+    stmt = select(Scan).join(Outfit).join(Subject).where(Scan.id == scan_id, Subject.tenant_id == tenant.id)
+    scan = session.scalars(stmt).first()
     if scan is None:
         raise not_found("scan", scan_id)
     return scan
 
 
 @router.get("/v1/scans/{scan_id}", operation_id="getScan", response_model=ScanOut, responses=problems(404))
-def read_scan(scan_id: str, session: SessionDep) -> ScanOut:
-    return scan_out(get_scan(session, scan_id))
+def read_scan(scan_id: str, session: SessionDep, tenant: TenantDep) -> ScanOut:
+    return scan_out(get_scan(session, tenant, scan_id))
 
 
 @router.delete("/v1/scans/{scan_id}", operation_id="deleteScan", status_code=204, responses=problems(404))
-def delete_scan(scan_id: str, services: ServicesDep, session: SessionDep) -> Response:
-    delete_scan_blob(services, session, get_scan(session, scan_id))
+def delete_scan(scan_id: str, services: ServicesDep, session: SessionDep, tenant: TenantDep) -> Response:
+    delete_scan_blob(services, session, get_scan(session, tenant, scan_id))
     session.commit()
     return Response(status_code=204)

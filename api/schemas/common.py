@@ -52,6 +52,7 @@ def problems(*codes: int) -> dict[int | str, dict]:
     would document its own ``HTTPValidationError`` body, which this API never sends."""
     descriptions = {
         400: "Malformed request",
+        401: "Missing, invalid or revoked API key (the WWW-Authenticate header says Bearer)",
         404: "Not found",
         409: "Conflict with the resource's state",
         413: "Upload larger than the limit",

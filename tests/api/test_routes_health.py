@@ -55,7 +55,7 @@ def test_readyz_with_the_broker_down(make_services) -> None:
 def test_readyz_with_the_database_down(services: Services, tmp_path) -> None:
     broken = Services(services.settings, Database("postgresql+psycopg://postgres@127.0.0.1:1/none"), services.store)
     try:
-        with client_for(broken) as c:
+        with client_for(broken, authorized=False) as c:
             r = c.get("/readyz")
     finally:
         broken.close()
@@ -145,6 +145,7 @@ def test_cors_answers_expose_etag_to_the_allowed_origin(cors_client: TestClient)
 
     with services.db.transaction() as s:
         art = Artefact(
+            tenant_id="local",
             kind="avatar",
             owner_kind="avatar",
             owner_id="ava_c",

@@ -38,7 +38,7 @@ BOTH_DATABASES = pytest.mark.parametrize("db_url", ["sqlite", "postgresql"], ind
 
 def add_job(services: Services, state: str = "queued", kind: str = "template", target: str = "out_x", **kw) -> str:
     with services.db.transaction() as s:
-        job = Job(kind=kind, state=state, target_id=target, **kw)
+        job = Job(tenant_id=kw.pop("tenant_id", "local"), kind=kind, state=state, target_id=target, **kw)
         s.add(job)
         s.flush()
         return job.id
@@ -128,7 +128,7 @@ def test_idempotency_key_is_refused_across_kinds(
     assert template_job(client, outfit["id"], "shared").status_code == 202
     r = client.post(
         "/v1/avatars",
-        json={"subject_id": subject["id"], "outfit_ids": [outfit["id"]], "baseline": "body"},
+        json={"subject_id": subject["id"], "outfit_ids": [outfit["id"]], "baseline": "pop"},
         headers={"Idempotency-Key": "shared"},
     )
     assert_problem(r, 409, "Idempotency-Key")
@@ -236,8 +236,8 @@ def test_events_follow_a_job_until_it_ends(
     reads: queue.Queue[str] = queue.Queue()
     real_snapshot = jobs_routes._snapshot
 
-    def spy(services_: Services, job_id_: str) -> dict | None:
-        snap = real_snapshot(services_, job_id_)
+    def spy(services_: Services, tenant_id_: str, job_id_: str) -> dict | None:
+        snap = real_snapshot(services_, tenant_id_, job_id_)
         reads.put(snap["state"])
         return snap
 
@@ -322,11 +322,11 @@ def test_avatar_job(client: TestClient, services: Services, redis_url: str, subj
     assert [(m["task"], m["id"]) for m in queued(redis_url, "train")] == [("fite.avatar", job["id"])]
 
 
-def test_avatar_job_of_the_bare_body_needs_no_template(client: TestClient, subject: dict, outfit: dict) -> None:
-    body = {"subject_id": subject["id"], "outfit_ids": [outfit["id"]], "baseline": "body"}
+def test_avatar_job_of_the_pop_baseline_needs_no_template(client: TestClient, subject: dict, outfit: dict) -> None:
+    body = {"subject_id": subject["id"], "outfit_ids": [outfit["id"]], "baseline": "pop"}
     r = client.post("/v1/avatars", json=body)
     assert r.status_code == 202, r.text
-    assert client.get(f"/v1/avatars/{r.json()['target_id']}").json()["baseline"] == "body"
+    assert client.get(f"/v1/avatars/{r.json()['target_id']}").json()["baseline"] == "pop"
 
 
 def test_avatar_job_refusals(client: TestClient, services: Services, subject: dict, outfit: dict) -> None:

@@ -27,6 +27,7 @@ from sqlalchemy import func, select
 from api.db.models import Animation, Artefact, Avatar, Job, Outfit, Scan, Subject
 from api.main import create_app
 from api.services import Services
+from tests.service_fixtures import auth_headers
 
 PROBLEM_JSON = "application/problem+json"
 
@@ -56,8 +57,11 @@ def assert_field_named(response: Any, field: str) -> dict[str, Any]:
 
 
 @contextmanager
-def client_for(services: Services) -> Iterator[TestClient]:
-    with TestClient(create_app(services=services), raise_server_exceptions=False) as c:
+def client_for(services: Services, authorized: bool = True) -> Iterator[TestClient]:
+    """A client of an app on ``services`` (with a key of the tenant ``local`` in keys mode, unless not
+    ``authorized``: for probes of a broken database, where no key can be made)."""
+    headers = auth_headers(services) if authorized else {}
+    with TestClient(create_app(services=services), raise_server_exceptions=False, headers=headers) as c:
         yield c
 
 
@@ -143,6 +147,7 @@ def add_template(services: Services, outfit_id: str) -> str:
     obj = services.store.put_bytes(f"templates/{outfit_id}/template.npz", b"template of " + outfit_id.encode())
     with services.db.transaction() as s:
         art = Artefact(
+            tenant_id=s.get(Outfit, outfit_id).subject.tenant_id,
             kind="template",
             owner_kind="outfit",
             owner_id=outfit_id,
@@ -170,6 +175,7 @@ def add_avatar(
         if outfit_names is not None:
             obj = services.store.put_bytes(f"avatars/{avatar.id}/job_seed.pt", b"weights of " + avatar.id.encode())
             art = Artefact(
+                tenant_id=s.get(Subject, subject_id).tenant_id,
                 kind="avatar",
                 owner_kind="avatar",
                 owner_id=avatar.id,

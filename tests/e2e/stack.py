@@ -47,19 +47,20 @@ class ServiceStack:
             PYOPENGL_PLATFORM="osmesa",
             FITE_SKINNING_RESOLUTION="32",
             FITE_PROGRESS_INTERVAL_S="0.2",
+            FITE_AUTH_MODE="open",  # tests of keys pass FITE_AUTH_MODE="keys" (env_extra) and a key to FiteClient
             PYTHONPATH=str(ROOT),
         )
         env.update(self.env_extra)
         return env
 
-    def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
+    def _spawn(self, name: str, args: list[str], env: dict[str, str] | None = None) -> subprocess.Popen:
         log = self.data_dir / f"{name}.log"
         self.logs.append(log)
         self.data_dir.mkdir(parents=True, exist_ok=True)
         with open(log, "ab") as out:
             return subprocess.Popen(
                 [sys.executable, *args],
-                env=self.env,
+                env={**self.env, **(env or {})},
                 cwd=ROOT,
                 stdout=out,
                 stderr=subprocess.STDOUT,
@@ -73,9 +74,16 @@ class ServiceStack:
         except RuntimeError as err:
             raise RuntimeError(f"{err}: {self.tail('api')}") from None
 
-    def start_worker(self, queue: str, name: str | None = None) -> subprocess.Popen:
+    def start_worker(
+        self, queue: str, name: str | None = None, data_dir: Path | None = None, env: dict[str, str] | None = None
+    ) -> subprocess.Popen:
+        """A worker on ``queue``; with ``data_dir`` it has its own FITE_DATA_DIR (as on another machine),
+        with ``env`` its own extra variables. Its log is ``self.data_dir/NAME.log`` either way."""
         name = name or f"worker-{queue}-{len(self.workers)}"
-        proc = self._spawn(name, worker_args(queue, f"{name}@%h"))
+        extra = dict(env or {})
+        if data_dir is not None:
+            extra["FITE_DATA_DIR"] = str(data_dir)
+        proc = self._spawn(name, worker_args(queue, f"{name}@%h"), extra)
         self.workers[name] = proc
         return proc
 

@@ -22,7 +22,7 @@ def services(make_services):
 
 def add_job(services, **fields) -> str:
     with services.db.transaction() as s:
-        job = Job(kind="template", target_id="out_x", params={}, **fields)
+        job = Job(tenant_id=fields.pop("tenant_id", "local"), kind="template", target_id="out_x", params={}, **fields)
         s.add(job)
         s.flush()
         return job.id
