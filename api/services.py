@@ -37,7 +37,7 @@ class Services:
 
     @classmethod
     def from_settings(cls, settings: Settings) -> Services:
-        return cls(settings, Database(settings.sqlalchemy_url), open_store(settings.artefact_dir))
+        return cls(settings, Database(settings.sqlalchemy_url), open_store(settings))
 
     @property
     def celery(self) -> Celery:

@@ -1,0 +1,29 @@
+"""``GET /metrics``: the service's Prometheus metrics (no API key: scrapers call it; see api/metrics.py)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response
+
+from api import metrics
+from api.deps import ServicesDep
+
+router = APIRouter(tags=["health"])
+
+
+@router.get(
+    "/metrics",
+    operation_id="metrics",
+    response_class=Response,
+    responses={
+        200: {
+            "content": {"text/plain": {"schema": {"type": "string"}}},
+            "description": "Prometheus text exposition format 0.0.4: request latency by route template, queue depth "
+            "per queue, jobs by kind and state, job durations and queue waits",
+        }
+    },
+)
+def get_metrics(services: ServicesDep) -> Response:
+    """The service's metrics in the Prometheus text format (request latency of every API process,
+    queue depths from Redis, job figures from the database)."""
+    body, content_type = metrics.render(services)
+    return Response(body, media_type=content_type)

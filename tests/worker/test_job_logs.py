@@ -1,0 +1,73 @@
+"""Worker log lines carry the job id: on the log record (any logger, any format can name
+``%(job_id)s``), in the job's log tail, and never outside the job."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+
+from api.db.models import Job
+from api.logcontext import WORKER_FORMAT, job_id_var
+from worker.runner import run_job
+
+log = logging.getLogger("fite_core.test_job_logs")
+
+
+@pytest.fixture
+def services(make_services):
+    return make_services(progress_interval_s=0.2, lease_timeout_s=3)
+
+
+def add_job(services) -> str:
+    with services.db.transaction() as s:
+        job = Job(tenant_id="local", kind="template", target_id="out_x", params={})
+        s.add(job)
+        s.flush()
+        return job.id
+
+
+def test_a_worker_log_record_has_the_job_id(services, caplog: pytest.LogCaptureFixture) -> None:
+    job_id = add_job(services)
+
+    def body(ctx):
+        log.info("training step of the job body")
+        return {}
+
+    with caplog.at_level(logging.INFO):
+        run_job(services, job_id, body)
+        log.info("after the job")
+    (inside,) = [r for r in caplog.records if r.getMessage() == "training step of the job body"]
+    assert inside.job_id == job_id
+    runner_lines = [r for r in caplog.records if r.name == "worker.runner" and job_id in r.getMessage()]
+    assert runner_lines and all(r.job_id == job_id for r in runner_lines)
+    (after,) = [r for r in caplog.records if r.getMessage() == "after the job"]
+    assert after.job_id == "-" and job_id_var.get() is None
+    formatted = logging.Formatter(WORKER_FORMAT).format(inside)
+    assert f"[job {job_id}]" in formatted
+
+
+def test_the_log_tail_names_the_job(services) -> None:
+    job_id = add_job(services)
+
+    def body(ctx):
+        log.warning("something the user should see")
+        return {}
+
+    run_job(services, job_id, body)
+    with services.db.session() as s:
+        tail = s.get(Job, job_id).log_tail
+    (line,) = [x for x in tail.splitlines() if "something the user should see" in x]
+    assert f"[job {job_id}]" in line
+
+
+def test_a_failing_job_logs_its_id(services, caplog: pytest.LogCaptureFixture) -> None:
+    job_id = add_job(services)
+
+    def body(ctx):
+        raise RuntimeError("boom")
+
+    with caplog.at_level(logging.INFO):
+        run_job(services, job_id, body)
+    (crash,) = [r for r in caplog.records if "crashed" in r.getMessage()]
+    assert crash.job_id == job_id and crash.levelno == logging.ERROR
