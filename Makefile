@@ -7,9 +7,9 @@ PIP := $(VENV)/bin/pip
 STAMP := $(VENV)/.installed
 export PYOPENGL_PLATFORM := osmesa
 
-.PHONY: install system-deps test test-quick bench demo demo-cli serve openapi lint format clean
+.PHONY: install viewer system-deps test test-quick bench demo demo-cli serve openapi lint format clean
 
-install: $(STAMP)
+install: $(STAMP) viewer
 
 # Debian packages the project needs: OSMesa for off-screen rendering; libGL and libOpenGL, which
 # pymeshlab loads at import; Chromium for the viewer's browser test; Node.js and npm, which build
@@ -44,6 +44,20 @@ $(STAMP): pyproject.toml | system-deps
 	$(PIP) install -q -e '.$(if $(INSTALL_EXTRAS),[$(INSTALL_EXTRAS)])'
 	$(PIP) install -q --no-deps pyrender==0.1.45
 	touch $(STAMP)
+
+# The web viewer's bundle (three.js from the npm registry, bundled by esbuild) into api/viewer/dist/,
+# served at /viewer: npm ci again only when the lock file changes, the bundle again only when a source does.
+VIEWER := api/viewer
+VIEWER_MODULES := $(VIEWER)/node_modules/.package-lock.json
+VIEWER_BUNDLE := $(VIEWER)/dist/viewer.js
+viewer: $(VIEWER_BUNDLE)
+
+$(VIEWER_MODULES): $(VIEWER)/package.json $(VIEWER)/package-lock.json | system-deps
+	cd $(VIEWER) && npm ci --no-audit --no-fund
+	touch $@
+
+$(VIEWER_BUNDLE): $(VIEWER_MODULES) $(VIEWER)/build.mjs $(wildcard $(VIEWER)/src/*)
+	cd $(VIEWER) && npm run --silent build
 
 test: install
 	$(PY) -m pytest -q

@@ -12,6 +12,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from api import pointbin
 from api.errors import install_error_handlers
 from api.routes import animations, artefacts, avatars, bodies, health, jobs, outfits, scans, subjects
+from api.routes import viewer as viewer_routes
 from api.services import Services
 from api.settings import Settings, get_settings
 
@@ -65,6 +66,7 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         )
     for module in (health, bodies, subjects, outfits, scans, jobs, avatars, animations, artefacts):
         app.include_router(module.router)
+    app.include_router(viewer_routes.router)  # /viewer: the web viewer (not in the OpenAPI schema)
     return app
 
 

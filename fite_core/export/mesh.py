@@ -107,16 +107,40 @@ class MeshAnimation:
         return vertex_normals(self.vertices[frame], self.faces)
 
 
-def vertex_normals(vertices: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"]) -> Float[np.ndarray, "V 3"]:
-    """Area-weighted vertex normals of a triangle mesh, unit length (float32; 0 at an unused vertex)."""
-    v = np.asarray(vertices, dtype=np.float64)
-    tri = v[faces]
-    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 x area
-    acc = np.zeros_like(v)
-    for corner in range(3):
-        np.add.at(acc, faces[:, corner], face_n)
+def _face_normals(vertices: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"]) -> Float[np.ndarray, "F 3"]:
+    tri = np.asarray(vertices, dtype=np.float64)[faces]
+    return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 x area
+
+
+def _unit(acc: Float[np.ndarray, "V 3"]) -> Float[np.ndarray, "V 3"]:
     length = np.linalg.norm(acc, axis=1, keepdims=True)
     return (acc / np.maximum(length, NORMAL_EPS)).astype(np.float32)
+
+
+def vertex_normals(vertices: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"]) -> Float[np.ndarray, "V 3"]:
+    """Area-weighted vertex normals of a triangle mesh, unit length (float32; 0 at an unused vertex).
+
+    Sums the face normals into the vertices with one ``np.bincount`` per axis (the fast path of
+    :func:`vertex_normals_reference`).
+    """
+    face_n = _face_normals(vertices, faces)
+    index = np.asarray(faces, dtype=np.int64).reshape(-1)
+    per_corner = np.repeat(face_n, 3, axis=0)
+    n = len(vertices)
+    acc = np.stack([np.bincount(index, weights=per_corner[:, ax], minlength=n) for ax in range(3)], axis=1)
+    return _unit(acc)
+
+
+def vertex_normals_reference(
+    vertices: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"]
+) -> Float[np.ndarray, "V 3"]:
+    """Slow reference of :func:`vertex_normals`: each face's normal added to its three vertices in a loop."""
+    face_n = _face_normals(vertices, faces)
+    acc = np.zeros((len(vertices), 3))
+    for f, normal in zip(np.asarray(faces), face_n, strict=True):
+        for corner in f:
+            acc[corner] += normal
+    return _unit(acc)
 
 
 def vertex_inputs(entry: OutfitEntry, neighbours: int = DEFAULT_NEIGHBOURS) -> VertexInputs:

@@ -32,6 +32,7 @@ from fite_core.export import (
     write_ply_mesh_zip,
     write_poisson_zip,
 )
+from fite_core.export.mesh import vertex_normals_reference
 from fite_core.export.preview import PreviewConfig, background_mask, png_bytes, render_mesh, render_points
 from tests.fite_core.avatar.avatar_stage2_fixtures import stage2_data, trained  # noqa: F401 (fixtures)
 
@@ -137,11 +138,16 @@ def test_lbs_mesh_poses_the_template_mesh_by_lbs_only(avatar, dance):
     assert mesh.num_frames == 2 and not np.allclose(mesh.vertices[0], mesh.vertices[1])
 
 
-def test_vertex_normals_of_a_cube_point_outward():
+def test_vertex_normals_of_a_cube_point_outward_and_match_the_reference(avatar):
     box = trimesh.creation.box()
     n = vertex_normals(box.vertices, box.faces)
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-6)
     assert (np.einsum("ij,ij->i", n, box.vertices) > 0).all()
+    entry = avatar.outfit(OUTFIT)
+    fast = vertex_normals(entry.vertices, entry.faces)
+    np.testing.assert_allclose(fast, vertex_normals_reference(entry.vertices, entry.faces), atol=1e-6)
+    unused = np.concatenate([box.vertices, [[5.0, 5.0, 5.0]]])
+    np.testing.assert_array_equal(vertex_normals(unused, box.faces)[-1], 0.0)
 
 
 def test_mesh_animation_refuses_bad_shapes():
