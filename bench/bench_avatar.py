@@ -24,20 +24,16 @@ import torch  # noqa: E402
 
 from bench.timing import peak_rss_mb  # noqa: E402
 from fite_core.avatar.animate import animate  # noqa: E402
+from fite_core.avatar.config import AvatarTrainConfig  # noqa: E402
 from fite_core.avatar.posing import Skeleton  # noqa: E402
 from fite_core.avatar.render import PosMapCache  # noqa: E402
-from fite_core.avatar.train import (  # noqa: E402
-    AvatarTrainConfig,
-    AvatarTrainTask,
-    entries_from_templates,
-    load_outfit_scans,
-    train_avatar,
-)
+from fite_core.avatar.train import AvatarTrainTask, entries_from_templates, train_avatar  # noqa: E402
 from fite_core.body.canonical import canonical_pose  # noqa: E402
 from fite_core.body.loaders import load_body  # noqa: E402
 from fite_core.data import builtin_motion  # noqa: E402
 from fite_core.data.synthetic import generate  # noqa: E402
-from fite_core.template.train import STAGE_ONE_PRESETS  # noqa: E402
+from fite_core.template.config import STAGE_ONE_PRESETS  # noqa: E402
+from fite_core.template.inputs import load_outfit_scans  # noqa: E402
 
 TEMPLATE_POINTS = STAGE_ONE_PRESETS["cpu"].extraction.num_points  # what a cpu-preset template has (6000)
 OUTFITS = ("tight", "skirt")
@@ -64,7 +60,7 @@ def run() -> list[dict]:
             dirs = [Path(tmp) / "s" / o for o in OUTFITS]
             body = load_body(dirs[0] / "body.npz")
             templates = [_standin(d, body) for d in dirs]
-            scans = [load_outfit_scans(d) for d in dirs]
+            scans = [load_outfit_scans(d, body) for d in dirs]
             skeleton = Skeleton.from_body(body, canonical_pose())
             task = AvatarTrainTask(scans, entries_from_templates(scans, templates, cfg.net.geom_dim), skeleton, cfg)
             times = []

@@ -19,7 +19,7 @@ from fite_core.avatar.decoder import GeometricFeatures
 from fite_core.avatar.losses import avatar_loss
 from fite_core.avatar.model import PointAvatar
 from fite_core.avatar.nearest import nearest_indices
-from fite_core.avatar.unet import count_parameters
+from fite_core.train import count_parameters
 
 BATCH = 4
 NUM_JOINTS = 24

@@ -33,9 +33,10 @@ from fite_core.data.mesh_io import load_mesh
 from fite_core.data.synthetic import generate
 from fite_core.data.synthetic.generator import CANONICAL_FRAMES_FILE, CANONICAL_MESH_FILE
 from fite_core.skinning import compute_diffused_skinning, skinning_preset
+from fite_core.template.config import StageOneConfig
 from fite_core.template.inputs import load_outfit_scans
 from fite_core.template.quality import template_quality, volumetric_iou
-from fite_core.template.train import StageOneConfig, TemplateTask, extract_from_task, template_fidelity
+from fite_core.template.train import TemplateTask, extract_from_task, template_fidelity
 
 OUTFIT = "dress"
 FRAMES = 48  # 24 training scans

@@ -23,7 +23,8 @@ import torch
 
 from fite_core.template.config import CorrespondenceConfig, NetworkConfig, TemplateConfig
 from fite_core.template.correspondence import search_correspondences, skin_with_field
-from fite_core.template.network import OccupancyNetwork, count_parameters
+from fite_core.template.network import OccupancyNetwork
+from fite_core.train import count_parameters
 from tests.fite_core.template.analytic_body import analytic_transforms, analytic_weights, points_near_bones, random_pose
 
 log = logging.getLogger(__name__)

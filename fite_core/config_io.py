@@ -2,13 +2,17 @@
 
 A stage config is a frozen dataclass whose fields are plain values or nested section
 dataclasses; :func:`config_from_dict` rebuilds one from :func:`dataclasses.asdict` output and
-refuses unknown keys with a message that lists the known ones.
+refuses unknown keys with a message that lists the known ones. :func:`check_positive` is the one
+positivity check of the configs; :func:`plain_values` turns numpy/paths into JSON-like values.
 """
 
 from __future__ import annotations
 
 from dataclasses import fields
+from pathlib import PurePath
 from typing import Any, TypeVar
+
+import numpy as np
 
 from fite_core.errors import InvalidInputError
 
@@ -36,3 +40,28 @@ def config_from_dict(cls: type[T], d: dict[str, Any], sections: dict[str, type],
             raise InvalidInputError(f"unknown {key} config keys {bad}", ", ".join(sorted(section_fields)))
         kwargs[key] = section(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
     return cls(**kwargs)
+
+
+def check_positive(name: str, value: object, what: str = "a positive number") -> None:
+    """Refuse anything but a real number > 0 (a bool, a string, NaN, 0 or less) naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+        raise InvalidInputError(f"{name} = {value!r}", what)
+
+
+def plain_values(obj: Any) -> Any:
+    """JSON-like values only (dicts with string keys, lists, str, int, float, bool, None): numpy
+    arrays and scalars become lists and numbers, paths strings, tuples lists. Anything else is a
+    bug of the caller (:class:`TypeError`): JSON files and weights-only checkpoints hold nothing else."""
+    if isinstance(obj, dict):
+        return {str(k): plain_values(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [plain_values(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return plain_values(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, PurePath):
+        return str(obj)
+    if obj is None or isinstance(obj, bool | int | float | str):
+        return obj
+    raise TypeError(f"{type(obj).__name__} is not a plain (JSON-like) value")

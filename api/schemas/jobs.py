@@ -69,8 +69,10 @@ class AvatarCreate(JobCommon):
     name: str = Field(default="avatar", min_length=1, max_length=200)
     preset: Preset = "cpu"
     steps: int | None = Field(default=None, ge=1, le=1_000_000)
-    baseline: Literal["body"] | None = Field(
-        default=None, description="'body': stage two on the bare body (POP-like, no templates needed)"
+    baseline: Literal["pop"] | None = Field(
+        default=None,
+        description="'pop': the POP-like baseline on the minimal body, with FITE's training budget and as many "
+        "points as the outfits' templates (no templates needed: then the preset's template size)",
     )
 
 

@@ -26,6 +26,7 @@ from fite_core.avatar.config import AvatarNetConfig
 from fite_core.avatar.model import PointAvatar
 from fite_core.avatar.posing import Skeleton
 from fite_core.avatar.render import RenderConfig, RenderMesh
+from fite_core.config_io import plain_values
 from fite_core.errors import IncompatibleArtefactError, InvalidInputError
 from fite_core.template.artefact import Template
 
@@ -73,7 +74,7 @@ class OutfitEntry:
             normals=np.asarray(template.normals, np.float32),
             point_weights=np.asarray(template.point_weights, np.float32),
             geom=np.asarray(geom, np.float32),
-            meta=_plain(dict(template.meta) | (meta or {})),
+            meta=plain_values(dict(template.meta) | (meta or {})),
         )
 
     @property
@@ -89,7 +90,9 @@ class OutfitEntry:
 
     def with_geom(self, name: str, geom: np.ndarray, meta: dict[str, Any]) -> OutfitEntry:
         """The same template with other geometric features (a fitted scan)."""
-        return replace(self, name=name, geom=np.asarray(geom, np.float32), meta=_plain(self.meta | meta), _mesh=[])
+        return replace(
+            self, name=name, geom=np.asarray(geom, np.float32), meta=plain_values(self.meta | meta), _mesh=[]
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -111,19 +114,6 @@ class OutfitEntry:
             geom=d["geom"].numpy(),
             meta=dict(d.get("meta", {})),
         )
-
-
-def _plain(obj: Any) -> Any:
-    """JSON-like values only (weights_only loading accepts nothing else)."""
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if obj is None or isinstance(obj, bool | int | float | str):
-        return obj
-    return str(obj)
 
 
 @dataclass(frozen=True, eq=False)
@@ -199,7 +189,7 @@ class Avatar:
             "outfits": {name: e.to_dict() for name, e in self.outfits.items()},
             "body_fingerprint": self.body_fingerprint,
             "skinning_fingerprint": dict(self.skinning_fingerprint),
-            "summary": _plain(self.summary),
+            "summary": plain_values(self.summary),
         }
 
     def save(self, path: str | Path) -> Path:

@@ -8,6 +8,9 @@ reference's sizes: 256² maps, 7 down-sampling levels, ~2.6M parameters per U-Ne
 ``cpu`` (128² maps, a narrower U-Net and decoder, chosen by measuring forward + backward on 2 CPU
 cores: see ``bench/bench_avatar_nets.py``). All values are plain numbers, strings and tuples so a
 config round-trips through JSON (:meth:`AvatarNetConfig.to_dict` / :meth:`AvatarNetConfig.from_dict`).
+
+Everything stage two's training needs is :class:`AvatarTrainConfig` (networks, position maps,
+losses, optimisation), with the presets ``paper``, ``cpu`` and ``tiny`` (:data:`AVATAR_TRAIN_PRESETS`).
 """
 
 from __future__ import annotations
@@ -16,7 +19,8 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-from fite_core.config_io import config_from_dict
+from fite_core.avatar.render import RenderConfig
+from fite_core.config_io import check_positive, config_from_dict
 from fite_core.errors import InvalidInputError
 
 NUM_VIEWS = 4
@@ -27,11 +31,6 @@ REFERENCE_CORRECTION_SCALE = 0.005  # metres per unit of the corrector's output
 REFERENCE_GEOM_INIT_STD = 0.01
 REFERENCE_EPOCHS = 401
 REFERENCE_NORMAL_START_EPOCH = 250
-
-
-def _positive(name: str, value: float, what: str = "a positive number") -> None:
-    if isinstance(value, bool) or not value > 0:
-        raise InvalidInputError(f"{name} = {value!r}", what)
 
 
 def _non_negative(name: str, value: float) -> None:
@@ -72,7 +71,7 @@ class UNetConfig:
 
     def __post_init__(self) -> None:
         _positive_widths("unet.widths", self.widths, levels_for_resolution(self.resolution))
-        _positive("unet.out_channels", self.out_channels)
+        check_positive("unet.out_channels", self.out_channels)
         _non_negative("unet.leaky_slope", self.leaky_slope)
 
     @property
@@ -98,7 +97,7 @@ class DecoderConfig:
     def __post_init__(self) -> None:
         _positive_widths("decoder.trunk_widths", self.trunk_widths)
         _positive_widths("decoder.head_widths", self.head_widths)
-        _positive("decoder.softplus_beta", self.softplus_beta)
+        check_positive("decoder.softplus_beta", self.softplus_beta)
 
 
 @dataclass(frozen=True)
@@ -117,8 +116,8 @@ class CorrectorConfig:
 
     def __post_init__(self) -> None:
         _positive_widths("corrector.hidden_widths", self.hidden_widths)
-        _positive("corrector.scale", self.scale, "a positive scale in metres")
-        _positive("corrector.softplus_beta", self.softplus_beta)
+        check_positive("corrector.scale", self.scale, "a positive scale in metres")
+        check_positive("corrector.softplus_beta", self.softplus_beta)
 
 
 _SECTIONS: dict[str, type] = {"unet": UNetConfig, "decoder": DecoderConfig, "corrector": CorrectorConfig}
@@ -133,7 +132,8 @@ class AvatarNetConfig:
         num_views: views of the position maps (one U-Net each; the reference: 4).
         geom_dim: C_geom, size of the per-point geometric feature g_k.
         geom_init_std: g_k is initialised N(0, geom_init_std²).
-        residual_scale: metres per unit of the residual head (the reference: 0.01).
+        residual_scale: metres per unit of the residual head (the reference: 0.01; POP: 0.02).
+        use_corrector: build the template corrector C (FITE); False: no C, c_k = 0 (POP has none).
         zero_init_outputs: zero the last layer of the residual head and of C, so that with g = 0
             the avatar starts exactly at the LBS-posed template.
         device: torch device of the parameters.
@@ -146,14 +146,15 @@ class AvatarNetConfig:
     geom_dim: int = 64
     geom_init_std: float = REFERENCE_GEOM_INIT_STD
     residual_scale: float = REFERENCE_RESIDUAL_SCALE
+    use_corrector: bool = True
     zero_init_outputs: bool = True
     device: str = "cpu"
 
     def __post_init__(self) -> None:
-        _positive("num_views", self.num_views)
-        _positive("geom_dim", self.geom_dim)
+        check_positive("num_views", self.num_views)
+        check_positive("geom_dim", self.geom_dim)
         _non_negative("geom_init_std", self.geom_init_std)
-        _positive("residual_scale", self.residual_scale, "a positive scale in metres")
+        check_positive("residual_scale", self.residual_scale, "a positive scale in metres")
 
     @property
     def pose_dim(self) -> int:
@@ -249,4 +250,133 @@ CPU_DECODER = DecoderConfig(trunk_widths=(128, 128, 128, 128), head_widths=(128,
 AVATAR_NET_PRESETS: dict[str, AvatarNetConfig] = {
     "paper": AvatarNetConfig(),
     "cpu": AvatarNetConfig(unet=CPU_UNET, decoder=CPU_DECODER),
+}
+
+
+@dataclass(frozen=True)
+class AvatarTrainConfig:
+    """Stage two's training settings.
+
+    Attributes:
+        net: the networks (a preset of :class:`AvatarNetConfig`).
+        render: the position maps (its resolution must equal the U-Nets').
+        loss: loss weights and normal schedule.
+        lr_net: Adam learning rate of the U-Nets, C and D (the reference: 3e-4).
+        lr_geom: Adam learning rate of the geometric features (the reference: 5e-4).
+        batch_size: scans per step (the reference: 4).
+        epochs: passes over every training scan when ``steps`` is None (the reference: 401).
+        steps: total optimizer steps (None: from ``epochs``).
+        points_per_step: template points used per step (None: all).
+        gt_points_per_step: GT points per scan per step (None: all).
+        num_threads: torch threads during training (None: leave torch's setting).
+        seed: seed of the features' init and of every step's sampling.
+        checkpoint_every: steps between checkpoints (0: at the end / on cancellation only).
+        grad_clip_norm: global gradient-norm clip (None: none).
+        device: torch device.
+    """
+
+    net: AvatarNetConfig = field(default_factory=lambda: AvatarNetConfig.preset("paper"))
+    render: RenderConfig = field(default_factory=lambda: RenderConfig.preset("paper"))
+    loss: LossConfig = field(default_factory=LossConfig)
+    lr_net: float = 3e-4
+    lr_geom: float = 5e-4
+    batch_size: int = 4
+    epochs: int = 401
+    steps: int | None = None
+    points_per_step: int | None = None
+    gt_points_per_step: int | None = None
+    num_threads: int | None = None
+    seed: int = 0
+    checkpoint_every: int = 0
+    grad_clip_norm: float | None = None
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        for name in ("lr_net", "lr_geom"):
+            if not getattr(self, name) > 0:
+                raise InvalidInputError(f"{name} = {getattr(self, name)!r}", "a positive learning rate")
+        for name in ("batch_size", "epochs", "steps", "points_per_step", "gt_points_per_step", "num_threads"):
+            value = getattr(self, name)
+            low = 0 if name == "steps" else 1
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low):
+                what = "an integer >= 0" if name == "steps" else "a positive integer"
+                raise InvalidInputError(f"{name} = {value!r}", what + ("" if name == "batch_size" else " or None"))
+        if self.render.resolution != self.net.resolution:
+            raise InvalidInputError(
+                f"render resolution {self.render.resolution} != U-Net resolution {self.net.resolution}",
+                "the same resolution for the position maps and the networks",
+            )
+        if self.render.num_views != self.net.num_views:
+            raise InvalidInputError(f"{self.render.num_views} render views", f"{self.net.num_views} (one per U-Net)")
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> AvatarTrainConfig:
+        """``paper`` (reference sizes, 401 epochs), ``cpu`` or ``tiny`` (for smoke tests only;
+        quality is poor), see :data:`AVATAR_TRAIN_PRESETS`; fields replaced by keyword
+        (``preset("tiny", steps=12)``)."""
+        if name not in AVATAR_TRAIN_PRESETS:
+            raise InvalidInputError(f"unknown avatar training preset {name!r}", " | ".join(AVATAR_TRAIN_PRESETS))
+        return replace(AVATAR_TRAIN_PRESETS[name], **overrides)
+
+    def total_steps(self, scans_per_outfit: list[int]) -> int:
+        """``steps``, or ``epochs`` x the steps of one pass over every outfit's scans."""
+        if self.steps is not None:
+            return self.steps
+        return self.epochs * sum(math.ceil(s / self.batch_size) for s in scans_per_outfit)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["net"] = self.net.to_dict()
+        d["render"] = self.render.to_dict()
+        d["loss"] = self.loss.to_dict()
+        return d
+
+
+# cpu: the cpu networks at 128², 2000 template and 2000 GT points per scan per step; 1 thread
+# (on the shared 2-core box one thread was as fast as two). Steps chosen so that three outfits
+# train in well under 45 min: see bench/bench_avatar.py (seconds per step) and the report.
+CPU_STEPS = 1500
+CPU_POINTS_PER_STEP = 2000
+CPU_GT_POINTS_PER_STEP = 2000
+
+# tiny: for smoke tests only; quality is poor. 32² maps and small networks (below), 30 steps of
+# 500 template and 500 GT points per scan, learning rates 1e-3 (at 3e-4 the loss does not move in
+# 30 steps), 1 thread, a checkpoint every 5 steps (a run killed mid-way resumes from a step > 0).
+# The reference rasteriser: no OpenGL, so it runs in any process (a forked Celery worker
+# included, where OSMesa may be unusable) and at 32² it costs no more than OSMesa. Measured on a
+# `fite synth --outfits skirt --frames 6` tiny template (3 scans, 2 cores): about 1 s of training.
+TINY_RESOLUTION = 32
+TINY_STEPS = 30
+TINY_LR = 1e-3
+TINY_BACKEND = "reference"
+TINY_NET = AvatarNetConfig(
+    unet=UNetConfig(resolution=TINY_RESOLUTION, widths=(4, 8, 16, 16), out_channels=8),
+    decoder=DecoderConfig(trunk_widths=(64, 64), head_widths=(64,)),
+    corrector=CorrectorConfig(hidden_widths=(16, 16)),
+    geom_dim=16,
+)
+
+AVATAR_TRAIN_PRESETS: dict[str, AvatarTrainConfig] = {
+    "paper": AvatarTrainConfig(),
+    "cpu": AvatarTrainConfig(
+        net=AvatarNetConfig.preset("cpu"),
+        render=RenderConfig.preset("cpu"),
+        steps=CPU_STEPS,
+        points_per_step=CPU_POINTS_PER_STEP,
+        gt_points_per_step=CPU_GT_POINTS_PER_STEP,
+        num_threads=1,
+        checkpoint_every=250,
+    ),
+    "tiny": AvatarTrainConfig(
+        net=TINY_NET,
+        render=RenderConfig(resolution=TINY_RESOLUTION, backend=TINY_BACKEND),
+        lr_net=TINY_LR,
+        lr_geom=TINY_LR,
+        batch_size=2,
+        steps=TINY_STEPS,
+        points_per_step=500,
+        gt_points_per_step=500,
+        num_threads=1,
+        checkpoint_every=5,
+    ),
 }

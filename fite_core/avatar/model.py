@@ -9,7 +9,8 @@ not depend on the global orientation and a rotated pose rotates the output rigid
 
 Per point k (canonical template point p_k with skinning weights w_k and feature g_k):
 
-- c_k = C(g_k) (scaled by ``corrector.scale``), the template correction;
+- c_k = C(g_k) (scaled by ``corrector.scale``), the template correction (0 without C:
+  ``use_corrector=False``, the ``pop`` baseline);
 - (r̂_k, n̂_k) = D(φ_k, g_k, p_k) with φ_k the pixel-aligned pose feature of p_k;
 - T_k = Σ_j w_kj A_j (blended 4 x 4 transform), R_k its 3 x 3 part (not orthonormalised);
 - r_k = ``residual_scale`` x R_k r̂_k, n_k = normalise(R_k n̂_k);
@@ -70,7 +71,11 @@ class PointAvatar(nn.Module):
         self.config = config
         self.project: Projection = project if project is not None else default_projection()
         self.encoder = PoseEncoder(config.unet, config.num_views)
-        self.corrector = TemplateCorrector(config.corrector, config.geom_dim, config.zero_init_outputs)
+        self.corrector = (
+            TemplateCorrector(config.corrector, config.geom_dim, config.zero_init_outputs)
+            if config.use_corrector
+            else None
+        )
         self.decoder = ShapeDecoder(config.decoder, config.pose_dim, config.geom_dim, config.zero_init_outputs)
         self.to(torch.device(config.device))
 
@@ -115,7 +120,7 @@ class PointAvatar(nn.Module):
         _shape("uv", uv, (cfg.num_views, n, 2), f"{cfg.num_views} x {n} x 2")
 
         pose_feat = sample_features(self.encoder(posmaps), uv)
-        corrections = self.corrector(geom)
+        corrections = self.corrector(geom) if self.corrector is not None else geom.new_zeros(n, 3)
         local = self.decoder(pose_feat, geom.expand(b, -1, -1), points.expand(b, -1, -1))
 
         blended = blend_transforms(weights, transforms)

@@ -15,215 +15,43 @@ training poses are computed once, before the first step (through a :class:`PosMa
 The normal term follows :meth:`LossConfig.normal_weight_at` with the step's fraction of the run
 in place of the epoch's.
 
+The training settings are :class:`~fite_core.avatar.config.AvatarTrainConfig` (presets in
+:data:`~fite_core.avatar.config.AVATAR_TRAIN_PRESETS`); the scans are
+:class:`~fite_core.template.inputs.OutfitScans` (checked against the body as stage one checks them).
+
 Dimension legend: K outfits, S scans of an outfit, B batch, N template points, M GT points.
 """
 
 from __future__ import annotations
 
 import logging
-import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from jaxtyping import Float
 
 from fite_core.avatar.animate import batch_inputs, outfit_tensors
 from fite_core.avatar.artefact import Avatar, OutfitEntry
-from fite_core.avatar.config import AvatarNetConfig, CorrectorConfig, DecoderConfig, LossConfig, UNetConfig
+from fite_core.avatar.config import AVATAR_TRAIN_PRESETS, AvatarTrainConfig
 from fite_core.avatar.decoder import GeometricFeatures
 from fite_core.avatar.losses import avatar_loss
 from fite_core.avatar.model import PointAvatar
 from fite_core.avatar.posing import Skeleton
-from fite_core.avatar.render import PosMapCache, RenderConfig
+from fite_core.avatar.render import PosMapCache
 from fite_core.body.canonical import canonical_pose
 from fite_core.body.loaders import load_body
 from fite_core.body.model import BodyModel
-from fite_core.data.scan import load_scan
 from fite_core.errors import IncompatibleArtefactError, InvalidInputError
 from fite_core.progress import NULL_PROGRESS, Progress
 from fite_core.template.artefact import Template
+from fite_core.template.inputs import OutfitScans
 from fite_core.train import LossOutput, TrainLoopConfig, TrainResult, run_training
 
 log = logging.getLogger(__name__)
 
 TASK_NAME = "avatar"
-TRAIN_SPLIT = "train"
-BODY_FILE = "body.npz"
-
-
-@dataclass(frozen=True)
-class AvatarTrainConfig:
-    """Stage two's training settings.
-
-    Attributes:
-        net: the networks (a preset of :class:`AvatarNetConfig`).
-        render: the position maps (its resolution must equal the U-Nets').
-        loss: loss weights and normal schedule.
-        lr_net: Adam learning rate of the U-Nets, C and D (the reference: 3e-4).
-        lr_geom: Adam learning rate of the geometric features (the reference: 5e-4).
-        batch_size: scans per step (the reference: 4).
-        epochs: passes over every training scan when ``steps`` is None (the reference: 401).
-        steps: total optimizer steps (None: from ``epochs``).
-        points_per_step: template points used per step (None: all).
-        gt_points_per_step: GT points per scan per step (None: all).
-        num_threads: torch threads during training (None: leave torch's setting).
-        seed: seed of the features' init and of every step's sampling.
-        checkpoint_every: steps between checkpoints (0: at the end / on cancellation only).
-        grad_clip_norm: global gradient-norm clip (None: none).
-        device: torch device.
-    """
-
-    net: AvatarNetConfig = field(default_factory=lambda: AvatarNetConfig.preset("paper"))
-    render: RenderConfig = field(default_factory=lambda: RenderConfig.preset("paper"))
-    loss: LossConfig = field(default_factory=LossConfig)
-    lr_net: float = 3e-4
-    lr_geom: float = 5e-4
-    batch_size: int = 4
-    epochs: int = 401
-    steps: int | None = None
-    points_per_step: int | None = None
-    gt_points_per_step: int | None = None
-    num_threads: int | None = None
-    seed: int = 0
-    checkpoint_every: int = 0
-    grad_clip_norm: float | None = None
-    device: str = "cpu"
-
-    def __post_init__(self) -> None:
-        for name in ("lr_net", "lr_geom"):
-            if not getattr(self, name) > 0:
-                raise InvalidInputError(f"{name} = {getattr(self, name)!r}", "a positive learning rate")
-        for name in ("batch_size", "epochs", "steps", "points_per_step", "gt_points_per_step", "num_threads"):
-            value = getattr(self, name)
-            low = 0 if name == "steps" else 1
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low):
-                what = "an integer >= 0" if name == "steps" else "a positive integer"
-                raise InvalidInputError(f"{name} = {value!r}", what + ("" if name == "batch_size" else " or None"))
-        if self.render.resolution != self.net.resolution:
-            raise InvalidInputError(
-                f"render resolution {self.render.resolution} != U-Net resolution {self.net.resolution}",
-                "the same resolution for the position maps and the networks",
-            )
-        if self.render.num_views != self.net.num_views:
-            raise InvalidInputError(f"{self.render.num_views} render views", f"{self.net.num_views} (one per U-Net)")
-
-    @classmethod
-    def preset(cls, name: str, **overrides: Any) -> AvatarTrainConfig:
-        """``paper`` (reference sizes, 401 epochs), ``cpu`` or ``tiny`` (for smoke tests only;
-        quality is poor), see :data:`AVATAR_TRAIN_PRESETS`; fields replaced by keyword
-        (``preset("tiny", steps=12)``)."""
-        if name not in AVATAR_TRAIN_PRESETS:
-            raise InvalidInputError(f"unknown avatar training preset {name!r}", " | ".join(AVATAR_TRAIN_PRESETS))
-        return replace(AVATAR_TRAIN_PRESETS[name], **overrides)
-
-    def total_steps(self, scans_per_outfit: list[int]) -> int:
-        """``steps``, or ``epochs`` x the steps of one pass over every outfit's scans."""
-        if self.steps is not None:
-            return self.steps
-        return self.epochs * sum(math.ceil(s / self.batch_size) for s in scans_per_outfit)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["net"] = self.net.to_dict()
-        d["render"] = self.render.to_dict()
-        d["loss"] = self.loss.to_dict()
-        return d
-
-
-# cpu: the cpu networks at 128², 2000 template and 2000 GT points per scan per step; 1 thread
-# (on the shared 2-core box one thread was as fast as two). Steps chosen so that three outfits
-# train in well under 45 min: see bench/bench_avatar.py (seconds per step) and the report.
-CPU_STEPS = 1500
-CPU_POINTS_PER_STEP = 2000
-CPU_GT_POINTS_PER_STEP = 2000
-
-# tiny: for smoke tests only; quality is poor. 32² maps and small networks (below), 30 steps of
-# 500 template and 500 GT points per scan, learning rates 1e-3 (at 3e-4 the loss does not move in
-# 30 steps), 1 thread, a checkpoint every 5 steps (a run killed mid-way resumes from a step > 0).
-# The reference rasteriser: no OpenGL, so it runs in any process (a forked Celery worker
-# included, where OSMesa may be unusable) and at 32² it costs no more than OSMesa. Measured on a
-# `fite synth --outfits skirt --frames 6` tiny template (3 scans, 2 cores): about 1 s of training.
-TINY_RESOLUTION = 32
-TINY_STEPS = 30
-TINY_LR = 1e-3
-TINY_BACKEND = "reference"
-TINY_NET = AvatarNetConfig(
-    unet=UNetConfig(resolution=TINY_RESOLUTION, widths=(4, 8, 16, 16), out_channels=8),
-    decoder=DecoderConfig(trunk_widths=(64, 64), head_widths=(64,)),
-    corrector=CorrectorConfig(hidden_widths=(16, 16)),
-    geom_dim=16,
-)
-
-AVATAR_TRAIN_PRESETS: dict[str, AvatarTrainConfig] = {
-    "paper": AvatarTrainConfig(),
-    "cpu": AvatarTrainConfig(
-        net=AvatarNetConfig.preset("cpu"),
-        render=RenderConfig.preset("cpu"),
-        steps=CPU_STEPS,
-        points_per_step=CPU_POINTS_PER_STEP,
-        gt_points_per_step=CPU_GT_POINTS_PER_STEP,
-        num_threads=1,
-        checkpoint_every=250,
-    ),
-    "tiny": AvatarTrainConfig(
-        net=TINY_NET,
-        render=RenderConfig(resolution=TINY_RESOLUTION, backend=TINY_BACKEND),
-        lr_net=TINY_LR,
-        lr_geom=TINY_LR,
-        batch_size=2,
-        steps=TINY_STEPS,
-        points_per_step=500,
-        gt_points_per_step=500,
-        num_threads=1,
-        checkpoint_every=5,
-    ),
-}
-
-
-@dataclass(frozen=True, eq=False)
-class OutfitScans:
-    """Training scans of one outfit (GT in the scan frame, translation included).
-
-    Attributes:
-        name: outfit name.
-        poses, transl: the body fit of each scan.
-        points, normals: each scan's surface samples and normals (``scan_pc`` / ``scan_n``).
-        body_path: the outfit's body model file, when the folder has one.
-    """
-
-    name: str
-    poses: Float[np.ndarray, "S 72"]
-    transl: Float[np.ndarray, "S 3"]
-    points: list[np.ndarray]
-    normals: list[np.ndarray]
-    body_path: Path | None = None
-
-    @property
-    def num_scans(self) -> int:
-        return int(self.poses.shape[0])
-
-
-def load_outfit_scans(directory: str | Path, name: str | None = None) -> OutfitScans:
-    """The training scans ``DIR/train/*.npz`` of an outfit folder written by ``fite synth``."""
-    d = Path(directory)
-    files = sorted((d / TRAIN_SPLIT).glob("*.npz"))
-    if not d.is_dir() or not files:
-        raise InvalidInputError(
-            f"{str(d)!r} has no training scans", f"an outfit folder with {TRAIN_SPLIT}/*.npz scans (from `fite synth`)"
-        )
-    scans = [load_scan(f) for f in files]
-    body = d / BODY_FILE
-    return OutfitScans(
-        name=name or d.name,
-        poses=np.stack([s.pose for s in scans]),
-        transl=np.stack([s.transl for s in scans]),
-        points=[np.asarray(s.points, np.float32) for s in scans],
-        normals=[np.asarray(s.normals, np.float32) for s in scans],
-        body_path=body if body.is_file() else None,
-    )
 
 
 def check_templates(outfits: list[OutfitScans], templates: list[Template], body: BodyModel) -> None:
@@ -432,3 +260,6 @@ def train_avatar(
     )
     log.info("stage two: %d steps, final loss %.4g", result.steps_done, result.final_loss)
     return AvatarTrainResult(avatar=avatar, train=result)
+
+
+__all__ = ["AVATAR_TRAIN_PRESETS", "AvatarTrainConfig", "AvatarTrainResult", "AvatarTrainTask", "train_avatar"]

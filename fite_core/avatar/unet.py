@@ -86,8 +86,3 @@ class PoseEncoder(nn.Module):
         if maps.ndim != 5 or maps.shape[1:] != (v, IN_CHANNELS, res, res):
             raise ShapeError(f"position maps have shape {tuple(maps.shape)}", accepted=f"B x {v} x 3 x {res} x {res}")
         return torch.stack([unet(maps[:, i]) for i, unet in enumerate(self.unets)], 1)
-
-
-def count_parameters(module: nn.Module) -> int:
-    """Number of trainable parameter values."""
-    return sum(p.numel() for p in module.parameters() if p.requires_grad)

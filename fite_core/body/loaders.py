@@ -197,7 +197,7 @@ class _SMPLUnpickler(pickle.Unpickler):
         return factory()
 
 
-def _plain(value: Any) -> Any:
+def _unwrap_chumpy(value: Any) -> Any:
     return value.to_array() if isinstance(value, _ChumpyArray) else value
 
 
@@ -213,5 +213,5 @@ def load_body_pkl(path: str | Path) -> BodyModel:
         raise InvalidInputError(f"cannot read as an SMPL pickle ({err})", _ACCEPTED, source=str(path)) from None
     if not isinstance(data, dict):
         raise InvalidInputError(f"pickle holds a {type(data).__name__}", "a dict of SMPL arrays", source=str(path))
-    arrays = {str(k): _plain(v) for k, v in data.items()}
+    arrays = {str(k): _unwrap_chumpy(v) for k, v in data.items()}
     return body_from_arrays(arrays, str(path))

@@ -50,7 +50,15 @@ def train(
     ] = "cpu",
     steps: Annotated[int | None, typer.Option("--steps", help="optimizer steps (default: the preset's)")] = None,
     baseline: Annotated[
-        str | None, typer.Option("--baseline", help="'body': train on the bare minimal body (no templates needed)")
+        str | None,
+        typer.Option(
+            "--baseline",
+            help="'pop': the POP-like baseline on the minimal body (FITE's budget; as many points as the "
+            "--templates given, else --points, else the same preset's stage-one template)",
+        ),
+    ] = None,
+    points: Annotated[
+        int | None, typer.Option("--points", help="--baseline pop without --templates: points per outfit")
     ] = None,
     body: Annotated[
         str | None, typer.Option("--body", help="body model (default: the first folder's body.npz, else built-in)")
@@ -62,16 +70,22 @@ def train(
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
 ) -> None:
     """Train stage two on several outfits of one subject at once and write one avatar file."""
-    from fite_core.avatar.baselines import train_body_baseline
-    from fite_core.avatar.train import AvatarTrainConfig, load_outfit_scans, train_avatar
+    from fite_core.avatar.config import AvatarTrainConfig
+    from fite_core.avatar.train import train_avatar
     from fite_core.body.loaders import load_body
+    from fite_core.eval.baselines import TRAINED_BASELINES, pop_points_for_preset, train_pop_baseline
     from fite_core.template.artefact import load_template
+    from fite_core.template.inputs import STAGE_TWO_MIN_SCANS, folder_body_path, load_outfit_scans
 
     outfit_dirs, templates = split_folders_and_templates(outfit_dirs, templates or [])
-    if baseline not in (None, "body"):
-        fail(f"unknown baseline {baseline!r}; accepted: body")
-    if baseline is None and len(templates) != len(outfit_dirs):
+    if baseline is not None and baseline not in TRAINED_BASELINES:
+        fail(f"unknown baseline {baseline!r}; accepted: {' | '.join(TRAINED_BASELINES)}")
+    if points is not None and (baseline is None or templates):
+        fail("--points goes with --baseline pop without --templates; accepted: leave it out")
+    if (baseline is None or templates) and len(templates) != len(outfit_dirs):
         fail(f"{len(outfit_dirs)} outfit folders but {len(templates)} templates; accepted: one --templates per folder")
+    if points is not None and points < 1:
+        fail(f"--points {points}; accepted: a positive number of points")
     overrides: dict[str, object] = {}
     if steps is not None:
         overrides["steps"] = steps
@@ -80,18 +94,15 @@ def train(
     with library_errors():
         config = AvatarTrainConfig.preset(preset, **overrides)
         tpls = [load_template(t) for t in templates]
-        scans = [load_outfit_scans(d) for d in outfit_dirs]
-        if body is not None:
-            model = load_body(body)
-        elif scans[0].body_path is not None:
-            model = load_body(scans[0].body_path)
-        else:
-            model = load_body("default")
+        folder_body = folder_body_path(outfit_dirs[0]) if outfit_dirs else None
+        model = load_body(body if body is not None else folder_body if folder_body is not None else "default")
+        scans = [load_outfit_scans(d, model, min_scans=STAGE_TWO_MIN_SCANS) for d in outfit_dirs]
         ckpt = checkpoint or out.with_suffix(out.suffix + ".ckpt")
         with progress_bar(show_progress and not as_json) as progress:
-            if baseline == "body":
-                result = train_body_baseline(
-                    scans, config, model, progress=progress, checkpoint_path=ckpt, resume_from=resume
+            if baseline is not None:
+                counts = [t.points.shape[0] for t in tpls] if tpls else points or pop_points_for_preset(preset)
+                result = train_pop_baseline(
+                    scans, config, model, counts, progress=progress, checkpoint_path=ckpt, resume_from=resume
                 )
             else:
                 result = train_avatar(scans, tpls, config, model, progress, checkpoint_path=ckpt, resume_from=resume)
@@ -137,9 +148,9 @@ def animate(
     from fite_core.avatar.animate import animate as run_animate
     from fite_core.avatar.animate import write_animation
     from fite_core.avatar.artefact import load_avatar
-    from fite_core.avatar.baselines import animate_lbs
     from fite_core.data import load_pose_sequence
     from fite_core.data.poses import builtin_motion
+    from fite_core.eval.baselines import animate_lbs
 
     if method not in METHODS:
         fail(f"unknown method {method!r}; accepted: {' | '.join(METHODS)}")

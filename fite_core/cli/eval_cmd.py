@@ -16,19 +16,19 @@ from fite_core.cli.common import err_console, fail, library_errors, print_json, 
 METHOD_SEPARATOR = ","
 
 
-def _parse_methods(text: str | None, has_body: bool) -> list[str]:
+def _parse_methods(text: str | None, has_pop: bool) -> list[str]:
     from fite_core.eval.run import DEFAULT_METHODS, EVAL_METHODS
 
     if text is None:
-        return [*DEFAULT_METHODS, *(["body"] if has_body else [])]
+        return [*DEFAULT_METHODS, *(["pop"] if has_pop else [])]
     methods = [m.strip() for m in text.split(METHOD_SEPARATOR) if m.strip()]
     unknown = [m for m in methods if m not in EVAL_METHODS]
     if not methods or unknown:
         fail(f"unknown methods {unknown or [text]}; accepted: a comma-separated list of {', '.join(EVAL_METHODS)}")
-    if "body" in methods and not has_body:
+    if "pop" in methods and not has_pop:
         fail(
-            "method 'body' needs --body-baseline BODY_AVATAR.pt "
-            "(an avatar from `fite avatar train ... --baseline body`); accepted: give it, or leave out body"
+            "method 'pop' needs --pop-baseline POP_AVATAR.pt "
+            "(an avatar from `fite avatar train ... --baseline pop`); accepted: give it, or leave out pop"
         )
     return methods
 
@@ -39,12 +39,12 @@ def evaluate(
         list[Path], typer.Argument(help="outfit folders from `fite synth` (outfit name = folder name)")
     ],
     out: Annotated[Path, typer.Option("--out", help="output prefix: writes OUT.md and OUT.json")],
-    body_baseline: Annotated[
-        Path | None, typer.Option("--body-baseline", help="body-baseline avatar (`fite avatar train --baseline body`)")
+    pop_baseline: Annotated[
+        Path | None, typer.Option("--pop-baseline", help="pop-baseline avatar (`fite avatar train --baseline pop`)")
     ] = None,
     methods: Annotated[
         str | None,
-        typer.Option("--methods", help="comma-separated: fite,lbs,body (default: fite,lbs, plus body if given)"),
+        typer.Option("--methods", help="comma-separated: fite,lbs,pop (default: fite,lbs, plus pop if given)"),
     ] = None,
     preset: Annotated[str, typer.Option("--preset", help="evaluation preset: paper | fast | points")] = "paper",
     split: Annotated[str, typer.Option("--split", help="scan folder inside each outfit folder")] = "test",
@@ -55,22 +55,23 @@ def evaluate(
     show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show a progress bar")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="print the results as JSON instead of the table")] = False,
 ) -> None:
-    """Score the avatar (fite), its template by LBS only (lbs) and a body baseline (body) on held-out scans."""
+    """Score the avatar (fite), its template by LBS only (lbs) and the POP-like baseline (pop) on held-out scans;
+    the table states each method's training budget."""
     from fite_core.avatar.artefact import load_avatar
     from fite_core.eval.config import EvalConfig
     from fite_core.eval.run import eval_output_paths, evaluate_avatar, load_test_set
 
-    chosen = _parse_methods(methods, body_baseline is not None)
+    chosen = _parse_methods(methods, pop_baseline is not None)
     md_path, json_path = eval_output_paths(out)
     with library_errors():
         config = EvalConfig.preset(preset)
         model = load_avatar(avatar)
         for d in outfit_dirs:
             model.outfit(d.name)  # unknown outfit: the error lists the avatar's outfits
-        body_model = load_avatar(body_baseline) if body_baseline is not None and "body" in chosen else None
+        pop_model = load_avatar(pop_baseline) if pop_baseline is not None and "pop" in chosen else None
         tests = [load_test_set(d, split, max_frames) for d in outfit_dirs]
         with progress_bar(show_progress and not as_json) as progress:
-            table = evaluate_avatar(model, tests, chosen, body_model, config, batch_size, progress)
+            table = evaluate_avatar(model, tests, chosen, pop_model, config, batch_size, progress)
         table.write_markdown(md_path)
         table.write_json(json_path)
     if as_json:

@@ -35,8 +35,9 @@ def template(
 
     from fite_core.body import load_body
     from fite_core.skinning import load_skinning_field
+    from fite_core.template.config import StageOneConfig
     from fite_core.template.inputs import load_outfit_scans
-    from fite_core.template.train import StageOneConfig, train_template
+    from fite_core.template.train import train_template
 
     with library_errors():
         config = StageOneConfig.preset(preset)

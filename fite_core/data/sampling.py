@@ -80,6 +80,22 @@ def _unit(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), _TINY)
 
 
+def area_weighted_barycentric(
+    areas: Float[np.ndarray, " F"], u: Float[np.ndarray, "N 3"]
+) -> tuple[Int[np.ndarray, " N"], Float[np.ndarray, "N 3"]]:
+    """Faces and barycentric coordinates of area-uniform samples from uniform numbers ``u`` in [0, 1)
+    (the one area-weighted draw of the library; see the module docstring). Needs a face with area."""
+    cumulative = np.cumsum(areas)
+    positive = np.flatnonzero(areas > 0)
+    if positive.size == 0:
+        raise InvalidInputError("every face has zero area", "a mesh with at least one face of positive area")
+    idx = np.searchsorted(cumulative, u[:, 0] * cumulative[-1], side="right")
+    idx = np.where(idx >= len(areas), positive[-1], idx)
+    r = np.sqrt(u[:, 1])
+    bary = np.stack([1.0 - r, r * (1.0 - u[:, 2]), r * u[:, 2]], 1)
+    return idx.astype(np.int64), bary
+
+
 def sample_surface(
     vertices: Float[np.ndarray, "V 3"],
     faces: Int[np.ndarray, "F 3"],
@@ -91,11 +107,7 @@ def sample_surface(
     v, f = _checked(vertices, faces, num_points, normals)
     u = np.random.default_rng(seed).random((num_points, 3))
     cross, area = _face_frames(v, f)
-    cumulative = np.cumsum(area)
-    idx = np.searchsorted(cumulative, u[:, 0] * cumulative[-1], side="right")
-    idx = np.where(idx >= len(f), np.flatnonzero(area > 0)[-1], idx)
-    r = np.sqrt(u[:, 1])
-    bary = np.stack([1.0 - r, r * (1.0 - u[:, 2]), r * u[:, 2]], 1)
+    idx, bary = area_weighted_barycentric(area, u)
     points = np.einsum("nk,nkc->nc", bary, v[f[idx]])
     face_n = _unit(cross[idx])
     if normals == "face":

@@ -24,6 +24,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
 
+from fite_core.config_io import check_positive
 from fite_core.errors import InvalidInputError
 
 EvalMode = Literal["protocol", "points"]
@@ -42,11 +43,6 @@ def _positive_int(name: str, value: object, upper: int | None = None) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1 or (upper is not None and value > upper):
         accepted = f"an integer in [1, {upper}]" if upper is not None else "a positive integer"
         raise InvalidInputError(f"{name} = {value!r}", accepted)
-
-
-def _positive(name: str, value: object) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-        raise InvalidInputError(f"{name} = {value!r}", "a positive number")
 
 
 @dataclass(frozen=True)
@@ -79,8 +75,8 @@ class PoissonConfig:
         _positive_int("poisson.full_depth", self.full_depth, self.depth)
         _positive_int("poisson.iterations", self.iterations)
         _positive_int("poisson.threads", self.threads)
-        _positive("poisson.scale", self.scale)
-        _positive("poisson.samples_per_node", self.samples_per_node)
+        check_positive("poisson.scale", self.scale)
+        check_positive("poisson.samples_per_node", self.samples_per_node)
         weight = self.point_weight
         if isinstance(weight, bool) or not isinstance(weight, int | float) or weight < 0:
             raise InvalidInputError(f"poisson.point_weight = {self.point_weight!r}", "a number >= 0")

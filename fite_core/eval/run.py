@@ -6,10 +6,12 @@ their closed meshes (the ground truth). :func:`evaluate_avatar` animates every r
 those poses and scores it with :func:`~fite_core.eval.evaluate.evaluate_predictions`:
 
 - ``fite``: the avatar itself (:func:`~fite_core.avatar.animate.animate`);
-- ``lbs``: the avatar's learned template posed by LBS only (:func:`~fite_core.avatar.baselines.animate_lbs`);
-- ``body``: a separately trained body-baseline avatar (``fite avatar train ... --baseline body``).
+- ``lbs``: the avatar's learned template posed by LBS only (:func:`~fite_core.eval.baselines.animate_lbs`);
+- ``pop``: a separately trained POP-like avatar (``fite avatar train ... --baseline pop``,
+  :mod:`fite_core.eval.baselines`).
 
 Every input is checked (methods, outfit names in each avatar, bodies) before anything is animated.
+The table states each method's training budget (:func:`~fite_core.eval.baselines.training_budget`).
 
 Dimension legend: T test frames, V scan mesh vertices, F scan mesh faces.
 """
@@ -18,7 +20,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,9 +28,9 @@ from jaxtyping import Float, Int
 
 from fite_core.avatar.animate import DEFAULT_BATCH, AnimationFrames, animate
 from fite_core.avatar.artefact import Avatar
-from fite_core.avatar.baselines import animate_lbs
 from fite_core.data.scan import load_scan
 from fite_core.errors import InvalidInputError
+from fite_core.eval.baselines import LBS, POP, animate_lbs, training_budget
 from fite_core.eval.config import EvalConfig
 from fite_core.eval.evaluate import GTFrame, PredFrame, evaluate_predictions
 from fite_core.eval.table import EvalTable
@@ -36,8 +38,9 @@ from fite_core.progress import NULL_PROGRESS, Progress
 
 logger = logging.getLogger(__name__)
 
-EVAL_METHODS: tuple[str, ...] = ("fite", "lbs", "body")
-DEFAULT_METHODS: tuple[str, ...] = ("fite", "lbs")
+FITE = "fite"
+EVAL_METHODS: tuple[str, ...] = (FITE, LBS, POP)
+DEFAULT_METHODS: tuple[str, ...] = (FITE, LBS)
 DEFAULT_SPLIT = "test"
 SCAN_GLOB = "*.npz"
 
@@ -93,8 +96,8 @@ def load_test_set(
     )
 
 
-def check_methods(methods: Sequence[str], body_avatar: Avatar | None) -> tuple[str, ...]:
-    """Known, distinct, non-empty; ``body`` only with a body-baseline avatar."""
+def check_methods(methods: Sequence[str], pop_avatar: Avatar | None) -> tuple[str, ...]:
+    """Known, distinct, non-empty; ``pop`` only with a pop-baseline avatar."""
     methods = tuple(methods)
     if not methods:
         raise InvalidInputError("no methods", f"one or more of {', '.join(EVAL_METHODS)}")
@@ -103,16 +106,16 @@ def check_methods(methods: Sequence[str], body_avatar: Avatar | None) -> tuple[s
         raise InvalidInputError(f"unknown methods {unknown}", f"one or more of {', '.join(EVAL_METHODS)}")
     if len(set(methods)) != len(methods):
         raise InvalidInputError(f"repeated methods in {list(methods)}", "each method once")
-    if "body" in methods and body_avatar is None:
+    if POP in methods and pop_avatar is None:
         raise InvalidInputError(
-            "method 'body' needs the body-baseline avatar",
-            "a body-baseline avatar (`fite avatar train ... --baseline body`; CLI: --body-baseline), or leave out body",
+            "method 'pop' needs the pop-baseline avatar",
+            "a pop-baseline avatar (`fite avatar train ... --baseline pop`; CLI: --pop-baseline), or leave out pop",
         )
     return methods
 
 
 def _check_outfits(
-    avatar: Avatar, outfits: Sequence[OutfitTestSet], methods: tuple[str, ...], body_avatar: Avatar | None
+    avatar: Avatar, outfits: Sequence[OutfitTestSet], methods: tuple[str, ...], pop_avatar: Avatar | None
 ) -> None:
     if not outfits:
         raise InvalidInputError("no outfits to evaluate", "one or more outfit folders")
@@ -121,15 +124,22 @@ def _check_outfits(
         raise InvalidInputError(f"outfit names {names} repeat", "distinct outfit folders")
     for o in outfits:
         avatar.outfit(o.name)  # raises, listing the avatar's outfits
-    if "body" in methods and body_avatar is not None:
-        if body_avatar.body_fingerprint is not None:
-            avatar.check_body(body_avatar.body_fingerprint, source="body-baseline avatar")
+    if POP in methods and pop_avatar is not None:
+        trained_as = pop_avatar.summary.get("baseline")
+        if trained_as != POP:
+            raise InvalidInputError(
+                f"the pop-baseline avatar was not trained as the pop baseline (baseline: {trained_as!r})",
+                "an avatar from `fite avatar train ... --baseline pop`",
+                source="pop-baseline avatar",
+            )
+        if pop_avatar.body_fingerprint is not None:
+            avatar.check_body(pop_avatar.body_fingerprint, source="pop-baseline avatar")
         for o in outfits:
-            if o.name not in body_avatar.outfits:
+            if o.name not in pop_avatar.outfits:
                 raise InvalidInputError(
-                    f"the body-baseline avatar has no outfit {o.name!r}",
-                    f"one of its outfits: {', '.join(body_avatar.outfit_names)}",
-                    source="body-baseline avatar",
+                    f"the pop-baseline avatar has no outfit {o.name!r}",
+                    f"one of its outfits: {', '.join(pop_avatar.outfit_names)}",
+                    source="pop-baseline avatar",
                 )
 
 
@@ -141,7 +151,7 @@ def evaluate_avatar(
     avatar: Avatar,
     outfits: Sequence[OutfitTestSet],
     methods: Sequence[str] = DEFAULT_METHODS,
-    body_avatar: Avatar | None = None,
+    pop_avatar: Avatar | None = None,
     config: EvalConfig | str = "paper",
     batch_size: int = DEFAULT_BATCH,
     progress: Progress = NULL_PROGRESS,
@@ -150,12 +160,13 @@ def evaluate_avatar(
     """Animate each method at every test scan's pose and score it against the scans' meshes.
 
     Returns the table methods x outfits (see :mod:`fite_core.eval.table`). Raises
-    :class:`InvalidInputError` for an unknown or repeated method, ``body`` without ``body_avatar``,
+    :class:`InvalidInputError` for an unknown or repeated method, ``pop`` without ``pop_avatar``,
     an outfit an avatar does not have (the message lists its outfits), before animating anything.
+    The table's budgets say how each method was trained.
     """
-    methods = check_methods(methods, body_avatar)
-    _check_outfits(avatar, outfits, methods, body_avatar)
-    networks = {"fite": avatar} | ({"body": body_avatar} if body_avatar is not None else {})
+    methods = check_methods(methods, pop_avatar)
+    _check_outfits(avatar, outfits, methods, pop_avatar)
+    networks = {FITE: avatar} | ({POP: pop_avatar} if pop_avatar is not None else {})
     pred: dict[str, dict[str, list[PredFrame]]] = {m: {} for m in methods}
     gt: dict[str, list[GTFrame]] = {}
     for o in outfits:
@@ -163,12 +174,17 @@ def evaluate_avatar(
         for method in methods:
             progress.check_cancelled()
             logger.info("animating %s / %s: %d frames", method, o.name, o.num_frames)
-            if method == "lbs":
+            if method == LBS:
                 frames = animate_lbs(avatar, o.name, o.poses, o.transl, batch_size=batch_size, progress=progress)
             else:
                 frames = animate(networks[method], o.name, o.poses, o.transl, batch_size, progress, device=device)
             pred[method][o.name] = _as_frames(frames)
-    return evaluate_predictions(pred, gt, config, progress)
+    table = evaluate_predictions(pred, gt, config, progress)
+    budgets = {
+        m: training_budget(networks[m]) if m in networks else "no stage-two training: fite's templates posed by LBS"
+        for m in methods
+    }
+    return replace(table, budgets=budgets)
 
 
 def eval_output_paths(prefix: str | Path) -> tuple[Path, Path]:

@@ -3,7 +3,8 @@
 :class:`EvalTable` holds one :class:`CellResult` per (method, outfit) (the mean over frames, and
 the frames themselves). :meth:`EvalTable.to_markdown` writes it like paper Table 1: methods as
 rows, outfits as columns, each cell ``chamfer/cosine`` (e.g. ``0.455/0.963``), ``n/a`` where a
-method has no result for an outfit. :meth:`EvalTable.to_dict` gives the raw numbers (JSON).
+method has no result for an outfit; with :attr:`EvalTable.budgets`, a last column says how each
+method was trained. :meth:`EvalTable.to_dict` gives the raw numbers (JSON).
 Files are written atomically (:mod:`fite_core.atomic`).
 """
 
@@ -24,6 +25,7 @@ from fite_core.eval.metrics import CHAMFER_TABLE_SCALE, FrameMetrics
 DEFAULT_DIGITS = 3
 MISSING_CELL = "n/a"
 METHOD_HEADER = "Method"
+BUDGET_HEADER = "Training budget"
 JSON_INDENT = 2
 FORMAT_VERSION = 1
 
@@ -80,6 +82,8 @@ class EvalTable:
         cells: ``cells[method][outfit]``; a missing entry is shown as ``n/a``.
         config: the evaluation config used (``EvalConfig.to_dict()``), kept in the JSON.
         digits: decimals in the markdown cells.
+        budgets: per method, how it was trained (its training budget); when given, the markdown
+            has a last column with it and the JSON a ``budgets`` entry.
     """
 
     methods: tuple[str, ...]
@@ -87,10 +91,16 @@ class EvalTable:
     cells: Mapping[str, Mapping[str, CellResult]]
     config: dict[str, Any] | None = None
     digits: int = DEFAULT_DIGITS
+    budgets: Mapping[str, str] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "methods", _check_names("method", self.methods))
         object.__setattr__(self, "outfits", _check_names("outfit", self.outfits))
+        for method, text in (self.budgets or {}).items():
+            if method not in self.methods:
+                raise InvalidInputError(f"budget of unknown method {method!r}", f"one of {list(self.methods)}")
+            if not isinstance(text, str) or "|" in text or "\n" in text:
+                raise InvalidInputError(f"budget of {method!r}: {text!r}", "one line of text without '|'")
         for method, row in self.cells.items():
             if method not in self.methods:
                 raise InvalidInputError(f"results for unknown method {method!r}", f"one of {list(self.methods)}")
@@ -124,13 +134,18 @@ class EvalTable:
         return f"{c.chamfer_scaled:.{self.digits}f}/{c.cosine:.{self.digits}f}"
 
     def to_markdown(self) -> str:
-        """The table in markdown (header, separator, one row per method), newline-terminated."""
+        """The table in markdown (header, separator, one row per method; the budget column last when
+        :attr:`budgets` is given), newline-terminated."""
+        budget = [BUDGET_HEADER] if self.budgets is not None else []
         lines = [
-            "| " + " | ".join((METHOD_HEADER, *self.outfits)) + " |",
-            "|" + "---|" * (len(self.outfits) + 1),
+            "| " + " | ".join((METHOD_HEADER, *self.outfits, *budget)) + " |",
+            "|" + "---|" * (len(self.outfits) + 1 + len(budget)),
         ]
         for method in self.methods:
-            lines.append("| " + " | ".join((method, *(self.format_cell(method, o) for o in self.outfits))) + " |")
+            cells = [method, *(self.format_cell(method, o) for o in self.outfits)]
+            if self.budgets is not None:
+                cells.append(self.budgets.get(method, MISSING_CELL))
+            lines.append("| " + " | ".join(cells) + " |")
         return "\n".join(lines) + "\n"
 
     def to_dict(self) -> dict[str, Any]:
@@ -161,6 +176,7 @@ class EvalTable:
             "methods": list(self.methods),
             "outfits": list(self.outfits),
             "config": self.config,
+            "budgets": dict(self.budgets) if self.budgets is not None else None,
             "results": results,
         }
 

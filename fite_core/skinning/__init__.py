@@ -12,12 +12,12 @@ trilinear maths), system.py (per-level normal equations, matrix-free), multigrid
 PCG, nested coarse-to-fine, refinement box), kernels.py (compiled numba kernels).
 """
 
+from fite_core.body.canonical import CanonicalBody, pose_canonical
 from fite_core.skinning.config import SKINNING_PRESETS, SkinningConfig, SolverSettings, skinning_preset
 from fite_core.skinning.field import SkinningField, load_skinning_field
 from fite_core.skinning.grid import GridCube
 from fite_core.skinning.reference import nearest_point_skinning
 from fite_core.skinning.solver import SolveInfo, compute_diffused_skinning
-from fite_core.skinning.surface import CanonicalBody, pose_canonical
 
 __all__ = [
     "SKINNING_PRESETS",

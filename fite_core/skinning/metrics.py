@@ -21,10 +21,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from fite_core.body.canonical import CanonicalBody
 from fite_core.body.joints import mirror_joint_permutation
 from fite_core.skinning.field import SkinningField
 from fite_core.skinning.reference import closest_surface_points, nearest_point_skinning
-from fite_core.skinning.surface import CanonicalBody, random_surface_points
+from fite_core.skinning.surface import random_surface_points
 
 DEFAULT_POINTS = 50_000
 DEFAULT_OFFSETS_M = (0.02, 0.05)

@@ -20,10 +20,11 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from jaxtyping import Float
 
+from fite_core.body.canonical import CanonicalBody
 from fite_core.errors import ShapeError
 from fite_core.skinning.config import SkinningConfig
 from fite_core.skinning.grid import GridCube, trilinear_stencil
-from fite_core.skinning.surface import CanonicalBody, SurfaceSamples
+from fite_core.skinning.surface import SurfaceSamples
 from fite_core.skinning.system import LevelSystem, assemble_matrix, sample_factors
 
 _CHUNK = 200_000

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fite_core.body.canonical import CanonicalBody, pose_canonical
 from fite_core.body.model import BodyModel
 from fite_core.errors import ResourceLimitError
 from fite_core.progress import NULL_PROGRESS, Progress
@@ -42,14 +43,7 @@ from fite_core.skinning.multigrid import (
     level_resolutions,
 )
 from fite_core.skinning.reference import nearest_point_skinning
-from fite_core.skinning.surface import (
-    CanonicalBody,
-    SurfaceSamples,
-    check_body,
-    normal_offset_samples,
-    pose_canonical,
-    sample_surface,
-)
+from fite_core.skinning.surface import SurfaceSamples, check_body, normal_offset_samples, sample_surface
 from fite_core.skinning.system import LevelSystem, build_level, coarse_frame, crop_level
 
 log = logging.getLogger(__name__)

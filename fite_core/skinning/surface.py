@@ -11,32 +11,13 @@ import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Float, Int
 
+from fite_core.body.canonical import CanonicalBody
 from fite_core.body.model import WEIGHT_SUM_TOLERANCE, BodyModel
-from fite_core.errors import InvalidInputError, ShapeError
+from fite_core.data.sampling import area_weighted_barycentric
+from fite_core.errors import InvalidInputError
 
 _NEGATIVE_WEIGHT_TOLERANCE = 1e-6
 _TINY = 1e-30
-
-
-@dataclass(frozen=True)
-class CanonicalBody:
-    """The body mesh posed in the canonical pose (LBS only, as FITE's reference does).
-
-    Attributes:
-        vertices: canonical-pose vertex positions, metres.
-        faces: triangles.
-        weights: the body's skinning weights per vertex (rows sum to one).
-        joint_names: joint names, one per weight column.
-    """
-
-    vertices: Float[np.ndarray, "V 3"]
-    faces: Int[np.ndarray, "F 3"]
-    weights: Float[np.ndarray, "V J"]
-    joint_names: tuple[str, ...]
-
-    @property
-    def num_joints(self) -> int:
-        return int(self.weights.shape[1])
 
 
 def check_body(body: BodyModel) -> None:
@@ -55,23 +36,6 @@ def check_body(body: BodyModel) -> None:
     low = float(body.weights.min())
     if low < -_NEGATIVE_WEIGHT_TOLERANCE:
         raise InvalidInputError(f"body {body.name!r} has negative skinning weights (min {low:.3g})", "weights >= 0")
-
-
-def pose_canonical(body: BodyModel, canonical_pose: np.ndarray) -> CanonicalBody:
-    """Pose ``body`` in ``canonical_pose`` (72 values) with LBS, without pose blendshapes."""
-    pose = np.asarray(canonical_pose, dtype=np.float64)
-    if pose.shape != (3 * body.num_joints,):
-        raise ShapeError(f"canonical pose has shape {pose.shape}", f"({3 * body.num_joints},) axis-angle values")
-    import torch
-
-    out = body.pose(torch.as_tensor(pose), use_pose_blendshapes=False, dtype=torch.float64)
-    verts = out.vertices[0].numpy().astype(np.float64)
-    return CanonicalBody(
-        vertices=verts,
-        faces=np.asarray(body.faces, dtype=np.int64),
-        weights=np.asarray(body.weights, dtype=np.float64),
-        joint_names=tuple(body.joint_names),
-    )
 
 
 def face_areas_normals(
@@ -179,13 +143,11 @@ class SurfaceSamples:
 def random_surface_points(
     mesh: CanonicalBody, count: int, rng: np.random.Generator
 ) -> tuple[Int[np.ndarray, " M"], Float[np.ndarray, "M 3"]]:
-    """Area-uniform random points: their faces and barycentric coordinates."""
+    """Area-uniform random points: their faces and barycentric coordinates
+    (:func:`fite_core.data.sampling.area_weighted_barycentric`)."""
     area, _ = face_areas_normals(mesh.vertices, mesh.faces)
-    cdf = np.cumsum(area)
-    face = np.minimum(np.searchsorted(cdf, rng.random(count) * cdf[-1], side="right"), area.size - 1)
-    r1, r2 = np.sqrt(rng.random(count)), rng.random(count)
-    bary = np.stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2], axis=1)
-    return face.astype(np.int64), bary
+    u = np.stack([rng.random(count) for _ in range(3)], axis=1)  # face, then the two barycentric draws
+    return area_weighted_barycentric(area, u)
 
 
 def barycentric_matrix(

@@ -6,6 +6,10 @@ the correspondence search (:class:`CorrespondenceConfig`) and the aggregation ov
 (:class:`AggregationConfig`). Presets: ``paper`` (the reference's 8 x 256 network) and ``cpu``
 (a smaller network, chosen by measurement on 2 CPU cores: see ``bench/bench_template.py``).
 All values are plain numbers, strings and tuples so a config round-trips through JSON.
+
+Everything stage one needs is :class:`StageOneConfig`: the model above, the optimisation
+(:class:`TemplateTrainConfig`) and the extraction (:class:`~fite_core.template.extract.ExtractionConfig`),
+with the presets ``paper``, ``cpu`` and ``tiny`` (:data:`STAGE_ONE_PRESETS`).
 """
 
 from __future__ import annotations
@@ -13,8 +17,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
-from fite_core.config_io import config_from_dict
+from fite_core.config_io import check_positive, config_from_dict
 from fite_core.errors import InvalidInputError
+from fite_core.template.extract import ExtractionConfig
 
 # SMPL joints the Broyden search starts from (pelvis, hips, knees, shoulders, elbows): FITE/SNARF's 9 bones.
 DEFAULT_INIT_BONES: tuple[int, ...] = (0, 1, 2, 4, 5, 16, 17, 18, 19)
@@ -30,11 +35,6 @@ JACOBIAN_INITS = (JACOBIAN_BONE, JACOBIAN_FINITE_DIFFERENCE)
 SURFACE_FROM_POINTS = "points"
 SURFACE_FROM_VERTICES = "vertices"
 SURFACE_SOURCES = (SURFACE_FROM_POINTS, SURFACE_FROM_VERTICES)
-
-
-def _positive(name: str, value: float, what: str = "a positive number") -> None:
-    if isinstance(value, bool) or not value > 0:
-        raise InvalidInputError(f"{name} = {value!r}", what)
 
 
 def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
@@ -70,12 +70,12 @@ class NetworkConfig:
     init_logit_scale: float = 1.0
 
     def __post_init__(self) -> None:
-        _positive("hidden_layers", self.hidden_layers)
-        _positive("width", self.width)
-        _positive("pose_code_dim", self.pose_code_dim)
-        _positive("softplus_beta", self.softplus_beta)
-        _positive("init_radius", self.init_radius, "a positive radius in metres")
-        _positive("init_logit_scale", self.init_logit_scale)
+        check_positive("hidden_layers", self.hidden_layers)
+        check_positive("width", self.width)
+        check_positive("pose_code_dim", self.pose_code_dim)
+        check_positive("softplus_beta", self.softplus_beta)
+        check_positive("init_radius", self.init_radius, "a positive radius in metres")
+        check_positive("init_logit_scale", self.init_logit_scale)
         if not 1 <= self.skip_layer <= self.hidden_layers - 1:
             raise InvalidInputError(
                 f"skip_layer = {self.skip_layer} with {self.hidden_layers} hidden layers",
@@ -113,8 +113,8 @@ class SamplingConfig:
                 f"surface_points = {self.surface_points}, uniform_points = {self.uniform_points}",
                 "non-negative counts, at least one point in all",
             )
-        _positive("noise_sigma", self.noise_sigma, "a positive standard deviation in metres")
-        _positive("box_half_extent", self.box_half_extent, "a positive half side in metres")
+        check_positive("noise_sigma", self.noise_sigma, "a positive standard deviation in metres")
+        check_positive("box_half_extent", self.box_half_extent, "a positive half side in metres")
         _choice("surface_source", self.surface_source, SURFACE_SOURCES)
 
     @property
@@ -159,11 +159,11 @@ class CorrespondenceConfig:
     def __post_init__(self) -> None:
         if not self.init_bones or any(isinstance(b, bool) or b < 0 for b in self.init_bones):
             raise InvalidInputError(f"init_bones = {self.init_bones!r}", "a non-empty tuple of joint indices")
-        _positive("max_steps", self.max_steps, "a positive number of iterations")
-        _positive("tolerance", self.tolerance, "a positive residual norm in metres")
-        _positive("chunk_size", self.chunk_size, "a positive number of (point, initialisation) pairs")
-        _positive("fd_step", self.fd_step, "a positive step in metres")
-        _positive("resample_every", self.resample_every, "a positive number of training steps")
+        check_positive("max_steps", self.max_steps, "a positive number of iterations")
+        check_positive("tolerance", self.tolerance, "a positive residual norm in metres")
+        check_positive("chunk_size", self.chunk_size, "a positive number of (point, initialisation) pairs")
+        check_positive("fd_step", self.fd_step, "a positive step in metres")
+        check_positive("resample_every", self.resample_every, "a positive number of training steps")
         if not self.merge_distance >= 0:
             raise InvalidInputError(
                 f"merge_distance = {self.merge_distance!r}", "a distance >= 0 in metres (0: keep all)"
@@ -188,7 +188,7 @@ class AggregationConfig:
     blend_sharpness: float = 5.0
 
     def __post_init__(self) -> None:
-        _positive("blend_sharpness", self.blend_sharpness)
+        check_positive("blend_sharpness", self.blend_sharpness)
 
 
 _SECTIONS: dict[str, type] = {
@@ -252,5 +252,125 @@ TEMPLATE_PRESETS: dict[str, TemplateConfig] = {
     "cpu": TemplateConfig(
         network=replace(CPU_NETWORK, init_logit_scale=CPU_INIT_LOGIT_SCALE),
         correspondence=CorrespondenceConfig(resample_every=CPU_RESAMPLE_EVERY),
+    ),
+}
+
+
+@dataclass(frozen=True)
+class TemplateTrainConfig:
+    """The optimisation of stage one (the reference: Adam 1e-3, clip 0.1, batch 8, 8001 steps).
+
+    Attributes:
+        steps: optimizer steps at most.
+        batch_scans: scans per step.
+        lr: Adam learning rate.
+        grad_clip_norm: gradient-norm clip.
+        check_every: how often (steps) the coarse-shape stop condition is evaluated.
+        stop_sample_iou: stop once the posed-space IoU of the network's occupancy against the
+            labels of the current sample set reaches this ("as soon as a coarse shape is
+            available"); ``None``: run all ``steps``.
+        checkpoint_every: checkpoint period in steps (0: at the end and on cancellation only).
+        keep_best: every ``check_every`` steps (and after the last step), score the template the
+            network would give by :func:`template_fidelity` (no ground truth needed) and extract
+            the template of the best-scoring weights, not of the last ones.
+        keep_best_tolerance: a later check scoring at most this below the best is preferred (it has
+            trained longer); between checks of equal quality the score varies by ~0.01-0.02.
+        fidelity_resolution: marching-cubes grid of that score's coarse extraction.
+        fidelity_points: uniform points per scan of that score's volumetric IoUs.
+        num_threads: torch threads during training and extraction (``None``: leave torch's
+            setting); restored afterwards.
+    """
+
+    steps: int = 8001
+    batch_scans: int = 8
+    lr: float = 1e-3
+    grad_clip_norm: float = 0.1
+    check_every: int = 100
+    stop_sample_iou: float | None = None
+    checkpoint_every: int = 500
+    keep_best: bool = False
+    keep_best_tolerance: float = 0.02
+    fidelity_resolution: int = 64
+    fidelity_points: int = 20_000
+    num_threads: int | None = None
+
+    def __post_init__(self) -> None:
+        n = self.num_threads
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+            raise InvalidInputError(f"num_threads={n!r}", "a positive number of threads, or None")
+        if self.steps < 1 or self.batch_scans < 1 or self.check_every < 1:
+            raise InvalidInputError(
+                f"steps={self.steps}, batch_scans={self.batch_scans}, check_every={self.check_every}",
+                "positive integers",
+            )
+        if self.fidelity_resolution < 8 or self.fidelity_points < 1000:
+            raise InvalidInputError(
+                f"fidelity_resolution={self.fidelity_resolution}, fidelity_points={self.fidelity_points}",
+                "a grid of at least 8 and at least 1000 points",
+            )
+
+
+@dataclass(frozen=True)
+class StageOneConfig:
+    """Everything stage one needs: model/sampling/search, optimisation, extraction."""
+
+    model: TemplateConfig
+    train: TemplateTrainConfig
+    extraction: ExtractionConfig
+
+    @classmethod
+    def preset(cls, name: str) -> StageOneConfig:
+        """A named preset: ``paper`` (the reference), ``cpu`` (the product's) or ``tiny`` (for
+        smoke tests only; quality is poor); see :data:`STAGE_ONE_PRESETS`."""
+        if name not in STAGE_ONE_PRESETS:
+            raise InvalidInputError(f"unknown stage-one preset {name!r}", " | ".join(STAGE_ONE_PRESETS))
+        return STAGE_ONE_PRESETS[name]
+
+    def with_steps(self, steps: int) -> StageOneConfig:
+        """The same config with at most ``steps`` optimizer steps (:class:`InvalidInputError` if < 1)."""
+        return replace(self, train=replace(self.train, steps=steps))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"model": self.model.to_dict(), "train": asdict(self.train), "extraction": asdict(self.extraction)}
+
+
+TINY_STEPS = 150
+TINY_RESAMPLE_EVERY = 50
+
+STAGE_ONE_PRESETS: dict[str, StageOneConfig] = {
+    "paper": StageOneConfig(
+        TemplateConfig.preset("paper"),
+        TemplateTrainConfig(),
+        ExtractionConfig(resolution=256, num_points=50_000),
+    ),
+    "cpu": StageOneConfig(
+        TemplateConfig.preset("cpu"),
+        # lr 5e-3 and clip 1.0 instead of the reference's 1e-3 / 0.1: measured on `fite synth`
+        # data, the reference settings need thousands of steps for a coarse shape.
+        # keep_best: the template of the weights whose template, posed by LBS, best explains the scans.
+        TemplateTrainConfig(
+            steps=1500, lr=5e-3, grad_clip_norm=1.0, stop_sample_iou=0.87, check_every=100, keep_best=True
+        ),
+        # 6000 template points keep stage-two animation above 5 frames/s on 2 cores.
+        ExtractionConfig(resolution=128, num_points=6_000),
+    ),
+    # tiny: for smoke tests only; quality is poor. The cpu network, fewer samples, a fixed step
+    # budget (no stop condition, no keep_best scoring), a checkpoint every 5 steps (a run killed
+    # mid-way resumes from a step > 0) and a coarse extraction (64³, 3000 points): still one
+    # watertight mesh that stage two accepts. Measured on `fite synth --outfits skirt --frames 6`
+    # (3 training scans, 64³ field, 2 cores): 11 s of training, 15 s with the extraction, idle.
+    # One torch thread: two are faster on an idle machine (7 s of training) but beside other busy
+    # processes (a service and its tests on 2 cores, load 7) they took 3x the wall time (136 s
+    # against 48 s) and 4x the CPU time.
+    "tiny": StageOneConfig(
+        TemplateConfig.preset(
+            "cpu",
+            sampling=SamplingConfig(surface_points=2000, uniform_points=250),
+            correspondence=CorrespondenceConfig(resample_every=TINY_RESAMPLE_EVERY),
+        ),
+        TemplateTrainConfig(
+            steps=TINY_STEPS, lr=5e-3, grad_clip_norm=1.0, check_every=50, checkpoint_every=5, num_threads=1
+        ),
+        ExtractionConfig(resolution=64, num_points=3_000),
     ),
 }

@@ -1,8 +1,9 @@
-"""The inputs of stage one: an outfit's posed scans, checked against the body and the field.
+"""The training scans of an outfit, checked against the body (stage one and stage two), and the field check.
 
-Every refusal names the file and says why: too few scans, a scan that is not watertight, a fit
-that does not match the body (most scan points far from the posed body), a skinning field made
-for another body.
+:func:`load_outfit_scans` is the one loader of an outfit folder's training scans, for both
+stages. Every refusal names the file and says why: too few scans, a scan that is not
+watertight, a fit that does not match the body (most scan points far from the posed body), a
+skinning field made for another body.
 
 Dimension legend: S scans, N points per scan.
 """
@@ -25,8 +26,10 @@ from fite_core.errors import IncompatibleArtefactError, InvalidInputError
 
 log = logging.getLogger(__name__)
 
-MIN_SCANS = 2
+MIN_SCANS = 2  # stage one: an implicit template from several poses
+STAGE_TWO_MIN_SCANS = 1  # stage two trains (and the pop baseline) on any number of scans
 TRAIN_SUBDIR = "train"
+BODY_FILE = "body.npz"  # an outfit folder's body model, as `fite synth` writes it
 
 
 @dataclass(frozen=True)
@@ -45,11 +48,19 @@ class FitCheckConfig:
 
 @dataclass(frozen=True, eq=False)
 class OutfitScans:
-    """The checked training scans of one outfit."""
+    """The checked training scans of one outfit (GT in the scan frame, translation included).
+
+    Attributes:
+        name: outfit name.
+        paths: the scan files, sorted.
+        scans: the scans (closed mesh, surface samples ``scan_pc`` / ``scan_n``, body fit).
+        folder: the outfit folder they were read from (None: built in memory).
+    """
 
     name: str
     paths: tuple[Path, ...]
     scans: tuple[Scan, ...]
+    folder: Path | None = None
 
     @property
     def poses(self) -> Float[np.ndarray, "S 72"]:
@@ -59,8 +70,33 @@ class OutfitScans:
     def transl(self) -> Float[np.ndarray, "S 3"]:
         return np.stack([s.transl for s in self.scans])
 
+    @property
+    def points(self) -> list[Float[np.ndarray, "N 3"]]:
+        """Each scan's surface samples, float32."""
+        return [np.asarray(s.points, np.float32) for s in self.scans]
+
+    @property
+    def normals(self) -> list[Float[np.ndarray, "N 3"]]:
+        """Each scan's unit normals, float32."""
+        return [np.asarray(s.normals, np.float32) for s in self.scans]
+
+    @property
+    def num_scans(self) -> int:
+        return len(self.scans)
+
+    @property
+    def body_path(self) -> Path | None:
+        """The outfit folder's ``body.npz``, when it has one."""
+        return folder_body_path(self.folder) if self.folder is not None else None
+
     def __len__(self) -> int:
         return len(self.scans)
+
+
+def folder_body_path(outfit_dir: str | Path) -> Path | None:
+    """``OUTFIT/body.npz`` (the body `fite synth` wrote beside the scans), or None."""
+    path = Path(outfit_dir) / BODY_FILE
+    return path if path.is_file() else None
 
 
 def scan_files(outfit_dir: str | Path) -> list[Path]:
@@ -103,15 +139,24 @@ def check_scan(body: BodyModel, scan: Scan, source: str, config: FitCheckConfig)
 
 
 def load_outfit_scans(
-    outfit_dir: str | Path, body: BodyModel, config: FitCheckConfig | None = None, name: str | None = None
+    outfit_dir: str | Path,
+    body: BodyModel,
+    config: FitCheckConfig | None = None,
+    name: str | None = None,
+    min_scans: int = MIN_SCANS,
 ) -> OutfitScans:
-    """Load and check the training scans of an outfit folder."""
+    """Load and check the training scans of an outfit folder (its ``train/`` subfolder if present).
+
+    Raises :class:`InvalidInputError` (naming the file) for fewer than ``min_scans`` scans (stage
+    one: :data:`MIN_SCANS`, a template needs several poses; stage two: :data:`STAGE_TWO_MIN_SCANS`), a
+    scan that is not watertight or whose fit does not match ``body``.
+    """
     config = config or FitCheckConfig()
     files = scan_files(outfit_dir)
-    if len(files) < MIN_SCANS:
+    if len(files) < min_scans:
         raise InvalidInputError(
             f"found {len(files)} scan file(s) in {str(outfit_dir)!r}",
-            f"at least {MIN_SCANS} FITE scan npz files (in the folder or its {TRAIN_SUBDIR}/ subfolder)",
+            f"at least {min_scans} FITE scan npz files (in the folder or its {TRAIN_SUBDIR}/ subfolder)",
         )
     scans = []
     for path in files:
@@ -119,7 +164,9 @@ def load_outfit_scans(
         check_scan(body, scan, str(path), config)
         scans.append(scan)
     log.info("loaded %d scans from %s", len(scans), outfit_dir)
-    return OutfitScans(name=name or Path(outfit_dir).name, paths=tuple(files), scans=tuple(scans))
+    return OutfitScans(
+        name=name or Path(outfit_dir).name, paths=tuple(files), scans=tuple(scans), folder=Path(outfit_dir)
+    )
 
 
 def check_field_body(field_fingerprint: str, body: BodyModel, source: str) -> None:

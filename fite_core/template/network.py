@@ -153,8 +153,3 @@ class OccupancyNetwork(nn.Module):
         view = (code.shape[0],) + (1,) * (points.ndim - 2) + (code.shape[1],)
         code = code.reshape(view).expand(*points.shape[:-1], code.shape[1])
         return self.decode(points, code)
-
-
-def count_parameters(module: nn.Module) -> int:
-    """Number of trainable scalars."""
-    return sum(p.numel() for p in module.parameters() if p.requires_grad)

@@ -5,6 +5,9 @@ in ``cached`` mode they are searched once per sample set (a new set every
 ``correspondence.resample_every`` steps) and training runs on the cache; ``recompute`` searches
 at every step, as the reference does. Both go through :func:`fite_core.train.run_training`.
 
+The settings are :class:`~fite_core.template.config.StageOneConfig` (presets in
+:data:`~fite_core.template.config.STAGE_ONE_PRESETS`).
+
 Dimension legend: S scans, B batch (scans), N points per scan, I candidates, J joints.
 """
 
@@ -14,7 +17,7 @@ import logging
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from dataclasses import field as dataclass_field
 from pathlib import Path
 from typing import Any
@@ -30,7 +33,7 @@ from fite_core.progress import NULL_PROGRESS, Progress
 from fite_core.skinning.field import SkinningField
 from fite_core.template.aggregation import evaluation_logits, masked_bce, training_occupancy
 from fite_core.template.artefact import Template
-from fite_core.template.config import CorrespondenceConfig, SamplingConfig, TemplateConfig
+from fite_core.template.config import StageOneConfig
 from fite_core.template.correspondence import (
     CorrespondenceProvider,
     CorrespondenceSearch,
@@ -40,7 +43,6 @@ from fite_core.template.correspondence import (
 from fite_core.template.extract import (
     Cube,
     ExtractedSurface,
-    ExtractionConfig,
     evaluate_grid,
     even_surface_points,
     mesh_level_set,
@@ -57,126 +59,6 @@ log = logging.getLogger(__name__)
 TASK_NAME = "template"
 FIDELITY_STREAM = 7  # seed stream of the template-fidelity points
 FIDELITY_PADDING_M = 0.1  # the posed template is scored in each scan's box grown by this
-
-
-@dataclass(frozen=True)
-class TemplateTrainConfig:
-    """The optimisation of stage one (the reference: Adam 1e-3, clip 0.1, batch 8, 8001 steps).
-
-    Attributes:
-        steps: optimizer steps at most.
-        batch_scans: scans per step.
-        lr: Adam learning rate.
-        grad_clip_norm: gradient-norm clip.
-        check_every: how often (steps) the coarse-shape stop condition is evaluated.
-        stop_sample_iou: stop once the posed-space IoU of the network's occupancy against the
-            labels of the current sample set reaches this ("as soon as a coarse shape is
-            available"); ``None``: run all ``steps``.
-        checkpoint_every: checkpoint period in steps (0: at the end and on cancellation only).
-        keep_best: every ``check_every`` steps (and after the last step), score the template the
-            network would give by :func:`template_fidelity` (no ground truth needed) and extract
-            the template of the best-scoring weights, not of the last ones.
-        keep_best_tolerance: a later check scoring at most this below the best is preferred (it has
-            trained longer); between checks of equal quality the score varies by ~0.01-0.02.
-        fidelity_resolution: marching-cubes grid of that score's coarse extraction.
-        fidelity_points: uniform points per scan of that score's volumetric IoUs.
-        num_threads: torch threads during training and extraction (``None``: leave torch's
-            setting); restored afterwards.
-    """
-
-    steps: int = 8001
-    batch_scans: int = 8
-    lr: float = 1e-3
-    grad_clip_norm: float = 0.1
-    check_every: int = 100
-    stop_sample_iou: float | None = None
-    checkpoint_every: int = 500
-    keep_best: bool = False
-    keep_best_tolerance: float = 0.02
-    fidelity_resolution: int = 64
-    fidelity_points: int = 20_000
-    num_threads: int | None = None
-
-    def __post_init__(self) -> None:
-        n = self.num_threads
-        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
-            raise InvalidInputError(f"num_threads={n!r}", "a positive number of threads, or None")
-        if self.steps < 1 or self.batch_scans < 1 or self.check_every < 1:
-            raise InvalidInputError(
-                f"steps={self.steps}, batch_scans={self.batch_scans}, check_every={self.check_every}",
-                "positive integers",
-            )
-        if self.fidelity_resolution < 8 or self.fidelity_points < 1000:
-            raise InvalidInputError(
-                f"fidelity_resolution={self.fidelity_resolution}, fidelity_points={self.fidelity_points}",
-                "a grid of at least 8 and at least 1000 points",
-            )
-
-
-@dataclass(frozen=True)
-class StageOneConfig:
-    """Everything stage one needs: model/sampling/search, optimisation, extraction."""
-
-    model: TemplateConfig
-    train: TemplateTrainConfig
-    extraction: ExtractionConfig
-
-    @classmethod
-    def preset(cls, name: str) -> StageOneConfig:
-        """A named preset: ``paper`` (the reference), ``cpu`` (the product's) or ``tiny`` (for
-        smoke tests only; quality is poor); see :data:`STAGE_ONE_PRESETS`."""
-        if name not in STAGE_ONE_PRESETS:
-            raise InvalidInputError(f"unknown stage-one preset {name!r}", " | ".join(STAGE_ONE_PRESETS))
-        return STAGE_ONE_PRESETS[name]
-
-    def with_steps(self, steps: int) -> StageOneConfig:
-        """The same config with at most ``steps`` optimizer steps (:class:`InvalidInputError` if < 1)."""
-        return replace(self, train=replace(self.train, steps=steps))
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"model": self.model.to_dict(), "train": asdict(self.train), "extraction": asdict(self.extraction)}
-
-
-TINY_STEPS = 150
-TINY_RESAMPLE_EVERY = 50
-
-STAGE_ONE_PRESETS: dict[str, StageOneConfig] = {
-    "paper": StageOneConfig(
-        TemplateConfig.preset("paper"),
-        TemplateTrainConfig(),
-        ExtractionConfig(resolution=256, num_points=50_000),
-    ),
-    "cpu": StageOneConfig(
-        TemplateConfig.preset("cpu"),
-        # lr 5e-3 and clip 1.0 instead of the reference's 1e-3 / 0.1: measured on `fite synth`
-        # data, the reference settings need thousands of steps for a coarse shape.
-        # keep_best: the template of the weights whose template, posed by LBS, best explains the scans.
-        TemplateTrainConfig(
-            steps=1500, lr=5e-3, grad_clip_norm=1.0, stop_sample_iou=0.87, check_every=100, keep_best=True
-        ),
-        # 6000 template points keep stage-two animation above 5 frames/s on 2 cores.
-        ExtractionConfig(resolution=128, num_points=6_000),
-    ),
-    # tiny: for smoke tests only; quality is poor. The cpu network, fewer samples, a fixed step
-    # budget (no stop condition, no keep_best scoring), a checkpoint every 5 steps (a run killed
-    # mid-way resumes from a step > 0) and a coarse extraction (64³, 3000 points): still one
-    # watertight mesh that stage two accepts. Measured on `fite synth --outfits skirt --frames 6`
-    # (3 training scans, 64³ field, 2 cores): 11 s of training, 15 s with the extraction, idle.
-    # One torch thread: two are faster on an idle machine (7 s of training) but beside other busy
-    # processes (a service and its tests on 2 cores, load 7) they took 3x the wall time (136 s
-    # against 48 s) and 4x the CPU time.
-    "tiny": StageOneConfig(
-        TemplateConfig.preset(
-            "cpu",
-            sampling=SamplingConfig(surface_points=2000, uniform_points=250),
-            correspondence=CorrespondenceConfig(resample_every=TINY_RESAMPLE_EVERY),
-        ),
-        TemplateTrainConfig(
-            steps=TINY_STEPS, lr=5e-3, grad_clip_norm=1.0, check_every=50, checkpoint_every=5, num_threads=1
-        ),
-        ExtractionConfig(resolution=64, num_points=3_000),
-    ),
-}
 
 
 def sample_iou(prob_inside: torch.Tensor, labels: torch.Tensor) -> float:
@@ -537,6 +419,7 @@ def _train_template(
             template_step = task.best.step
     template = extract_from_task(task, body, field)
     template.meta["template_step"] = template_step
+    template.meta["train_steps"] = result.steps_done  # stage one's budget, stated in evaluation tables
     if task.best.history:
         template.meta["template_fidelity"] = round(task.best.score, 4)
     log.info(

@@ -10,6 +10,7 @@ from fite_core.train.loop import (
     TrainResult,
     TrainTask,
     checkpoint_step,
+    count_parameters,
     load_checkpoint,
     run_training,
 )
@@ -24,6 +25,7 @@ __all__ = [
     "TrainResult",
     "TrainTask",
     "checkpoint_step",
+    "count_parameters",
     "load_checkpoint",
     "run_training",
 ]

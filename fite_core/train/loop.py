@@ -342,3 +342,8 @@ def run_training(
     if ckpt is not None:
         save_checkpoint(ckpt, task, step, history, meta)
     return TrainResult(step, loss_value, stopped_early, history, ckpt, time.monotonic() - start)
+
+
+def count_parameters(module: torch.nn.Module) -> int:
+    """Number of trainable scalars of ``module``."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)

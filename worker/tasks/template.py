@@ -10,8 +10,9 @@ from worker.runner import JobContext
 
 
 def run_template(ctx: JobContext) -> dict[str, Any]:
+    from fite_core.template.config import StageOneConfig
     from fite_core.template.inputs import load_outfit_scans
-    from fite_core.template.train import StageOneConfig, train_template
+    from fite_core.template.train import train_template
 
     outfit = row(ctx, Outfit, ctx.target_id, "outfit")
     subject = row(ctx, Subject, outfit.subject_id, "subject")

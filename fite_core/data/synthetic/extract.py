@@ -13,6 +13,7 @@ from jaxtyping import Float, Int
 from scipy.sparse.csgraph import connected_components
 from skimage.measure import marching_cubes
 
+from fite_core.data.repair import signed_volume
 from fite_core.data.synthetic.sdf import Grid
 from fite_core.errors import FiteError
 
@@ -59,12 +60,6 @@ def largest_component(
     remap[used] = np.arange(used.size)
     dropped = int((sizes > 0).sum()) - 1
     return vertices[used], remap[kept], dropped
-
-
-def signed_volume(vertices: Float[np.ndarray, "V 3"], faces: Int[np.ndarray, "F 3"]) -> float:
-    """Enclosed volume by the divergence theorem (positive for outward-facing triangles)."""
-    a, b, c = (vertices[faces[:, i]] for i in range(3))
-    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
 def open_edge_count(faces: Int[np.ndarray, "F 3"]) -> tuple[int, int]:

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from fite_core.atomic import atomic_open
+from fite_core.config_io import plain_values
 from fite_core.data.scan import Scan
 
 # The earliest date a zip archive can store: used for every member so the bytes never depend on time.
@@ -42,24 +43,10 @@ def write_scan(path: str | Path, scan: Scan) -> Path:
     return write_npz_reproducible(path, scan.to_npz_dict())
 
 
-def _plain(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _plain(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
-
-
 def write_json(path: str | Path, obj: Any) -> Path:
     """Write JSON (sorted keys, numpy values made plain) atomically."""
     path = Path(path)
-    text = json.dumps(_plain(obj), indent=JSON_INDENT, sort_keys=True) + "\n"
+    text = json.dumps(plain_values(obj), indent=JSON_INDENT, sort_keys=True) + "\n"
     with atomic_open(path, "w") as fh:
         fh.write(text)
     return path

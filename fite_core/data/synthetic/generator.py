@@ -36,7 +36,7 @@ from fite_core.body import BodyModel, load_body
 from fite_core.data.mesh_io import save_mesh_ply
 from fite_core.data.sampling import sample_surface
 from fite_core.data.scan import Scan
-from fite_core.data.synthetic.canonical_body import CanonicalBody, pose_canonical
+from fite_core.data.synthetic.canonical_body import CanonicalBody, synthetic_canonical
 from fite_core.data.synthetic.files import write_json, write_npz_reproducible, write_scan
 from fite_core.data.synthetic.garment import (
     CanonicalOutfit,
@@ -333,7 +333,7 @@ def canonical_outfits(
     The grid covers every built-in outfit (not only those asked for), so an outfit's canonical
     mesh does not depend on which other outfits are built with it.
     """
-    canon = pose_canonical(body, config.canonical_hip_deg)
+    canon = synthetic_canonical(body, config.canonical_hip_deg)
     progress.update("synth.body_sdf", 0, 1)
     shape_grid = prepare_grid(canon, tuple(OUTFITS.values()), config.resolution)
     progress.update("synth.body_sdf", 1, 1)

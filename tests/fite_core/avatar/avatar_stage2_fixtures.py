@@ -14,17 +14,17 @@ import numpy as np
 import pytest
 import trimesh
 
-from fite_core.avatar.config import AvatarNetConfig, CorrectorConfig, DecoderConfig, UNetConfig
+from fite_core.avatar.config import AvatarNetConfig, AvatarTrainConfig, CorrectorConfig, DecoderConfig, UNetConfig
 from fite_core.avatar.render import RenderConfig
-from fite_core.avatar.train import AvatarTrainConfig, AvatarTrainResult, OutfitScans, load_outfit_scans, train_avatar
-from fite_core.body.canonical import canonical_pose
+from fite_core.avatar.train import AvatarTrainResult, train_avatar
+from fite_core.body.canonical import canonical_pose, pose_canonical
 from fite_core.body.loaders import load_body
 from fite_core.body.model import BodyModel
 from fite_core.data.synthetic import generate
 from fite_core.skinning.reference import nearest_point_skinning
-from fite_core.skinning.surface import pose_canonical
 from fite_core.template.artefact import Template
 from fite_core.template.extract import even_surface_points
+from fite_core.template.inputs import OutfitScans, load_outfit_scans
 from tests.fite_core.avatar.avatar_fixtures import single_thread
 
 STANDIN_POINTS = 600
@@ -93,7 +93,7 @@ def stage2_data(tmp_path_factory: pytest.TempPathFactory) -> Stage2Data:
         dirs=dirs,
         body=body,
         templates=[standin_template(d, body) for d in dirs],
-        scans=[load_outfit_scans(d) for d in dirs],
+        scans=[load_outfit_scans(d, body) for d in dirs],
     )
 
 

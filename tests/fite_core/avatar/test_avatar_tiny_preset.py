@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 import torch
 
+from fite_core.avatar.config import AVATAR_TRAIN_PRESETS, AvatarTrainConfig
 from fite_core.avatar.render import resolve_backend
-from fite_core.avatar.train import AVATAR_TRAIN_PRESETS, AvatarTrainConfig, train_avatar
+from fite_core.avatar.train import train_avatar
 from fite_core.errors import InvalidInputError
 from fite_core.progress import Progress
 from fite_core.train import checkpoint_step

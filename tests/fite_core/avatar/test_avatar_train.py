@@ -9,10 +9,11 @@ import torch
 
 from fite_core.avatar.animate import animate, write_animation
 from fite_core.avatar.artefact import load_avatar
-from fite_core.avatar.baselines import lbs_frames
-from fite_core.avatar.train import AvatarTrainConfig, train_avatar
+from fite_core.avatar.config import AvatarTrainConfig
+from fite_core.avatar.train import train_avatar
 from fite_core.data import builtin_motion, load_points_ply
 from fite_core.errors import CancelledError, IncompatibleArtefactError, InvalidInputError, ShapeError
+from fite_core.eval.baselines import lbs_frames
 from fite_core.progress import Progress
 from fite_core.template.artefact import Template
 from fite_core.train import load_checkpoint

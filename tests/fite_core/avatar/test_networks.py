@@ -6,8 +6,9 @@ import torch
 from fite_core.avatar.config import AvatarNetConfig, UNetConfig, levels_for_resolution
 from fite_core.avatar.decoder import GeometricFeatures, ShapeDecoder, TemplateCorrector
 from fite_core.avatar.features import sample_features, sample_features_reference
-from fite_core.avatar.unet import PoseEncoder, UNet, count_parameters
+from fite_core.avatar.unet import PoseEncoder, UNet
 from fite_core.errors import InvalidInputError, ShapeError
+from fite_core.train import count_parameters
 from tests.fite_core.avatar.avatar_fixtures import TINY, single_thread
 
 

@@ -41,10 +41,14 @@ def test_eval_writes_table(tiny_avatar, stage2_data):
     md, js = prefix.with_suffix(".md"), prefix.with_suffix(".json")
     assert md.is_file() and js.is_file()
     lines = md.read_text().splitlines()
-    assert lines[0].split("|")[1:-1] == [" Method ", " tight "]
+    assert lines[0].split("|")[1:-1] == [" Method ", " tight ", " Training budget "]
     rows = {line.split("|")[1].strip(): line.split("|")[2].strip() for line in lines[2:]}
+    budgets = {line.split("|")[1].strip(): line.split("|")[3].strip() for line in lines[2:]}
     assert list(rows) == ["fite", "lbs"]
     assert all(cell != "n/a" for cell in rows.values())
+    assert budgets["fite"].startswith(f"{TRAIN_STEPS} steps x batch 2") and ", corrector" in budgets["fite"]
+    assert "600 points per outfit" in budgets["fite"] and "residual 0.01 m/unit" in budgets["fite"]
+    assert budgets["lbs"] == "no stage-two training: fite's templates posed by LBS"
     assert md.read_text() in res.stdout
     data = json.loads(js.read_text())
     assert data["methods"] == ["fite", "lbs"] and data["outfits"] == ["tight"]
@@ -52,6 +56,7 @@ def test_eval_writes_table(tiny_avatar, stage2_data):
         cell = data["results"][method]["tight"]
         assert cell["num_frames"] == 1 and cell["chamfer"] > 0 and 0 <= cell["cosine"] <= 1
     assert data["config"]["mode"] == "protocol"
+    assert data["budgets"] == budgets
 
 
 def test_eval_bad_inputs_write_nothing(tiny_avatar, stage2_data, tmp_path):
@@ -63,28 +68,45 @@ def test_eval_bad_inputs_write_nothing(tiny_avatar, stage2_data, tmp_path):
     assert res.exit_code == 2
     assert "no outfit 'coat'" in _text(res) and "tight, skirt" in _text(res)
     tight = str(stage2_data.dirs[0])
-    res = runner.invoke(app, ["eval", str(avatar), tight, "--methods", "body", "--out", str(prefix)])
-    assert res.exit_code == 2 and "needs --body-baseline" in _text(res)
-    res = runner.invoke(app, ["eval", str(avatar), tight, "--methods", "fite,pop", "--out", str(prefix)])
-    assert res.exit_code == 2 and "unknown methods ['pop']" in _text(res)
+    res = runner.invoke(app, ["eval", str(avatar), tight, "--methods", "pop", "--out", str(prefix)])
+    assert res.exit_code == 2 and "needs --pop-baseline" in _text(res)
+    res = runner.invoke(app, ["eval", str(avatar), tight, "--methods", "fite,body", "--out", str(prefix)])
+    assert res.exit_code == 2 and "unknown methods ['body']" in _text(res) and "fite, lbs, pop" in _text(res)
     assert not (tmp_path / "bad").exists()
 
 
-def test_evaluate_avatar_body_method(tiny_avatar, stage2_data):
-    """The library path of `body` (the tiny avatar stands in for a body-baseline avatar) and its checks."""
+def test_evaluate_avatar_pop_method(tiny_avatar, stage2_data, tmp_path):
+    """The library path and the CLI of `pop` (a pop avatar trained 1 step) and their checks."""
     from fite_core.avatar.artefact import load_avatar
     from fite_core.errors import InvalidInputError
+    from fite_core.eval.baselines import train_pop_baseline
     from fite_core.eval.run import evaluate_avatar, load_test_set
 
+    d = stage2_data
     model = load_avatar(tiny_avatar[1])
-    tests = [load_test_set(d, max_frames=1) for d in stage2_data.dirs]
     with single_thread():
-        table = evaluate_avatar(model, tests, ("lbs", "body"), body_avatar=model, config="points")
-    assert table.methods == ("lbs", "body") and table.outfits == ("tight", "skirt")
-    assert table.cell("body", "skirt") is not None
-    with pytest.raises(InvalidInputError, match="needs the body-baseline avatar"):
-        evaluate_avatar(model, tests, ("body",))
+        pop = train_pop_baseline(d.scans, with_steps(TINY_TRAIN, 1), d.body, 600).avatar
+    tests = [load_test_set(x, max_frames=1) for x in d.dirs]
+    with single_thread():
+        table = evaluate_avatar(model, tests, ("lbs", "pop"), pop_avatar=pop, config="points")
+    assert table.methods == ("lbs", "pop") and table.outfits == ("tight", "skirt")
+    assert table.cell("pop", "skirt") is not None
+    assert table.budgets is not None and "no corrector" in table.budgets["pop"]
+    assert "residual 0.02 m/unit" in table.budgets["pop"]
+    with pytest.raises(InvalidInputError, match="needs the pop-baseline avatar"):
+        evaluate_avatar(model, tests, ("pop",))
+    with pytest.raises(InvalidInputError, match="not trained as the pop baseline"):
+        evaluate_avatar(model, tests, ("pop",), pop_avatar=model)
     with pytest.raises(InvalidInputError, match="unknown methods"):
-        evaluate_avatar(model, tests, ("fite", "pop"))
+        evaluate_avatar(model, tests, ("fite", "body"))
+    prefix = tmp_path / "t"
+    args = ["eval", str(tiny_avatar[1]), str(d.dirs[0]), "--pop-baseline", str(pop.save(tmp_path / "pop.pt"))]
+    with single_thread():
+        res = runner.invoke(
+            app, [*args, "--preset", "points", "--max-frames", "1", "--out", str(prefix), "--no-progress"]
+        )
+    assert res.exit_code == 0, res.output
+    rows = [line.split("|")[1].strip() for line in prefix.with_suffix(".md").read_text().splitlines()[2:]]
+    assert rows == ["fite", "lbs", "pop"]
     with pytest.raises(InvalidInputError, match="max_frames"):
         load_test_set(stage2_data.dirs[0], max_frames=0)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import igl
 import numpy as np
 import pytest
@@ -89,7 +91,7 @@ def test_face_gradient_matches_libigl(mesh):
 
 def test_vertex_gradients_tangential_and_exact_for_linear_function(mesh):
     lin = mesh.vertices @ np.array([0.3, -1.0, 2.0])
-    fake = type(mesh)(mesh.vertices, mesh.faces, np.stack([lin, -lin], 1), ("a", "b"))
+    fake = replace(mesh, weights=np.stack([lin, -lin], 1))  # two "joints" with linear weights
     g = vertex_weight_gradients(fake)
     area, normal = face_areas_normals(mesh.vertices, mesh.faces)
     vn = np.zeros_like(mesh.vertices)

@@ -6,7 +6,8 @@ import torch
 
 from fite_core.errors import ShapeError
 from fite_core.template.config import CPU_NETWORK, NetworkConfig
-from fite_core.template.network import OccupancyNetwork, count_parameters, fibonacci_sphere
+from fite_core.template.network import OccupancyNetwork, fibonacci_sphere
+from fite_core.train import count_parameters
 
 PAPER_PARAMETERS = 466_000  # FITE_NOTES.md: "about 466k parameters"
 

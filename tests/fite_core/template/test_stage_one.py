@@ -14,9 +14,10 @@ from typer.testing import CliRunner
 from fite_core.data.scan import load_scan, save_scan
 from fite_core.errors import IncompatibleArtefactError, InvalidInputError
 from fite_core.template.artefact import load_template
+from fite_core.template.config import StageOneConfig
 from fite_core.template.inputs import load_outfit_scans
 from fite_core.template.quality import volumetric_iou
-from fite_core.template.train import StageOneConfig, train_template
+from fite_core.template.train import train_template
 from tests.fite_core.template import stage_one_fixtures as fx
 
 

@@ -13,18 +13,13 @@ import torch
 import trimesh
 
 from fite_core.avatar.animate import animate
-from fite_core.avatar.train import AvatarTrainConfig, train_avatar
-from fite_core.avatar.train import load_outfit_scans as load_avatar_scans
+from fite_core.avatar.config import AvatarTrainConfig
+from fite_core.avatar.train import train_avatar
 from fite_core.errors import InvalidInputError
 from fite_core.progress import Progress
+from fite_core.template.config import STAGE_ONE_PRESETS, StageOneConfig, TemplateTrainConfig
 from fite_core.template.inputs import load_outfit_scans
-from fite_core.template.train import (
-    STAGE_ONE_PRESETS,
-    StageOneConfig,
-    TemplateTask,
-    TemplateTrainConfig,
-    train_template,
-)
+from fite_core.template.train import TemplateTask, train_template
 from fite_core.train import checkpoint_step
 from fite_core.train.loop import check_plain
 from tests.fite_core.template import stage_one_fixtures as fx
@@ -114,7 +109,7 @@ def test_tiny_presets_end_to_end_with_a_kill_and_resume_in_each_stage(data, tmp_
     check_plain(TemplateTask(scans, body, field, cfg).extra_state())
 
     acfg = AvatarTrainConfig.preset("tiny")
-    outfits = [load_avatar_scans(data / "skirt")]
+    outfits = [scans]
     ackpt = tmp_path / "avatar.ckpt"
     with pytest.raises(Killed):
         train_avatar(outfits, [template], acfg, body, kill_at("avatar.train", 12), checkpoint_path=ackpt)

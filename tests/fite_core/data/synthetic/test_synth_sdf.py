@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from fite_core.data.synthetic.canonical_body import pose_canonical
+from fite_core.data.synthetic.canonical_body import synthetic_canonical
 from fite_core.data.synthetic.sdf import (
     EllipseLoft,
     Grid,
@@ -33,7 +33,7 @@ def test_grid_covers_box_with_padding():
 
 def test_body_sdf_fast_matches_reference():
     body = standin()
-    canon = pose_canonical(body, 15.0)
+    canon = synthetic_canonical(body, 15.0)
     g = Grid.around(canon.vertices.min(0), canon.vertices.max(0), resolution=40)
     pts = g.points()
     band, near_band = 0.06, 0.03

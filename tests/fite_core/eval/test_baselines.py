@@ -1,0 +1,122 @@
+# ruff: noqa: F811 (pytest fixtures imported from avatar_stage2_fixtures)
+"""The `pop` and `lbs` baselines: POP's settings, FITE's budget, the LBS maths against a direct evaluation,
+and `fite avatar train --baseline pop`."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from fite_core.avatar.animate import animate
+from fite_core.avatar.config import AvatarTrainConfig
+from fite_core.body.canonical import canonical_pose
+from fite_core.body.lbs import relative_transforms
+from fite_core.cli.main import app
+from fite_core.data import builtin_motion
+from fite_core.errors import InvalidInputError
+from fite_core.eval.baselines import (
+    POP_RESIDUAL_SCALE,
+    animate_lbs,
+    check_trained_baseline,
+    pop_config,
+    pop_points_for_preset,
+    pop_template,
+    train_pop_baseline,
+    training_budget,
+)
+from fite_core.template.config import STAGE_ONE_PRESETS
+from tests.fite_core.avatar.avatar_fixtures import single_thread
+from tests.fite_core.avatar.avatar_stage2_fixtures import (  # noqa: F401 (fixtures)
+    TINY_TRAIN,
+    stage2_data,
+    trained,
+    with_steps,
+)
+
+POP_POINTS = 500
+runner = CliRunner()
+
+
+def test_pop_template_is_the_canonical_body(stage2_data):
+    body = stage2_data.body
+    t = pop_template(body, POP_POINTS)
+    assert t.points.shape == (POP_POINTS, 3) and t.point_weights.shape == (POP_POINTS, body.num_joints)
+    assert np.allclose(t.point_weights.sum(1), 1.0, atol=1e-6)
+    assert np.array_equal(t.vertex_weights, body.weights)
+    assert t.body_fingerprint == body.fingerprint() and t.meta["baseline"] == "pop"
+    with pytest.raises(InvalidInputError, match="num_points"):
+        pop_template(body, 0)
+
+
+def test_pop_settings_are_pops_and_the_budget_is_fites():
+    fite = AvatarTrainConfig.preset("cpu")
+    pop = pop_config(fite)
+    assert pop.net.residual_scale == POP_RESIDUAL_SCALE == 0.02 and fite.net.residual_scale == 0.01
+    assert not pop.net.use_corrector and fite.net.use_corrector
+    budget = ("steps", "batch_size", "lr_net", "lr_geom", "points_per_step", "gt_points_per_step", "loss", "render")
+    assert all(getattr(pop, k) == getattr(fite, k) for k in budget)
+    assert pop.net.unet == fite.net.unet and pop.net.decoder == fite.net.decoder
+    # as many points as the same preset's FITE template
+    assert pop_points_for_preset("cpu") == STAGE_ONE_PRESETS["cpu"].extraction.num_points == 6000
+    assert pop_points_for_preset("paper") == 50_000
+    assert check_trained_baseline("pop") == "pop"
+    with pytest.raises(InvalidInputError, match="unknown baseline 'body'"):
+        check_trained_baseline("body")
+
+
+def test_pop_baseline_trains_without_a_corrector_and_animates(stage2_data):
+    d = stage2_data
+    dance = builtin_motion("dance")
+    with single_thread():
+        result = train_pop_baseline(d.scans, with_steps(TINY_TRAIN, 2), d.body, [POP_POINTS, 400])
+        frames = animate(result.avatar, "skirt", dance.poses[:2], dance.transl[:2])
+    avatar = result.avatar
+    assert avatar.summary["baseline"] == "pop" and avatar.summary["template_points"] == {"tight": 500, "skirt": 400}
+    assert not any(k.startswith("corrector.") for k in avatar.state)
+    assert avatar.net_config.residual_scale == 0.02 and not avatar.net_config.use_corrector
+    assert result.train.history[-1]["correction"] == 0.0
+    assert frames.points.shape == (2, 400, 3) and np.isfinite(frames.points).all()
+    text = training_budget(avatar)
+    assert "2 steps x batch 2" in text and "no corrector" in text and "400/500 points per outfit" in text
+    with pytest.raises(InvalidInputError, match="one point count per outfit"):
+        train_pop_baseline(d.scans, with_steps(TINY_TRAIN, 1), d.body, [POP_POINTS])
+
+
+def test_lbs_baseline_matches_direct_lbs(stage2_data, trained):
+    d = stage2_data
+    dance = builtin_motion("dance")
+    frames = animate_lbs(trained.avatar, "tight", dance.poses[:3], dance.transl[:3], batch_size=2)
+    entry = trained.avatar.outfit("tight")
+    assert frames.points.shape == (3, entry.num_points, 3)
+    assert np.allclose(np.linalg.norm(frames.normals, axis=-1), 1.0, atol=1e-5)
+    # direct: body transforms of the pose relative to the canonical pose, blended per point
+    poses = torch.as_tensor(np.concatenate([canonical_pose()[None], dance.poses[:3]]), dtype=torch.float64)
+    a = d.body.pose(poses, use_pose_blendshapes=False, dtype=torch.float64).transforms
+    rel = relative_transforms(a[:1].expand(3, -1, -1, -1), a[1:]).numpy()
+    blended = np.einsum("nj,bjrc->bnrc", entry.point_weights.astype(np.float64), rel)
+    want = np.einsum("bnrc,nc->bnr", blended[..., :3, :3], entry.points) + blended[..., :3, 3] + dance.transl[:3, None]
+    assert np.abs(frames.points - want).max() < 1e-4
+
+
+def test_cli_trains_pop_with_the_templates_point_counts(stage2_data, tmp_path):
+    d = stage2_data
+    dirs = [str(x) for x in d.dirs]
+    tpls = []
+    for x, t in zip(d.dirs, d.templates, strict=True):
+        tpls += ["--templates", str(t.save(tmp_path / f"{x.name}.npz"))]
+    out = tmp_path / "pop.pt"
+    args = ["avatar", "train", *dirs, *tpls, "--baseline", "pop", "--preset", "tiny", "--steps", "1", "--json"]
+    res = runner.invoke(app, [*args, "--out", str(out), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["baseline"] == "pop"
+    from fite_core.avatar.artefact import load_avatar
+
+    pop = load_avatar(out)
+    assert [pop.outfit(n).num_points for n in ("tight", "skirt")] == [t.points.shape[0] for t in d.templates]
+    res = runner.invoke(app, ["avatar", "train", *dirs, "--baseline", "body", "--out", str(tmp_path / "b.pt")])
+    assert res.exit_code == 2 and "unknown baseline 'body'" in res.output and "pop" in res.output
+    res = runner.invoke(app, ["avatar", "train", *dirs, "--points", "10", "--out", str(tmp_path / "b.pt")])
+    assert res.exit_code == 2 and "--points goes with --baseline pop" in " ".join(res.output.split())
+    assert not (tmp_path / "b.pt").exists()
