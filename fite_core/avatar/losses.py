@@ -1,14 +1,22 @@
 """Stage two's losses (paper Eq. 10-13) with the weights of :class:`~fite_core.avatar.config.LossConfig`.
 
-Terms (means over points; B poses averaged too):
+Terms, averaged as the reference (and POP) average them: the two Chamfer terms are means over
+points of a per-point squared distance; the normal, residual, correction and feature terms are
+means over *every element* (points x 3 components, or points x C_geom), not sums over x, y, z
+(a sum would weigh them 3x more than the paper's weights mean). B poses are averaged too.
 
-- ``point_to_plane``: pred -> GT, ``((q_k - x_nn(k)) · n_nn(k))²`` with x_nn the nearest GT point
-  of q_k and n_nn its normal (metres²);
-- ``point_to_point``: GT -> pred, ``|x_i - q_nn(i)|²`` with q_nn the nearest predicted point (metres²);
-- ``normal``: ``Σ_xyz |n_k - n_nn(k)|`` (L1 over the 3 components) to the nearest GT point's normal;
-- ``residual``: ``|r_k|²`` of the posed, scaled residuals (metres²);
-- ``correction``: ``|c_k|²`` of the template corrections (metres²);
+- ``point_to_plane``: pred -> GT, mean over points of ``((q_k - x_nn(k)) · n_nn(k))²`` with x_nn
+  the nearest GT point of q_k and n_nn its normal (metres²);
+- ``point_to_point``: GT -> pred, mean over points of ``|x_i - q_nn(i)|²`` with q_nn the nearest
+  predicted point (metres²);
+- ``normal``: mean over points and components of ``|n_k - n_nn(k)|`` (the reference's
+  ``F.l1_loss(..., reduction="mean")``) to the nearest GT point's normal;
+- ``residual``: mean over points and components of ``r_k²`` (posed, scaled residuals, metres²);
+- ``correction``: mean over points and components of ``c_k²`` (template corrections, metres²);
 - ``geom``: mean of ``g²`` over all entries of the geometric features used.
+
+The old averaging (sum over x, y, z) is exactly this one with the normal, residual and
+correction weights x 3; ``bench/bench_loss_averaging.py`` measures both on a small run.
 
 Nearest neighbours come from :mod:`fite_core.avatar.nearest` (indices without gradient, then a
 differentiable gather). :func:`chamfer_terms` is the data part; :func:`avatar_loss` adds the
@@ -96,7 +104,7 @@ def chamfer_terms(
     near_gt_n = gather_points(gt_normals, to_gt)
     p2plane = (((pred_points - near_gt) * near_gt_n).sum(-1) ** 2).mean()
     p2p = ((gt_points - gather_points(pred_points, to_pred)) ** 2).sum(-1).mean()
-    normal = (pred_normals - near_gt_n).abs().sum(-1).mean()
+    normal = (pred_normals - near_gt_n).abs().mean()
     return ChamferTerms(point_to_plane=p2plane, point_to_point=p2p, normal=normal)
 
 
@@ -112,8 +120,8 @@ def avatar_loss(
     """Weighted loss of one batch; ``normal_weight`` defaults to ``config.normal`` (pass
     ``config.normal_weight_at(epoch, num_epochs)`` to follow the schedule)."""
     data = chamfer_terms(output.points, output.normals, gt_points, gt_normals, method)
-    residual = (output.residuals**2).sum(-1).mean()
-    correction = (output.corrections**2).sum(-1).mean()
+    residual = (output.residuals**2).mean()
+    correction = (output.corrections**2).mean()
     geom_reg = (geom**2).mean()
     w_normal = config.normal if normal_weight is None else normal_weight
     total = (

@@ -1,5 +1,8 @@
+"""Stage two's losses: against a brute-force numpy computation, shifts with known answers, gradients."""
+
 from collections.abc import Iterator
 
+import numpy as np
 import pytest
 import torch
 
@@ -25,7 +28,8 @@ def test_shifted_copy_gives_the_squared_shift() -> None:
     assert terms.point_to_point.item() == pytest.approx(d * d, rel=1e-3)
     assert terms.normal.item() == pytest.approx(0.0, abs=1e-6)
     flipped = chamfer_terms(pred, -nrm[None], pts[None], nrm[None], method="kdtree")
-    assert flipped.normal.item() == pytest.approx(2.0 * nrm.abs().sum(-1).mean().item(), rel=1e-4)
+    # mean over every element (points x 3 components) of |-n - n| = 2 |n_c|, as the reference averages
+    assert flipped.normal.item() == pytest.approx(2.0 * nrm.abs().mean().item(), rel=1e-4)
 
 
 def test_chamfer_gradient_matches_finite_differences() -> None:
@@ -53,26 +57,73 @@ def test_chamfer_gradient_matches_finite_differences() -> None:
     assert p.grad.abs().max() > 1e-3
 
 
-def test_weighted_total_and_report() -> None:
-    pts, nrm = sphere_points(200)
-    b = 2
-    pred = (pts + 0.002).expand(b, -1, -1)
-    out = AvatarOutput(
-        points=pred,
-        normals=nrm.expand(b, -1, -1),
-        residuals=torch.full((b, 200, 3), 0.001),
-        corrections=torch.full((200, 3), 0.002),
-        lbs_points=pred,
-    )
-    geom = torch.full((200, 8), 0.1)
-    cfg = LossConfig()
-    terms = avatar_loss(out, geom, pts.expand(b, -1, -1), nrm.expand(b, -1, -1), cfg)
-    assert terms.residual == pytest.approx(3e-6)
-    assert terms.correction == pytest.approx(1.2e-5)
-    assert terms.geom == pytest.approx(0.01)
-    assert terms.normal_weight == 1.0
-    assert float(terms.total) == pytest.approx(total_from_terms(terms, cfg), rel=1e-5)
-    assert set(terms.as_dict()) >= {"total", "point_to_plane", "point_to_point", "normal", "residual"}
+def _brute_force_loss(
+    pred: np.ndarray,
+    pred_n: np.ndarray,
+    gt: np.ndarray,
+    gt_n: np.ndarray,
+    res: np.ndarray,
+    corr: np.ndarray,
+    geom: np.ndarray,
+    w: dict[str, float],
+) -> dict[str, float]:
+    """The reference's losses written out with plain loops (float64): nearest neighbours by scanning every
+    point, each term a mean over every element as in FITE's / POP's training code (F.l1_loss(mean),
+    torch.mean(r ** 2)); the Chamfer terms a mean over points of the squared (projected) distance."""
+    b, n, _ = pred.shape
+    m = gt.shape[1]
+    p2plane = p2p = normal = 0.0
+    for k in range(b):
+        for i in range(n):
+            j = min(range(m), key=lambda j: sum((pred[k, i, c] - gt[k, j, c]) ** 2 for c in range(3)))
+            p2plane += sum((pred[k, i, c] - gt[k, j, c]) * gt_n[k, j, c] for c in range(3)) ** 2
+            normal += sum(abs(pred_n[k, i, c] - gt_n[k, j, c]) for c in range(3))
+        for j in range(m):
+            i = min(range(n), key=lambda i: sum((pred[k, i, c] - gt[k, j, c]) ** 2 for c in range(3)))
+            p2p += sum((pred[k, i, c] - gt[k, j, c]) ** 2 for c in range(3))
+    terms = {
+        "point_to_plane": p2plane / (b * n),
+        "point_to_point": p2p / (b * m),
+        "normal": normal / (b * n * 3),
+        "residual": sum(float(x) ** 2 for x in res.reshape(-1)) / res.size,
+        "correction": sum(float(x) ** 2 for x in corr.reshape(-1)) / corr.size,
+        "geom": sum(float(x) ** 2 for x in geom.reshape(-1)) / geom.size,
+    }
+    terms["total"] = sum(w[k] * v for k, v in terms.items())
+    return terms
+
+
+def test_loss_matches_a_brute_force_computation() -> None:
+    g = torch.Generator().manual_seed(3)
+    b, n, m = 2, 23, 31
+    gt = torch.rand(b, m, 3, generator=g, dtype=torch.float64)
+    gt_n = torch.nn.functional.normalize(torch.randn(b, m, 3, generator=g, dtype=torch.float64), dim=-1)
+    pred = gt[:, :n] + 0.05 * torch.randn(b, n, 3, generator=g, dtype=torch.float64)
+    pred_n = torch.nn.functional.normalize(torch.randn(b, n, 3, generator=g, dtype=torch.float64), dim=-1)
+    res = 0.01 * torch.randn(b, n, 3, generator=g, dtype=torch.float64)
+    corr = 0.005 * torch.randn(n, 3, generator=g, dtype=torch.float64)
+    geom = 0.1 * torch.randn(n, 8, generator=g, dtype=torch.float64)
+    out = AvatarOutput(points=pred, normals=pred_n, residuals=res, corrections=corr, lbs_points=pred - res)
+    cfg = LossConfig(normal=0.7, residual=2e3, correction=4e2, geom=1.5)
+    w = {
+        "point_to_plane": cfg.point_to_plane,
+        "point_to_point": cfg.point_to_point,
+        "normal": cfg.normal,
+        "residual": cfg.residual,
+        "correction": cfg.correction,
+        "geom": cfg.geom,
+    }
+    want = _brute_force_loss(*(t.numpy() for t in (pred, pred_n, gt, gt_n, res, corr, geom)), w)
+    for method in ("cdist", "kdtree"):
+        terms = avatar_loss(out, geom, gt, gt_n, cfg, method=method)
+        got = terms.as_dict()
+        for key, value in want.items():
+            assert got[key] == pytest.approx(value, rel=1e-9), (method, key)
+        assert terms.normal_weight == 0.7
+        assert float(terms.total) == pytest.approx(total_from_terms(terms, cfg), rel=1e-9)
+    # the schedule's weight replaces config.normal
+    off = avatar_loss(out, geom, gt, gt_n, cfg, normal_weight=0.0)
+    assert float(off.total) == pytest.approx(want["total"] - 0.7 * want["normal"], rel=1e-9)
 
 
 def test_normal_schedule_follows_the_reference() -> None:
