@@ -210,3 +210,13 @@ def test_job_histograms_in_sql_match_the_reference(services: Services) -> None:
             # SQLite's julianday() keeps milliseconds: 1 ms per job at most
             assert got[key].total == pytest.approx(want[key].total, rel=1e-12, abs=1e-3 * want[key].count), key
     assert fast[0][("template", "succeeded")].count == 20
+
+
+def test_fite_serve_empties_the_multiprocess_folder(tmp_path: Path) -> None:
+    from api.serve import metrics_dir
+
+    folder = tmp_path / "metrics"
+    folder.mkdir()
+    (folder / "histogram_123.db").write_bytes(b"an earlier run's counts")
+    assert metrics_dir(folder) == folder and not any(folder.iterdir())
+    assert metrics_dir(tmp_path / "new" / "metrics").is_dir()
