@@ -160,15 +160,16 @@ async function animateDance() {
   const avatar = currentAvatar();
   const outfit = $("outfit").value;
   if (!avatar || !outfit) return;
-  $("animate-dance").disabled = true;
+  $("animate-dance").disabled = true; // until the job exists (no double click)
+  let job;
   try {
-    const job = await api.post(`/v1/avatars/${encodeURIComponent(avatar.id)}/animations`, { outfit, motion: "dance" });
-    showJob(job, "created");
-    state.wanted = job.target_id;
-    await loadAnimations();
+    job = await api.post(`/v1/avatars/${encodeURIComponent(avatar.id)}/animations`, { outfit, motion: "dance" });
   } finally {
-    $("animate-dance").disabled = false;
+    $("animate-dance").disabled = !currentAvatar()?.artefact_id;
   }
+  showJob(job, "created");
+  state.wanted = job.target_id;
+  await loadAnimations();
 }
 
 // ---- playback ---------------------------------------------------------------------------------
