@@ -8,8 +8,9 @@ Layout (one scene, one node, one mesh with one triangle primitive):
   the renderer renormalises); the target names (``frame_0000`` ...) are in the mesh's
   ``extras.targetNames``, where three.js and Blender read them;
 - one animation ``"frames"`` whose ``weights`` channel has a ``STEP`` sampler with a key per
-  frame at t = k / fps, weight 1 on target k and 0 elsewhere: playing it shows frame k during
-  [k / fps, (k + 1) / fps);
+  frame at t = k / fps, weight 1 on target k and 0 elsewhere, plus a last key at t = T / fps that
+  holds frame T - 1: playing it shows frame k during [k / fps, (k + 1) / fps), and the clip lasts
+  T / fps, so a looping player shows the last frame as long as the others;
 - ``asset.extras``: frames, vertices, faces, fps (and whatever the caller adds).
 
 Without the animation (a reader that ignores it, such as trimesh), the file is frame 0.
@@ -122,8 +123,9 @@ def glb_document(
     doc.nodes.append(gl.Node(name="avatar", mesh=0))
     doc.scenes.append(gl.Scene(nodes=[0]))
     doc.scene = 0
-    times = b.add(_f32(np.arange(t) / anim.fps), gl.FLOAT, gl.SCALAR, with_bounds=True)
-    weights = b.add(_f32(np.eye(t).reshape(-1)), gl.FLOAT, gl.SCALAR)
+    times = b.add(_f32(np.arange(t + 1) / anim.fps), gl.FLOAT, gl.SCALAR, with_bounds=True)
+    keys = np.concatenate([np.eye(t), np.eye(t)[-1:]])  # T + 1 keys: the last one holds frame T - 1
+    weights = b.add(_f32(keys.reshape(-1)), gl.FLOAT, gl.SCALAR)
     doc.animations.append(
         gl.Animation(
             name=ANIMATION_NAME,

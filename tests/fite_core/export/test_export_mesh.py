@@ -177,7 +177,8 @@ def test_dance_glb_reads_back_with_127_frames_of_the_same_vertex_count(avatar, d
     (anim,) = doc.animations
     sampler = anim.samplers[anim.channels[0].sampler]
     assert anim.channels[0].target.path == "weights" and sampler.interpolation == "STEP"
-    assert doc.accessors[sampler.input].count == 127 and doc.accessors[sampler.output].count == 127 * 127
+    assert doc.accessors[sampler.input].count == 128 and doc.accessors[sampler.output].count == 128 * 127
+    assert doc.accessors[sampler.input].max == [pytest.approx(127 / dance.fps)]  # the last frame lasts 1 / fps
     assert doc.meshes[0].extras["targetNames"][126] == "frame_0126"
     assert doc.asset.extras["fps"] == dance.fps
     scene = trimesh.load(str(result.path))
