@@ -232,11 +232,8 @@ class LossConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> LossConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise InvalidInputError(f"unknown loss config keys {unknown}", ", ".join(sorted(known)))
-        return cls(**d)
+        """Inverse of :meth:`to_dict`; unknown keys raise :class:`InvalidInputError`."""
+        return config_from_dict(cls, d, {}, "loss")
 
 
 # The cpu networks (128² maps, 6 levels), chosen by forward + backward time of 4 poses x 4 views on

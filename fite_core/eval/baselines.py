@@ -189,7 +189,7 @@ def training_budget(avatar: Avatar) -> str:
     ]
     seconds = s.get("seconds")
     if isinstance(seconds, int | float):
-        parts.append(f"{seconds / 60:.1f} min")
+        parts.append(f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s")
     stage_one = sorted(
         {
             str(avatar.outfit(n).meta["train_steps"])
