@@ -64,9 +64,11 @@ def _owned(session: Session, tenant: Tenant, kind: str, owner_kind: str, owner_i
     return list(session.scalars(stmt.order_by(Artefact.created_at.desc(), Artefact.id.desc())).all())
 
 
-def _pending_export(session: Session, tenant: Tenant, ani: Animation, fmt: str) -> Job | None:
+def _latest_export_job(
+    session: Session, tenant: Tenant, ani: Animation, fmt: str, states: tuple[str, ...]
+) -> Job | None:
     stmt = select(Job).where(
-        Job.tenant_id == tenant.id, Job.kind == JobKind.EXPORT.value, Job.target_id == ani.id, Job.state.in_(PENDING)
+        Job.tenant_id == tenant.id, Job.kind == JobKind.EXPORT.value, Job.target_id == ani.id, Job.state.in_(states)
     )
     return next(
         (j for j in session.scalars(stmt.order_by(Job.created_at.desc())).all() if j.params.get("format") == fmt), None
@@ -170,16 +172,18 @@ def download_export(
         a for a in _owned(session, tenant, EXPORT_KIND, "animation", ani.id) if (a.meta or {}).get("format") == format
     ]
     if not found:
-        pending = _pending_export(session, tenant, ani, format)
+        pending = _latest_export_job(session, tenant, ani, format, PENDING)
         if pending is not None:
             raise ApiError(
                 409,
                 f"the {format} export of animation {ani.id} is not ready: job {pending.id} is {pending.state}",
                 f"a retry once job {pending.id} succeeded (GET /v1/jobs/{pending.id})",
             )
+        failed = _latest_export_job(session, tenant, ani, format, (JobState.FAILED.value,))
+        why = f" (its last {format} export job {failed.id} failed: {failed.error_why})" if failed is not None else ""
         raise ApiError(
             404,
-            f"animation {ani.id} has no {format} export",
+            f"animation {ani.id} has no {format} export{why}",
             f'one made first: POST /v1/animations/{ani.id}/exports {{"format": "{format}"}}',
         )
     art = found[0]

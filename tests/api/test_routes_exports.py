@@ -167,6 +167,20 @@ def test_export_and_preview_refusals(client, services, subject, outfit, tmp_path
     assert_problem(client.get("/v1/avatars/ava_nobody/preview.png"), 404, "ava_nobody")
     with services.db.session() as s:
         assert s.query(Job).count() == 0
+    with services.db.transaction() as s:  # a failed export job: the 404 says why there is no file
+        tenant = s.get(Artefact, s.get(Avatar, avatar_id).artefact_id).tenant_id
+        s.add(
+            Job(
+                tenant_id=tenant,
+                kind="export",
+                target_id=done,
+                params={"format": "glb"},
+                state="failed",
+                error_why="screened Poisson gave no surface",
+            )
+        )
+    assert_problem(client.get(f"/v1/animations/{done}/exports/glb"), 404, "failed: screened Poisson gave no surface")
+    assert_problem(client.get(f"/v1/animations/{done}/exports/ply_mesh"), 404, "has no ply_mesh export")
 
 
 def test_another_tenants_exports_and_previews_answer_404(client, services, subject, outfit, tmp_path):
