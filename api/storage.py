@@ -193,7 +193,7 @@ class S3Store:
 
     Reads: :meth:`local_path` asks the bucket for the object's current version (one HEAD: a deleted
     object raises :class:`FileNotFoundError` at once, a replaced one is fetched again) and answers a
-    file in ``cache_dir/KEY/VERSION/NAME`` (the key's own file name, so suffixes stay), downloaded
+    file in ``cache_dir/objects/KEY/VERSION/NAME`` (the key's own file name: suffixes stay), downloaded
     into a temporary file, checked against the object's size and sha256, then renamed into place
     (processes sharing ``cache_dir`` see a whole file or none). The cache holds at most about
     ``cache_bytes``: beyond that the least recently used files go, except those used in the last

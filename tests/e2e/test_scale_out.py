@@ -116,6 +116,8 @@ def test_two_train_workers_share_only_redis_postgres_and_s3(
     engine.dispose()
     assert {ran[t["id"]] for t in templates} == {"train-a", "train-b"}, ran
     assert ran[avatar_job["id"]] in ("train-a", "train-b") and ran[anim_job["id"]] == "animate", ran
+    for job_id in (*jobs, avatar_job["id"], anim_job["id"]):  # each worker's log lines name the job
+        assert f"[job {job_id}] worker.runner: job {job_id} succeeded" in stack.tail(ran[job_id], 100000)
 
     # shared nothing on disk: the API and each worker hold only their own cache of the S3 objects
     assert not (stack.data_dir / "artefacts").exists() and not any(
