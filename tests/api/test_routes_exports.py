@@ -201,3 +201,27 @@ def test_another_tenants_exports_and_previews_answer_404(client, services, subje
     ]:
         assert_problem(client.request(method, url, json=body, headers=other), 404, "no ")
     assert client.get(f"/v1/animations/{done}/exports").status_code == 200  # the owner still sees it
+
+
+@SQLITE_ONLY
+def test_an_animation_deleted_during_its_export_leaves_no_export_behind(
+    client, services, redis_url, dance_animation, monkeypatch
+):
+    import fite_core.export
+    from api.db.models import Animation
+
+    real = fite_core.export.export_motion
+
+    def export_then_delete(*args, **kwargs):
+        result = real(*args, **kwargs)
+        with services.db.transaction() as s:
+            s.delete(s.get(Animation, dance_animation))
+        return result
+
+    monkeypatch.setattr(fite_core.export, "export_motion", export_then_delete)
+    r = client.post(f"/v1/animations/{dance_animation}/exports", json={"format": "ply_mesh"})
+    job = run_queued(services, redis_url, r.json()["id"], run_export)
+    assert job["state"] == "failed" and "deleted while it was exported" in job["error"]
+    with services.db.session() as s:
+        assert s.query(Artefact).filter(Artefact.kind == "export").count() == 0
+    assert not list(services.store.list(f"animations/{dance_animation}/exports"))

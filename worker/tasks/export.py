@@ -76,10 +76,12 @@ def run_export(ctx: JobContext) -> dict[str, Any]:
         meta=meta,
     )
     with ctx.services.db.transaction() as s:
-        if s.get(Animation, ani.id) is None:  # deleted while the export ran: leave nothing behind
+        gone = s.get(Animation, ani.id) is None
+        if gone:  # deleted while the export ran: leave nothing behind (committed before the error)
             s.delete(s.get(Artefact, stored.id))
-            ctx.services.store.delete(key)
-            raise InputMissingError(f"animation {ani.id} was deleted while it was exported")
+    if gone:
+        ctx.services.store.delete(key)
+        raise InputMissingError(f"animation {ani.id} was deleted while it was exported")
     return {"artefact_id": stored.id, "size": stored.size, **meta}
 
 
