@@ -296,3 +296,16 @@ def test_posmap_cache_is_shared_between_points_and_mesh(avatar, dance):
     rendered = cache.stats.rendered
     mesh = animate_mesh(avatar, OUTFIT, dance.poses[:3], dance.transl[:3], cache=cache)
     assert mesh.num_frames == 3 and cache.stats.rendered == rendered  # the same position maps: no new render
+
+
+def test_pyrender_previews_and_the_float_osmesa_renderer_share_a_process(avatar, dance):
+    """A worker renders position maps (fite_core's OSMesa context) and previews (pyrender's) in turn."""
+    osmesa = replace(avatar, render_config=replace(avatar.render_config, backend="osmesa"))
+    reference = replace(avatar, render_config=replace(avatar.render_config, backend="reference"))
+    before = animate(osmesa, OUTFIT, dance.poses[:2], dance.transl[:2])
+    first = render_points(before.points[0], before.normals[0], PreviewConfig(width=64, height=64))
+    after = animate(osmesa, OUTFIT, dance.poses[2:4], dance.transl[2:4])
+    want = animate(reference, OUTFIT, dance.poses[2:4], dance.transl[2:4])
+    np.testing.assert_allclose(after.points, want.points, atol=1e-5)
+    second = render_points(before.points[0], before.normals[0], PreviewConfig(width=64, height=64))
+    np.testing.assert_array_equal(first, second)
