@@ -13,6 +13,7 @@ These routes are not API operations: they are left out of the OpenAPI schema.
 
 from __future__ import annotations
 
+import gzip
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,8 +81,12 @@ def current_build(dist: Path | None = None) -> Build:
     try:
         files = {name: (dist / name).read_bytes() for name in ASSETS}
     except FileNotFoundError:
-        raise ApiError(503, NOT_BUILT, f"a viewer bundle in {dist} (make viewer)") from None
-    gzipped = {name: (dist / f"{name}.gz").read_bytes() for name in ASSETS if (dist / f"{name}.gz").is_file()}
+        raise ApiError(503, NOT_BUILT, "a server whose viewer bundle was built (make viewer)") from None
+    gzipped = {}
+    for name in ASSETS:
+        gz = dist / f"{name}.gz"
+        if gz.is_file() and gzip.decompress(gz.read_bytes()) == files[name]:  # a stale .gz is not sent
+            gzipped[name] = gz.read_bytes()
     digest = hashlib.sha256()
     for name in sorted(files):
         digest.update(name.encode() + b"\0" + files[name])

@@ -106,6 +106,17 @@ def test_viewer_page_and_assets(client: TestClient) -> None:
     assert not [p for p in client.get("/openapi.json").json()["paths"] if p.startswith("/viewer")]
 
 
+def test_viewer_stale_gzip_is_not_sent(client: TestClient, monkeypatch, tmp_path: Path) -> None:
+    bundle = require_bundle()
+    dist = tmp_path / "dist"
+    shutil.copytree(bundle.parent, dist)
+    (dist / "viewer.js.gz").write_bytes(gzip.compress(b"an older build"))
+    monkeypatch.setattr(viewer_routes, "DIST_DIR", dist)
+    r = client.get("/viewer/assets/viewer.js", headers={"Accept-Encoding": "gzip"})
+    assert r.status_code == 200 and "content-encoding" not in r.headers
+    assert r.content == bundle.read_bytes()
+
+
 # ------------------------------------------------------------------------------- the JavaScript readers
 NODE_DECODE = """
 import { readFileSync } from "node:fs";
@@ -319,13 +330,15 @@ def test_viewer_plays_the_dance_of_a_trained_avatar(stack_factory, synth_root, d
     # keys mode: the page asks for a key before it calls /v1, then sends it on every request
     assert page.data("auth") == "keys" and page.data("state") == "needs-key"
     page.page.fill("#api-key", key)
-    page.page.press("#api-key", "Tab")
+    page.page.press("#api-key", "Enter")
     page.select("#subject", subject["id"])
     page.select("#avatar", avatar["id"])
     page.select("#outfit", "skirt")
     page.select("#animation", first_job["target_id"])
     page.page.wait_for_selector("#job[data-state='queued']", timeout=60_000)
     assert "queued" in page.page.text_content("#job-title")
+    out = artefact_dir()
+    page.page.screenshot(path=str(out / "viewer_page_queued.png"))
     assert page.data("state") == "computing" and page.data("playing") == "false"
 
     stack.start_worker("animate")
@@ -351,7 +364,7 @@ def test_viewer_plays_the_dance_of_a_trained_avatar(stack_factory, synth_root, d
     }
     assert s1["framesShown"] > s0["framesShown"]
 
-    out = artefact_dir()
+    page.page.screenshot(path=str(out / "viewer_page_playing.png"))
     page.show_frame(64)
     png = page.canvas_png()
     (out / "viewer_dance.png").write_bytes(png)

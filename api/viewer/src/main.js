@@ -41,7 +41,7 @@ const stats = {
 window.fiteViewer = { state, stats };
 
 function short(id) {
-  return id ? id.slice(0, 8) : "";
+  return id ? id.slice(0, 12) : ""; // the kind prefix and 8 hex digits
 }
 
 function setStatus(text) {
@@ -142,6 +142,7 @@ async function waitForAnimation(animation, generation) {
   state.job = controller;
   $("job").dataset.events = "0";
   root.dataset.state = "computing";
+  $("loaded-label").textContent = "frames not computed yet: following the job";
   const job = await api.followJob(animation.job_id, (j, event) => showJob(j, event), controller.signal);
   if (generation !== state.generation) return;
   if (job.state !== "succeeded") {
@@ -314,6 +315,10 @@ $("api-key").addEventListener(
     return loadSubjects();
   }),
 );
+$("key-form").addEventListener("submit", (e) => {
+  e.preventDefault();
+  $("api-key").blur(); // Enter: the change event applies the key
+});
 $("subject").addEventListener("change", run(loadAvatars));
 $("avatar").addEventListener("change", run(loadOutfits));
 $("outfit").addEventListener("change", run(loadAnimations));
