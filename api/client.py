@@ -2,7 +2,7 @@
 
 Example::
 
-    with FiteClient("http://127.0.0.1:8000") as c:
+    with FiteClient("http://127.0.0.1:8000", api_key=os.environ.get("FITE_API_KEY")) as c:
         subject = c.create_subject("alice")
         outfit = c.create_outfit(subject["id"], "skirt")
         for path in sorted(Path("data/skirt/train").glob("*.npz")):
@@ -42,8 +42,18 @@ class JobFailed(Exception):
 
 
 class FiteClient:
-    def __init__(self, base_url: str, timeout: float = 60.0, transport: httpx.BaseTransport | None = None) -> None:
-        self.http = httpx.Client(base_url=base_url, timeout=timeout, transport=transport)
+    """The service's API over HTTP. ``api_key``: a tenant's key (``fite keys create --tenant T``), sent as
+    ``Authorization: Bearer <key>`` on every request; none for a server in open mode (``fite serve``)."""
+
+    def __init__(
+        self,
+        base_url: str,
+        timeout: float = 60.0,
+        transport: httpx.BaseTransport | None = None,
+        api_key: str | None = None,
+    ) -> None:
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.http = httpx.Client(base_url=base_url, timeout=timeout, transport=transport, headers=headers)
 
     def __enter__(self) -> FiteClient:
         return self
@@ -227,6 +237,26 @@ class FiteClient:
 
     def download_archive(self, animation_id: str, path: str | Path) -> Path:
         return self._download(f"/v1/animations/{animation_id}/archive", path)
+
+    def start_export(
+        self, animation_id: str, format: str = "glb", normals: bool = True, webhook_url: str | None = None
+    ) -> JobDict:
+        """An export job of a computed animation: ``glb``, ``ply_mesh`` or ``poisson_ply``."""
+        body = self._job_body(webhook_url, format=format, normals=normals)
+        return self._json("POST", f"/v1/animations/{animation_id}/exports", json=body)
+
+    def exports(self, animation_id: str) -> list[dict[str, Any]]:
+        return self._json("GET", f"/v1/animations/{animation_id}/exports")
+
+    def download_export(self, animation_id: str, format: str, path: str | Path) -> Path:
+        """The newest ``format`` export of the animation (.glb, or a zip of PLY meshes)."""
+        return self._download(f"/v1/animations/{animation_id}/exports/{format}", path)
+
+    def preview(self, kind: str, ident: str) -> bytes:
+        """The PNG preview of an avatar (``kind="avatar"``) or an animation (``kind="animation"``)."""
+        if kind not in ("avatar", "animation"):
+            raise ValueError(f"preview kind {kind!r}; accepted: avatar | animation")
+        return self._check(self.http.get(f"/v1/{kind}s/{ident}/preview.png")).content
 
     def pose(
         self,
