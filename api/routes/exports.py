@@ -26,7 +26,6 @@ IdempotencyKey = Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER, descript
 EXPORT_KIND = "export"
 PREVIEW_KIND = "preview"
 PNG = "image/png"
-FORMATS = ("glb", "ply_mesh", "poisson_ply")
 PENDING = (JobState.QUEUED.value, JobState.RUNNING.value)
 PNG_RESPONSES = {
     200: {"content": {PNG: {}}, "description": "the PNG picture"},
@@ -71,7 +70,12 @@ def _latest_export_job(
         Job.tenant_id == tenant.id, Job.kind == JobKind.EXPORT.value, Job.target_id == ani.id, Job.state.in_(states)
     )
     return next(
-        (j for j in session.scalars(stmt.order_by(Job.created_at.desc())).all() if j.params.get("format") == fmt), None
+        (
+            j
+            for j in session.scalars(stmt.order_by(Job.created_at.desc())).all()
+            if (j.params or {}).get("format") == fmt
+        ),
+        None,
     )
 
 
