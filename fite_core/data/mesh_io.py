@@ -22,7 +22,7 @@ from jaxtyping import Float, Int
 
 from fite_core.atomic import atomic_open
 from fite_core.data.validate import MeshCheckConfig, check_normals, check_vectors, validate_mesh
-from fite_core.errors import InvalidInputError, ShapeError
+from fite_core.errors import InvalidInputError, ResourceLimitError, ShapeError
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +116,87 @@ def _parse_with_trimesh(data: bytes, file_type: str, source: str) -> tuple[np.nd
     return vertices, faces.reshape(-1, 3) if faces.size else np.zeros((0, 3), dtype=np.int64)
 
 
+PLY_HEADER_MAX_BYTES = 64 * 1024
+_PLY_LIST_MIN_ITEMS = 3  # a face lists at least three vertices
+
+
+def _ply_declared(data: bytes, source: str) -> tuple[str, dict[str, int], int, int]:
+    """Format, element counts, the least body size the header implies, and where the body starts."""
+    end = data.find(b"end_header", 0, PLY_HEADER_MAX_BYTES)
+    if not data.startswith(b"ply") or end < 0:
+        raise InvalidInputError(
+            f"cannot be parsed as PLY (no 'ply' magic, or no 'end_header' in its first {PLY_HEADER_MAX_BYTES} bytes)",
+            MESH_ACCEPTED,
+            source,
+        )
+    newline = data.find(b"\n", end)
+    body_start = len(data) if newline < 0 else newline + 1
+    fmt, counts, row_bytes, element = "", {}, {}, None
+    line = ""
+    try:
+        for line in data[:end].decode("ascii", errors="replace").splitlines()[1:]:
+            words = line.split()
+            if not words or words[0] in ("comment", "obj_info"):
+                continue
+            if words[0] == "format":
+                fmt = words[1]
+            elif words[0] == "element":
+                element = words[1]
+                counts[element] = int(words[2])
+                row_bytes[element] = 0
+                if counts[element] < 0:
+                    raise ValueError(line)
+            elif words[0] == "property" and element is not None:
+                if words[1] == "list":  # count type, item type, name
+                    size = (
+                        np.dtype(_PLY_TYPES[words[2]]).itemsize
+                        + _PLY_LIST_MIN_ITEMS * np.dtype(_PLY_TYPES[words[3]]).itemsize
+                    )
+                else:
+                    size = np.dtype(_PLY_TYPES[words[1]]).itemsize
+                row_bytes[element] += size
+    except (ValueError, IndexError, KeyError):
+        raise InvalidInputError(f"malformed PLY header line {line.strip()!r}", MESH_ACCEPTED, source) from None
+    least = sum(counts[e] * row_bytes[e] for e in counts) if fmt.startswith("binary") else sum(counts.values())
+    return fmt, counts, least, body_start
+
+
+def check_declared_size(data: bytes, file_type: str, max_faces: int, source: str, file_size: int | None = None) -> None:
+    """Refuse a mesh file by what it declares, before it is parsed: more than ``max_faces`` faces (or
+    vertices), or a PLY body shorter than its header's counts need (a truncated file). A PLY header
+    declaring ten million faces costs a few bytes to send and would cost gigabytes to parse.
+
+    ``data`` may be the file's first bytes only (a PLY's header), with ``file_size`` its whole size.
+    """
+    complete = file_size is None or file_size == len(data)
+    if file_type == "ply":
+        fmt, counts, least, body_start = _ply_declared(data, source)
+        faces, vertices = counts.get("face", 0), counts.get("vertex", 0)
+        if fmt.startswith("binary"):
+            short = (len(data) if file_size is None else file_size) - body_start < least
+        else:  # ASCII: one line per vertex and per face at least (counted when the whole file is there)
+            short = complete and data.count(b"\n", body_start) + (0 if data.endswith(b"\n") else 1) < least
+    elif file_type == "obj":
+        faces = data.count(b"\nf ") + data.startswith(b"f ")
+        vertices = data.count(b"\nv ") + data.startswith(b"v ")
+        short, least = False, 0
+    else:
+        return
+    if faces > max_faces or vertices > max_faces:
+        raise ResourceLimitError(
+            f"the mesh declares {faces} faces and {vertices} vertices",
+            f"at most {max_faces} faces and as many vertices (decimate it first)",
+            source,
+        )
+    if short:
+        raise InvalidInputError(
+            f"cannot be parsed as PLY: truncated, its header declares {vertices} vertices and {faces} faces, "
+            f"which need at least {least} {'bytes' if fmt.startswith('binary') else 'lines'}; the file ends before",
+            MESH_ACCEPTED,
+            source,
+        )
+
+
 def mesh_file_type(path: str | Path) -> str:
     """``"ply"`` or ``"obj"`` from the suffix; raises for other suffixes."""
     suffix = Path(path).suffix.lower()
@@ -131,12 +212,17 @@ def load_mesh(path: str | Path, config: MeshCheckConfig | None = None) -> Loaded
     path = Path(path)
     source = str(path)
     file_type = mesh_file_type(path)
+    max_faces = (config or MeshCheckConfig()).max_faces
     try:
+        if file_type == "ply":  # the header first: a mesh declared too large is refused before it is read
+            with open(path, "rb") as f:
+                check_declared_size(f.read(PLY_HEADER_MAX_BYTES), file_type, max_faces, source, path.stat().st_size)
         data = path.read_bytes()
     except FileNotFoundError:
         raise InvalidInputError("file not found", MESH_ACCEPTED, source) from None
     except OSError as err:
         raise InvalidInputError(f"cannot read the file ({err.strerror or err})", MESH_ACCEPTED, source) from None
+    check_declared_size(data, file_type, max_faces, source)
     vertices, faces = _parse_with_trimesh(data, file_type, source)
     mesh = validate_mesh(vertices, faces, source, config)
     if mesh.repairs:
