@@ -124,7 +124,11 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        accepted = "a path and method listed in /openapi.json" if exc.status_code in (404, 405) else None
+        accepted = getattr(exc, "accepted", None)
+        if exc.status_code in (404, 405):
+            accepted = "a path and method listed in /openapi.json"
+        elif exc.status_code == 400 and exc.detail == "There was an error parsing the body":  # FastAPI's words
+            accepted = "a UTF-8 JSON body matching the operation's schema (see /openapi.json)"
         return problem_response(
             exc.status_code, str(exc.detail), accepted, headers=getattr(exc, "headers", None), instance=request.url.path
         )

@@ -14,7 +14,8 @@ from api.schemas.common import Page
 T = TypeVar("T")
 
 LimitQuery = Annotated[int, Query(ge=1, le=200, description="items per page (at most 200)")]
-OffsetQuery = Annotated[int, Query(ge=0, description="items to skip")]
+MAX_OFFSET = 2**31 - 1  # databases take a 64-bit offset at most (PostgreSQL: "bigint out of range" beyond)
+OffsetQuery = Annotated[int, Query(ge=0, le=MAX_OFFSET, description="items to skip")]
 
 
 def paginate(session: Session, stmt: Select[Any], limit: int, offset: int, out: Callable[[Any], T]) -> Page[T]:

@@ -14,7 +14,7 @@ removed, so a refused upload leaves nothing on disk:
 413    a declared Content-Length over the limit (before any of the body is read); the body read so
        far over the limit (reading stops at once); a text field over :data:`TEXT_FIELD_LIMIT`
 422    a field name that is not accepted (the answer names those accepted); a field sent twice;
-       a required file missing; a text field that is not UTF-8
+       a required file missing; a text field that is not UTF-8 or holds a NUL character
 400    a malformed body: bad multipart syntax, a part without ``Content-Disposition: form-data;
        name=...``, a body that ends before the closing boundary, a bad Content-Length
 =====  ==========================================================================================
@@ -248,6 +248,13 @@ class _Receiver:
                 raise ApiError(
                     422, f"text field {part.name!r} is not UTF-8", "UTF-8 text", extra={"field": part.name}
                 ) from None
+            if "\x00" in self.fields[part.name]:
+                raise ApiError(
+                    422,
+                    f"text field {part.name!r} holds a NUL character",
+                    "text without NUL characters (U+0000)",
+                    extra={"field": part.name},
+                )
         elif isinstance(part, _FilePart):
             empty_browser_input = part.filename == "" and part.size == 0
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, FiniteFloat
 
 from api.schemas.common import UtcDateTime
 
@@ -36,6 +36,8 @@ class AnimationOut(BaseModel):
 
 class PoseRequest(BaseModel):
     outfit: str
-    poses: list[list[float]] = Field(min_length=1, description="SMPL poses, 72 axis-angle values each")
-    transl: list[list[float]] | None = Field(default=None, description="one translation (3 values, metres) per pose")
+    poses: list[list[FiniteFloat]] = Field(min_length=1, description="SMPL poses, 72 axis-angle values each")
+    transl: list[list[FiniteFloat]] | None = Field(
+        default=None, description="one translation (3 values, metres) per pose"
+    )
     encoding: Literal["float32", "int16"] = "float32"

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, FiniteFloat
 
 from api.schemas.common import UtcDateTime
 
@@ -18,7 +18,7 @@ class BodyOut(BaseModel):
 class SubjectCreate(BaseModel):
     name: str = Field(min_length=1, max_length=200)
     body: str = Field(default="default", description="a body name from GET /v1/bodies")
-    betas: list[float] | None = Field(
+    betas: list[FiniteFloat] | None = Field(
         default=None, max_length=300, description="shape coefficients, for bodies with shape blendshapes"
     )
 
