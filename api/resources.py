@@ -29,7 +29,9 @@ def delete_scan_blob(services: Services, session: Session, scan: Scan) -> None:
 
 
 def delete_avatar_files(services: Services, session: Session, avatar: Avatar) -> None:
-    for ani in session.scalars(select(Animation).where(Animation.avatar_id == avatar.id)).all():
+    animations = session.scalars(select(Animation).where(Animation.avatar_id == avatar.id)).all()
+    _delete_artefacts(services, session, [ani.id for ani in animations])  # their exports and previews
+    for ani in animations:
         if ani.prefix:
             services.store.delete_prefix(ani.prefix)
         shared = ani.poses_key and session.scalar(

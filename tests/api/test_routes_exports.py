@@ -225,3 +225,32 @@ def test_an_animation_deleted_during_its_export_leaves_no_export_behind(
     with services.db.session() as s:
         assert s.query(Artefact).filter(Artefact.kind == "export").count() == 0
     assert not list(services.store.list(f"animations/{dance_animation}/exports"))
+
+
+@pytest.mark.parametrize("db_url", ["sqlite", "postgresql"], indirect=True)
+def test_deleting_the_avatar_deletes_its_animations_exports_and_previews(client, services, subject, outfit, tmp_path):
+    avatar_id, art_id = add_avatar(services, subject["id"], [outfit["id"]], ["skirt"])
+    ani_id, _, _ = add_animation(services, avatar_id, tmp_path)
+    keys = [f"animations/{ani_id}/exports/job_x.glb", f"animations/{ani_id}/preview.png"]
+    with services.db.transaction() as s:
+        tenant = s.get(Artefact, art_id).tenant_id
+        for key, kind in zip(keys, ("export", "preview"), strict=True):
+            obj = services.store.put_bytes(key, kind.encode())
+            s.add(
+                Artefact(
+                    tenant_id=tenant,
+                    kind=kind,
+                    owner_kind="animation",
+                    owner_id=ani_id,
+                    key=key,
+                    filename=key.rsplit("/", 1)[-1],
+                    size=obj.size,
+                    sha256=obj.sha256,
+                    meta={"format": "glb"} if kind == "export" else {},
+                )
+            )
+    assert len(client.get(f"/v1/animations/{ani_id}/exports").json()) == 1
+    assert client.delete(f"/v1/avatars/{avatar_id}").status_code == 204
+    with services.db.session() as s:
+        assert s.query(Artefact).filter(Artefact.owner_id == ani_id).count() == 0
+    assert not any(services.store.exists(k) for k in keys)
