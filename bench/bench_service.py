@@ -204,6 +204,7 @@ class Stack:
             FITE_SKINNING_RESOLUTION=str(SKINNING_RESOLUTION),
             PYOPENGL_PLATFORM="osmesa",
             PYTHONUNBUFFERED="1",
+            FITE_RATE_LIMIT_PER_MIN="0",  # 50 clients on one address: the per-client rate limit would answer 429
         )
 
     def prepare(self) -> None:
