@@ -298,3 +298,16 @@ def test_fite_serve_says_its_auth_mode(monkeypatch, tmp_path, flag: tuple[str, .
         assert "auth: open mode, no API keys: for local use only; --auth keys requires keys" in r.stdout
     else:
         assert "auth: keys mode" in r.stdout
+
+
+def test_cli_migrates_a_new_database_first(tmp_path) -> None:
+    from api.cli import app
+
+    r = CliRunner().invoke(
+        app,
+        ["tenants", "list", "--data-dir", str(tmp_path / "new")],
+        env={"DATABASE_URL": None, "FITE_DATABASE_URL": None},
+    )
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "new" / "fite.db").is_file()
+    assert [line.split()[:2] for line in r.stdout.splitlines()[1:]] == [["local", "local"]]
