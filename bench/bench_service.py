@@ -83,6 +83,7 @@ POSE_P50_TARGET_MS = 500.0
 POSE_ANGLE_SD = 0.15
 
 MIB = 1024 * 1024
+AUTH: dict[str, str] = {}  # the Authorization header of the bench's API key (made by Stack.prepare)
 
 
 # ---------------------------------------------------------------------------------------------- data
@@ -205,6 +206,7 @@ class Stack:
             PYOPENGL_PLATFORM="osmesa",
             PYTHONUNBUFFERED="1",
             FITE_RATE_LIMIT_PER_MIN="0",  # 50 clients on one address: the per-client rate limit would answer 429
+            FITE_AUTH_MODE="keys",  # as deployed: every request carries a tenant's API key (checked per request)
         )
 
     def prepare(self) -> None:
@@ -212,6 +214,15 @@ class Stack:
 
         self.data_dir.mkdir(parents=True, exist_ok=True)
         upgrade(self.db_url)
+        from api.auth import create_key
+        from api.db.session import Database
+
+        db = Database(self.db_url)
+        try:
+            with db.session() as s:
+                AUTH["Authorization"] = f"Bearer {create_key(s, 'local', 'bench').key}"
+        finally:
+            db.dispose()
 
     def spawn(self, name: str, args: list[str]) -> Child:
         log = self.root / f"{name}.log"
@@ -342,7 +353,7 @@ async def _poll_clients(url: str, path: str, clients: int, count: int, interval_
     start = asyncio.Event()
 
     async def client(i: int) -> None:
-        async with httpx.AsyncClient(base_url=url, timeout=30) as c:
+        async with httpx.AsyncClient(base_url=url, timeout=30, headers=AUTH) as c:
             await c.get(path)  # opens the connection (not counted)
             await start.wait()
             t_first = time.perf_counter() + interval_s * i / clients
@@ -406,7 +417,9 @@ def _breakdown(stack: Stack, job_id: str) -> dict:
     from api.services import Services
     from api.settings import Settings
 
-    services = Services.from_settings(Settings(data_dir=stack.data_dir, database_url=stack.db_url, redis_url=REDIS_URL))
+    services = Services.from_settings(
+        Settings(data_dir=stack.data_dir, database_url=stack.db_url, redis_url=REDIS_URL, auth_mode="keys")
+    )
     try:
         app = create_app(services=services)
 
@@ -434,7 +447,7 @@ def _breakdown(stack: Stack, job_id: str) -> dict:
                 "raw_path": path.encode(),
                 "query_string": b"",
                 "root_path": "",
-                "headers": [(b"host", b"127.0.0.1")],
+                "headers": [(b"host", b"127.0.0.1"), (b"authorization", AUTH["Authorization"].encode())],
                 "client": ("127.0.0.1", 50000),
                 "server": ("127.0.0.1", 80),
             }
@@ -682,7 +695,7 @@ def run() -> list[dict]:
             animate = stack.start_worker("animate")
             api, url = stack.start_api(workers=1)
             pid = api.popen.pid
-            with httpx.Client(base_url=url, timeout=120) as c:
+            with httpx.Client(base_url=url, timeout=120, headers=AUTH) as c:
                 figures += _scenario(stack, c, url, pid, synth, big, (train, animate))
         finally:
             stack.stop_all()
