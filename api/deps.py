@@ -56,7 +56,10 @@ async def current_tenant(
     Open mode: the tenant ``local`` for every request (any key sent is ignored).
     """
     if services.settings.auth_mode == "open":
-        return await run_in_threadpool(_lookup, services, None)
+        local = getattr(request.app.state, "local_tenant", None)
+        if local is None:  # looked up (or made) once per process: no hop to the threadpool afterwards
+            local = request.app.state.local_tenant = await run_in_threadpool(_lookup, services, None)
+        return local
     header = request.headers.get("authorization")
     if not header:
         raise unauthorized("this route needs an API key and the request has no Authorization header")
