@@ -14,7 +14,7 @@ import redis
 from fastapi.testclient import TestClient
 
 from api.auth import create_key, create_tenant
-from api.db.models import Job, utcnow
+from api.db.models import Job, Tenant, utcnow
 from api.main import create_app
 from tests.api.test_routes_support import add_scan_rows
 from worker import runner
@@ -190,3 +190,26 @@ def test_the_api_shows_a_waiting_job_as_queued_with_the_reason(make_services, re
         assert job["state"] == "queued"
         assert job["progress"]["message"] == "waiting: 1 of 1 training jobs of this tenant are running"
         assert c.get(f"/v1/jobs/{first['id']}").json()["state"] == "running"
+
+
+def test_the_worker_signs_a_tenants_webhook_with_the_tenants_secret(services, monkeypatch) -> None:
+    """The webhook a worker sends on the terminal state: the job's tenant's secret, not FITE_WEBHOOK_SECRET."""
+    from api.webhooks import SIGNATURE_HEADER, verify
+
+    acme = tenant(services, "acme")
+    with services.db.session() as s:
+        secret = s.get(Tenant, acme).webhook_secret
+    sent: list[tuple[bytes, dict]] = []
+
+    class Answer:
+        status_code = 204
+
+    monkeypatch.setattr(
+        "api.webhooks.httpx.post", lambda url, content, headers, timeout: sent.append((content, headers)) or Answer()
+    )
+    job_id = add_job(services, acme, kind="animation", webhook_url="http://127.0.0.1:9/hook")
+    run_job(services, job_id, lambda ctx: {"ok": True})
+    ((body, headers),) = sent
+    assert verify(secret, body, headers[SIGNATURE_HEADER])
+    assert not verify(services.settings.webhook_secret, body, headers[SIGNATURE_HEADER])
+    assert read(services, job_id).webhook_status == "delivered (204)"
