@@ -9,9 +9,11 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
-from api import pointbin
+from api import metrics, pointbin
 from api.errors import install_error_handlers
-from api.routes import animations, artefacts, avatars, bodies, health, jobs, outfits, scans, subjects
+from api.limits import install_limits
+from api.routes import animations, artefacts, avatars, bodies, exports, health, jobs, outfits, scans, subjects
+from api.routes import metrics as metrics_routes
 from api.routes import viewer as viewer_routes
 from api.services import Services
 from api.settings import Settings, get_settings
@@ -26,6 +28,14 @@ Turns 3D scans of clothed people (with their SMPL body fits) into animatable poi
 
 Errors are `application/problem+json` objects whose `detail` says what was wrong and whose
 `accepted` says what would be accepted. Job-creating POSTs accept an `Idempotency-Key` header.
+
+## Authentication and tenants
+
+Every `/v1` request sends `Authorization: Bearer <key>`, an API key of a tenant (`fite keys create
+--tenant T`); without a valid key it answers 401 with `WWW-Authenticate: Bearer`. Every resource
+belongs to the tenant that made it: another tenant's ids answer 404, as missing ones do, and lists
+show only the caller's rows. A server in open mode (`FITE_AUTH_MODE=open`, the default of
+`fite serve`, for local use only) needs no key: every request acts as the tenant `local`.
 
 ## Compact binary point format
 
@@ -56,6 +66,7 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
     )
     app.state.services = services or Services.from_settings(settings)
     install_error_handlers(app)
+    install_limits(app, settings)  # inside CORS: a 429 or 413 carries the CORS headers
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -64,8 +75,10 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
             allow_headers=["*"],
             expose_headers=["ETag", "Content-Range", "Accept-Ranges", "Location", "Content-Length"],
         )
-    for module in (health, bodies, subjects, outfits, scans, jobs, avatars, animations, artefacts):
+    metrics.install(app)  # outermost: times every answer (401, 413, 429 included), gives each request an id
+    for module in (health, bodies, subjects, outfits, scans, jobs, avatars, animations, exports, artefacts):
         app.include_router(module.router)
+    app.include_router(metrics_routes.router)  # /metrics: Prometheus, no API key
     app.include_router(viewer_routes.router)  # /viewer: the web viewer (not in the OpenAPI schema)
     return app
 
@@ -73,8 +86,10 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
 def app_from_env() -> FastAPI:
     """Entry point for uvicorn (``uvicorn --factory api.main:app_from_env``); a bad setting stops
     start-up with the message naming it."""
+    from api.logcontext import configure_api_logging
     from api.settings import SettingsError
 
+    configure_api_logging()  # the api loggers' lines name the request id
     try:
         return create_app()
     except SettingsError as err:

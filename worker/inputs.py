@@ -40,8 +40,17 @@ def local_file(ctx: JobContext, key: str, what: str) -> Path:
         raise InputMissingError(f"{what} is missing from the artefact store ({key})") from None
 
 
+def link_into(src: Path, dest: Path) -> None:
+    """``dest`` names the file ``src``: a hard link (it outlives the store's name for it: an S3 store's
+    cache may evict its copy while the job still reads it), else a symbolic link (another file system)."""
+    try:
+        os.link(src, dest)
+    except OSError:
+        os.symlink(src, dest)
+
+
 def outfit_folder(ctx: JobContext, outfit: Outfit) -> Path:
-    """``scratch/outfits/NAME/train/*.npz``: the outfit's training scans (links into the store)."""
+    """``scratch/outfits/NAME/train/*.npz``: the outfit's training scans (links to the store's local files)."""
     with ctx.services.db.session() as s:
         scans = s.scalars(
             select(Scan).where(Scan.outfit_id == outfit.id, Scan.split == "train").order_by(Scan.id)
@@ -54,7 +63,7 @@ def outfit_folder(ctx: JobContext, outfit: Outfit) -> Path:
         old.unlink()
     for i, scan in enumerate(scans):
         src = local_file(ctx, scan.key, f"scan {scan.id} of outfit {outfit.name}")
-        os.symlink(src, folder / f"{i:05d}_{scan.id}.npz")
+        link_into(src, folder / f"{i:05d}_{scan.id}.npz")
     return folder.parent
 
 
@@ -75,9 +84,11 @@ def store_artefact(
     meta: dict | None = None,
     cache_key: str | None = None,
 ) -> Artefact:
-    """Put ``path`` in the store (atomically) and record it; a concurrent twin with the same cache key wins."""
+    """Put ``path`` in the store (atomically) and record it; a concurrent twin with the same cache key wins
+    (and this job's copy, stored under its own key, is deleted: two machines may compute different bytes)."""
     obj: StoredObject = ctx.services.store.put_file(key, path)
     art = Artefact(
+        tenant_id=ctx.tenant_id,
         kind=kind,
         owner_kind=owner_kind,
         owner_id=owner_id,
@@ -95,22 +106,29 @@ def store_artefact(
             s.add(art)
     except IntegrityError:
         with ctx.services.db.session() as s:
-            existing = s.scalars(select(Artefact).where(Artefact.cache_key == cache_key)).first()
+            existing = s.scalars(
+                select(Artefact).where(Artefact.tenant_id == ctx.tenant_id, Artefact.cache_key == cache_key)
+            ).first()
             if existing is None:
                 raise
             s.expunge(existing)
-            return existing
+        if existing.key != obj.key:
+            ctx.services.store.delete(obj.key)
+        return existing
     return art
 
 
 def skinning_field(ctx: JobContext, subject: Subject, body, resolution: int):  # -> SkinningField
-    """The subject's diffused skinning field: computed once per shaped body and resolution."""
+    """The subject's diffused skinning field: computed once per tenant, shaped body and resolution (the
+    artefact rows are the tenant's own, and so is the stored file, named by body, resolution and job)."""
     from fite_core.body import canonical_pose
     from fite_core.skinning import SKINNING_PRESETS, SkinningConfig, compute_diffused_skinning, load_skinning_field
 
     cache_key = f"skinning:{body.fingerprint()}:{resolution}"
     with ctx.services.db.session() as s:
-        art = s.scalars(select(Artefact).where(Artefact.cache_key == cache_key)).first()
+        art = s.scalars(
+            select(Artefact).where(Artefact.tenant_id == ctx.tenant_id, Artefact.cache_key == cache_key)
+        ).first()
     if art is not None and ctx.services.store.exists(art.key):
         log.info("skinning field of body %s at %d³ from the cache", body.fingerprint(), resolution)
         return load_skinning_field(ctx.services.store.local_path(art.key))
@@ -118,7 +136,7 @@ def skinning_field(ctx: JobContext, subject: Subject, body, resolution: int):  #
     config = SKINNING_PRESETS.get(str(resolution), SkinningConfig()).replace(resolution=resolution)
     field = compute_diffused_skinning(body, canonical_pose(), config, ctx.progress)
     path = field.save(ctx.scratch / "skinning.npz", float16=True)
-    key = f"skinning/{body.fingerprint()}_{resolution}.npz"
+    key = f"skinning/{body.fingerprint()}_{resolution}/{ctx.job_id}.npz"  # per job: a twin never overwrites it
     store_artefact(
         ctx,
         path,

@@ -14,12 +14,14 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 from celery.signals import worker_process_init, worker_ready  # noqa: E402
 
 from api.db.models import JobKind  # noqa: E402
+from api.logcontext import WORKER_FORMAT  # noqa: E402
 from api.queue import POSE_TASK, make_celery  # noqa: E402
 from api.services import Services  # noqa: E402
 from api.settings import SettingsError, get_settings  # noqa: E402
 from worker.runner import run_job  # noqa: E402
 from worker.tasks.animation import AvatarCache, pose_points, run_animation  # noqa: E402
 from worker.tasks.avatar import run_avatar, run_fit_scan  # noqa: E402
+from worker.tasks.export import run_export  # noqa: E402
 from worker.tasks.template import run_template  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -27,6 +29,7 @@ log = logging.getLogger(__name__)
 try:
     settings = get_settings()
     app = make_celery(settings)
+    app.conf.worker_log_format = WORKER_FORMAT  # every line names its job ([job -] outside jobs)
 except SettingsError as _err:
     raise SystemExit(f"fite worker: {_err}") from None
 _services: Services | None = None
@@ -37,6 +40,7 @@ BODIES = {
     JobKind.AVATAR: run_avatar,
     JobKind.FIT_SCAN: run_fit_scan,
     JobKind.ANIMATION: run_animation,
+    JobKind.EXPORT: run_export,
 }
 
 

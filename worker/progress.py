@@ -6,6 +6,12 @@ One background thread does every database write of a running job: at most one wr
 ``cancel_requested`` and, when set, trips the job's :class:`CancelToken`, which fite_core polls at
 its safe points. The worker's solo pool cannot answer Celery's revoke while a task runs, so the
 row is how a cancel reaches it.
+
+The job's time limit (``FITE_TIME_LIMIT_<KIND>_S``) is enforced the same cooperative way: at each
+safe point, once the run is over its limit, the token trips and :attr:`JobReporter.over_time`
+says why (the runner then fails the job naming the limit). The solo pool has no signal-based
+time limits (Celery's ``time_limit`` is not applied by it), so a computation that reaches no safe
+point runs on until it does.
 """
 
 from __future__ import annotations
@@ -13,10 +19,13 @@ from __future__ import annotations
 import collections
 import logging
 import threading
+import time
+from dataclasses import dataclass
 from typing import Any
 
 from api.db.models import Job, utcnow
 from api.db.session import Database
+from api.logcontext import ContextFilter
 from fite_core.progress import CancelToken, Progress, ProgressEvent
 
 log = logging.getLogger(__name__)
@@ -24,11 +33,43 @@ log = logging.getLogger(__name__)
 HEARTBEAT_MIN_S = 5.0
 
 
+def clock() -> float:
+    """The time limits' clock (monotonic seconds)."""
+    return time.monotonic()
+
+
+@dataclass(frozen=True)
+class TimeLimit:
+    """A job's time limit: seconds, and the setting that sets it (named in the job's error)."""
+
+    seconds: float
+    setting: str
+
+
+@dataclass(frozen=True)
+class OverTime:
+    """Why a job was stopped by its time limit."""
+
+    limit: TimeLimit
+    elapsed_s: float
+    stage: str
+
+    @property
+    def why(self) -> str:
+        return (
+            f"it ran for {self.elapsed_s:.1f} s (stage {self.stage or '(none)'}), over its limit of "
+            f"{self.limit.seconds:g} s; raise {self.limit.setting} to let such jobs run longer"
+        )
+
+
 class _TailHandler(logging.Handler):
     def __init__(self, sink: JobReporter) -> None:
         super().__init__(logging.INFO)
         self.sink = sink
-        self.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s", "%H:%M:%S"))
+        self.setFormatter(
+            logging.Formatter("%(asctime)s %(levelname)s [job %(job_id)s] %(name)s: %(message)s", "%H:%M:%S")
+        )
+        self.addFilter(ContextFilter())  # job_id on records made before api.logcontext was installed
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
@@ -40,13 +81,24 @@ class _TailHandler(logging.Handler):
 class JobReporter:
     """Collects progress and log lines of one job and writes them to its row from a thread."""
 
-    def __init__(self, db: Database, job_id: str, interval_s: float, tail_lines: int, lease_timeout_s: float) -> None:
+    def __init__(
+        self,
+        db: Database,
+        job_id: str,
+        interval_s: float,
+        tail_lines: int,
+        lease_timeout_s: float,
+        time_limit: TimeLimit | None = None,
+    ) -> None:
         self.db = db
         self.job_id = job_id
         self.interval_s = max(interval_s, 0.05)
         self.heartbeat_s = min(HEARTBEAT_MIN_S, lease_timeout_s / 3)
         self.token = CancelToken()
-        self.progress = Progress(callback=self._on_event, cancel_requested=self.token.is_set)
+        self.progress = Progress(callback=self._on_event, cancel_requested=self._stop_requested)
+        self.time_limit = time_limit
+        self.over_time: OverTime | None = None
+        self._started = clock()
         self._lock = threading.Lock()
         self._event: ProgressEvent | None = None
         self._dirty = False
@@ -55,6 +107,18 @@ class JobReporter:
         self._thread = threading.Thread(target=self._run, name=f"job-{job_id}", daemon=True)
         self._handler = _TailHandler(self)
         self.writes = 0
+
+    def _stop_requested(self) -> bool:
+        """Polled by fite_core at its safe points: a cancel, or the time limit passed."""
+        if self.time_limit is not None and not self.token.is_set():  # a user's cancel comes first
+            elapsed = clock() - self._started
+            if elapsed > self.time_limit.seconds:
+                with self._lock:
+                    stage = self._event.stage if self._event is not None else ""
+                self.over_time = OverTime(self.time_limit, elapsed, stage)
+                self.token.cancel()
+                log.warning("job %s is over its time limit: %s", self.job_id, self.over_time.why)
+        return self.token.is_set()
 
     def load_tail(self, text: str) -> None:
         for line in text.splitlines():

@@ -4,6 +4,11 @@ record the outcome (succeeded, failed with what and why, cancelled), then call t
 A task delivered again after its worker died finds its row ``running`` with a stale heartbeat:
 it takes the job over and resumes from the checkpoint in the job's scratch folder. A delivery
 that finds the job terminal, or running under a live worker (a duplicate delivery), does nothing.
+
+A training (train-queue) job whose tenant already runs as many training jobs as its limit allows
+stays ``queued`` with a message saying so, and its task is sent again with a countdown: it starts
+when a slot frees. Claims of one tenant's training jobs take the tenant's row lock first, so two
+workers never both fill the last slot (PostgreSQL: a row lock; SQLite: the database write lock).
 """
 
 from __future__ import annotations
@@ -19,16 +24,23 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
-from api.db.models import Job, JobState, utcnow
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from api.auth import effective_limit, touch_tenant
+from api.db.models import Job, JobKind, JobState, Tenant, utcnow
 from api.jobs import job_out
+from api.logcontext import job_context
 from api.services import Services
-from api.webhooks import deliver
+from api.settings import Settings
+from api.webhooks import deliver, tenant_secret
 from fite_core.progress import Progress
-from worker.progress import JobReporter
+from worker.progress import JobReporter, TimeLimit
 
 log = logging.getLogger(__name__)
 
 MAX_ATTEMPTS = 3
+WAIT_RETRY_S = 5.0  # a job waiting for its tenant's training limit is looked at again after this long
 WORKER_NAME = f"{socket.gethostname()}:{os.getpid()}"
 
 
@@ -47,6 +59,7 @@ class JobContext:
     params: dict[str, Any]
     reporter: JobReporter
     scratch: Path
+    tenant_id: str
     resumed_from: int | None = field(default=None)
 
     @property
@@ -80,45 +93,103 @@ def _aware(dt):
     return dt if dt is None or dt.tzinfo else dt.replace(tzinfo=UTC)
 
 
+@dataclass(frozen=True)
+class Waiting:
+    """The job stays queued: its tenant's running training jobs fill the tenant's limit."""
+
+    running: int
+    limit: int
+
+    @property
+    def message(self) -> str:
+        return f"waiting: {self.running} of {self.limit} training jobs of this tenant are running"
+
+
+def running_training_jobs(session: Session, tenant_id: str, lease_timeout_s: float, exclude: str) -> int:
+    """The tenant's train-queue jobs that run under a live worker (a silent one's job does not hold a slot)."""
+    kinds = [k.value for k in JobKind if k.queue == "train"]
+    return (
+        session.scalar(
+            select(func.count()).where(
+                Job.tenant_id == tenant_id,
+                Job.kind.in_(kinds),
+                Job.state == JobState.RUNNING.value,
+                Job.heartbeat_at > _now_minus(lease_timeout_s),
+                Job.id != exclude,
+            )
+        )
+        or 0
+    )
+
+
+def _training_slot(services: Services, s: Session, job: Job) -> Waiting | None:
+    """With the tenant's row locked: ``None`` when the job may start, else how it waits."""
+    touch_tenant(s, job.tenant_id)
+    s.refresh(job)  # SQLite read the row before the lock: read it again under it
+    if JobState(job.state) is not JobState.QUEUED or job.cancel_requested:
+        return None  # the checks of claim() see the new state
+    tenant = s.get(Tenant, job.tenant_id)
+    limit = effective_limit(tenant, services.settings.tenant_max_training_jobs) if tenant else 1
+    running = running_training_jobs(s, job.tenant_id, services.settings.lease_timeout_s, exclude=job.id)
+    return Waiting(running, limit) if running >= limit else None
+
+
+def send_later(services: Services, job_id: str, kind: JobKind, countdown_s: float) -> None:
+    """Send the job's task again, to be run in ``countdown_s`` seconds."""
+    services.celery.send_task(kind.task_name, args=[job_id], queue=kind.queue, task_id=job_id, countdown=countdown_s)
+
+
 def claim(services: Services, job_id: str) -> Job | None:
-    """Mark the job running under this worker; ``None`` when there is nothing to do."""
+    """Mark the job running under this worker; ``None`` when there is nothing to do now (a training job
+    over its tenant's limit stays queued, and its task comes back after :data:`WAIT_RETRY_S`)."""
     settings = services.settings
+    waiting: tuple[JobKind, Waiting] | None = None
     with services.db.transaction() as s:
         job = s.get(Job, job_id, with_for_update=True)
-        if job is None:
-            log.warning("job %s does not exist (deleted?); task dropped", job_id)
-            return None
-        state = JobState(job.state)
-        if state.is_terminal():
-            log.info("job %s is already %s; delivery ignored", job_id, state.value)
-            return None
-        if job.cancel_requested:
-            job.state, job.finished_at, job.message = JobState.CANCELLED.value, utcnow(), "cancelled before it started"
-            return None
-        beat = _aware(job.heartbeat_at)
-        if (
-            state is JobState.RUNNING
-            and job.worker != WORKER_NAME
-            and beat
-            and beat > _now_minus(settings.lease_timeout_s)
-        ):
-            log.info("job %s runs on live worker %s; duplicate delivery ignored", job_id, job.worker)
-            return None
-        if job.attempts >= MAX_ATTEMPTS:
-            job.state, job.finished_at = JobState.FAILED.value, utcnow()
-            job.error_what = "the job was abandoned"
-            job.error_why = f"its worker died {job.attempts} times while running it"
-            return None
-        if state is JobState.RUNNING:
-            job.log_tail = (job.log_tail or "") + f"\nworker {job.worker} was lost; {WORKER_NAME} takes the job over"
-        job.state = JobState.RUNNING.value
-        job.attempts += 1
-        job.worker = WORKER_NAME
-        job.started_at = job.started_at or utcnow()
-        job.heartbeat_at = utcnow()
-        s.flush()
-        s.expunge(job)
-        return job
+        if job is not None and job.state == JobState.QUEUED.value and JobKind(job.kind).queue == "train":
+            slot = _training_slot(services, s, job)  # locks the tenant's row until the end of this transaction
+            if slot is not None:
+                job.message = slot.message
+                waiting = (JobKind(job.kind), slot)
+        if waiting is None:
+            return _claim_row(settings, s, job_id, job)
+    log.info("job %s %s", job_id, waiting[1].message)
+    send_later(services, job_id, waiting[0], WAIT_RETRY_S)
+    return None
+
+
+def _claim_row(settings: Settings, s: Session, job_id: str, job: Job | None) -> Job | None:
+    if job is None:
+        log.warning("job %s does not exist (deleted?); task dropped", job_id)
+        return None
+    state = JobState(job.state)
+    if state.is_terminal():
+        log.info("job %s is already %s; delivery ignored", job_id, state.value)
+        return None
+    if job.cancel_requested:
+        job.state, job.finished_at, job.message = JobState.CANCELLED.value, utcnow(), "cancelled before it started"
+        return None
+    beat = _aware(job.heartbeat_at)
+    if state is JobState.RUNNING and job.worker != WORKER_NAME and beat and beat > _now_minus(settings.lease_timeout_s):
+        log.info("job %s runs on live worker %s; duplicate delivery ignored", job_id, job.worker)
+        return None
+    if job.attempts >= MAX_ATTEMPTS:
+        job.state, job.finished_at = JobState.FAILED.value, utcnow()
+        job.error_what = "the job was abandoned"
+        job.error_why = f"its worker died {job.attempts} times while running it"
+        return None
+    if state is JobState.RUNNING:
+        job.log_tail = (job.log_tail or "") + f"\nworker {job.worker} was lost; {WORKER_NAME} takes the job over"
+    elif job.message and job.message.startswith("waiting:"):
+        job.message = None
+    job.state = JobState.RUNNING.value
+    job.attempts += 1
+    job.worker = WORKER_NAME
+    job.started_at = job.started_at or utcnow()
+    job.heartbeat_at = utcnow()
+    s.flush()
+    s.expunge(job)
+    return job
 
 
 def _finish(services: Services, job_id: str, state: JobState, **fields: Any) -> None:
@@ -140,7 +211,8 @@ def _notify(services: Services, job_id: str) -> None:
             return
         payload = job_out(job).model_dump(mode="json")
         url = job.webhook_url
-    status = deliver(url, payload, services.settings.webhook_secret, services.settings.webhook_timeout_s)
+        secret = tenant_secret(s, job.tenant_id, services.settings)
+    status = deliver(url, payload, secret, services.settings.webhook_timeout_s)
     with services.db.transaction() as s:
         job = s.get(Job, job_id)
         if job is not None:
@@ -148,7 +220,14 @@ def _notify(services: Services, job_id: str) -> None:
 
 
 def run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[str, Any]]) -> None:
-    """Run ``body`` for the job, recording its outcome on the row. Never raises for the job's own errors."""
+    """Run ``body`` for the job, recording its outcome on the row. Never raises for the job's own errors.
+
+    Every log line emitted meanwhile (in this thread) carries the job id (``record.job_id``, api/logcontext.py)."""
+    with job_context(job_id):
+        _run_job(services, job_id, body)
+
+
+def _run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[str, Any]]) -> None:
     from fite_core.errors import CancelledError, InvalidInputError
 
     job = claim(services, job_id)
@@ -157,11 +236,19 @@ def run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[s
     settings = services.settings
     scratch = settings.scratch_dir / job_id
     scratch.mkdir(parents=True, exist_ok=True)
+    limit_s, limit_setting = settings.time_limit_s(job.kind)
     reporter = JobReporter(
-        services.db, job_id, settings.progress_interval_s, settings.log_tail_lines, settings.lease_timeout_s
+        services.db,
+        job_id,
+        settings.progress_interval_s,
+        settings.log_tail_lines,
+        settings.lease_timeout_s,
+        time_limit=TimeLimit(limit_s, limit_setting),
     )
     reporter.load_tail(job.log_tail or "")
-    ctx = JobContext(services, job_id, job.kind, job.target_id, dict(job.params or {}), reporter, scratch)
+    ctx = JobContext(
+        services, job_id, job.kind, job.target_id, dict(job.params or {}), reporter, scratch, job.tenant_id
+    )
     outcome: tuple[JobState, dict[str, Any]]
     with reporter:
         log.info("job %s (%s) started on %s, attempt %d", job_id, job.kind, WORKER_NAME, job.attempts)
@@ -170,8 +257,13 @@ def run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[s
             outcome = (JobState.SUCCEEDED, {"result": result, "message": "done"})
             log.info("job %s succeeded", job_id)
         except CancelledError as err:
-            outcome = (JobState.CANCELLED, {"message": str(err)})
-            log.info("job %s cancelled: %s", job_id, err)
+            if reporter.over_time is not None:  # stopped by its time limit, not by a user
+                what = f"the job ran over its time limit ({reporter.over_time.limit.seconds:g} s)"
+                outcome = (JobState.FAILED, {"error_what": what, "error_why": reporter.over_time.why})
+                log.warning("job %s failed: %s", job_id, reporter.over_time.why)
+            else:
+                outcome = (JobState.CANCELLED, {"message": str(err)})
+                log.info("job %s cancelled: %s", job_id, err)
         except InvalidInputError as err:
             outcome = (JobState.FAILED, {"error_what": "the job's inputs were refused", "error_why": str(err)})
             log.warning("job %s failed: %s", job_id, err)

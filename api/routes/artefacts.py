@@ -16,7 +16,7 @@ from api.schemas.common import Page, problems
 
 router = tenant_router(prefix="/v1/artefacts", tags=["artefacts"])
 
-KINDS = ("skinning", "template", "avatar")
+KINDS = ("skinning", "template", "avatar", "export", "preview")
 
 
 def artefact_out(a: Artefact) -> ArtefactOut:
@@ -74,7 +74,10 @@ def read_artefact(artefact_id: str, session: SessionDep, tenant: TenantDep) -> A
     operation_id="downloadArtefact",
     response_class=Response,
     responses={
-        200: {"content": {"application/octet-stream": {}}, "description": "the file"},
+        200: {
+            "content": {"*/*": {"schema": {"type": "string", "format": "binary"}}},
+            "description": "the file, as the artefact's media_type (application/octet-stream, image/png, ...)",
+        },
         206: {"description": "the requested byte range"},
         304: {"description": "not modified (If-None-Match)"},
         **problems(404, 416),

@@ -20,6 +20,7 @@ from tests.api.test_routes_support import (  # noqa: F401
 OPERATIONS = {
     "healthz": ("GET", "/healthz"),  # health
     "readyz": ("GET", "/readyz"),  # health
+    "metrics": ("GET", "/metrics"),  # metrics (tests/api/test_metrics.py)
     "listBodies": ("GET", "/v1/bodies"),  # subjects
     "createSubject": ("POST", "/v1/subjects"),  # subjects
     "listSubjects": ("GET", "/v1/subjects"),  # subjects
@@ -52,6 +53,11 @@ OPERATIONS = {
     "getAnimationFrame": ("GET", "/v1/animations/{animation_id}/frames/{k}"),  # avatars
     "getAnimationPoints": ("GET", "/v1/animations/{animation_id}/points"),  # avatars
     "getAnimationArchive": ("GET", "/v1/animations/{animation_id}/archive"),  # avatars
+    "createExport": ("POST", "/v1/animations/{animation_id}/exports"),  # exports
+    "listExports": ("GET", "/v1/animations/{animation_id}/exports"),  # exports
+    "downloadExport": ("GET", "/v1/animations/{animation_id}/exports/{format}"),  # exports
+    "getAvatarPreview": ("GET", "/v1/avatars/{avatar_id}/preview.png"),  # exports
+    "getAnimationPreview": ("GET", "/v1/animations/{animation_id}/preview.png"),  # exports
     "listArtefacts": ("GET", "/v1/artefacts"),  # avatars
     "getArtefact": ("GET", "/v1/artefacts/{artefact_id}"),  # avatars
     "downloadArtefact": ("GET", "/v1/artefacts/{artefact_id}/content"),  # avatars
@@ -87,6 +93,11 @@ UNKNOWN = {
     "getAnimationFrame": ("animation", {}),
     "getAnimationPoints": ("animation", {}),
     "getAnimationArchive": ("animation", {}),
+    "createExport": ("animation", {"json": {"format": "glb"}}),
+    "listExports": ("animation", {}),
+    "downloadExport": ("animation", {}),
+    "getAvatarPreview": ("avatar", {}),
+    "getAnimationPreview": ("animation", {}),
     "getArtefact": ("artefact", {}),
     "downloadArtefact": ("artefact", {}),
 }
@@ -101,6 +112,7 @@ IDS = {
     "animation_id": "ani_nope",
     "artefact_id": "art_nope",
     "k": "0",
+    "format": "glb",
 }
 
 
@@ -176,7 +188,7 @@ BAD_BODIES = [
     (
         "POST",
         "/v1/avatars",
-        lambda ids: {"subject_id": ids["subject_id"], "outfit_ids": [ids["outfit_id"]], "baseline": "pop"},
+        lambda ids: {"subject_id": ids["subject_id"], "outfit_ids": [ids["outfit_id"]], "baseline": "body"},
         "baseline",
     ),
     ("POST", "/v1/avatars/{avatar_id}/fit-scan-jobs", lambda ids: {"outfit": "skirt"}, "scan_id"),

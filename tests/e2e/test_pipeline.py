@@ -64,7 +64,9 @@ def check_downloads(c: FiteClient, stack, outfit: dict, avatar: dict, ani: dict)
     (tpl,) = c.artefacts(outfit["id"])
     assert tpl["kind"] == "template"
     assert load_template(c.download_artefact(tpl["id"], stack.data_dir / "t.npz")).points.shape[0] > 0
-    (pt,) = c.artefacts(avatar["id"])
+    kinds = {a["kind"]: a for a in c.artefacts(avatar["id"])}
+    assert sorted(kinds) == ["avatar", "preview"]
+    pt = kinds["avatar"]
     assert load_avatar(c.download_artefact(pt["id"], stack.data_dir / "a.pt")).outfit_names == ["skirt"]
 
 

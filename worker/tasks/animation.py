@@ -16,6 +16,7 @@ from api.db.models import Animation, Artefact, Avatar
 from api.storage import file_sha256
 from worker.inputs import local_file, row
 from worker.runner import InputMissingError, JobContext
+from worker.tasks.export import animation_preview
 
 log = logging.getLogger(__name__)
 
@@ -28,8 +29,8 @@ def run_animation(ctx: JobContext) -> dict[str, Any]:
 
     from fite_core.avatar.animate import animate, write_animation
     from fite_core.avatar.artefact import load_avatar
-    from fite_core.avatar.baselines import animate_lbs
     from fite_core.data import builtin_motion, load_pose_sequence
+    from fite_core.eval.baselines import animate_lbs
 
     torch.set_num_threads(ctx.services.settings.animate_torch_threads)
     ani = row(ctx, Animation, ctx.target_id, "animation")
@@ -66,7 +67,8 @@ def run_animation(ctx: JobContext) -> dict[str, Any]:
             raise InputMissingError(f"animation {ani.id} was deleted while it was computed")
         live.frames, live.points, live.fps = frames.num_frames, int(frames.points.shape[1]), float(seq.fps)
         live.prefix, live.frame_sha256 = prefix, shas
-    return {"frames": frames.num_frames, "points": int(frames.points.shape[1]), "fps": float(seq.fps)}
+    preview = animation_preview(ctx, ani.id, frames.points[0], frames.normals[0])
+    return {"frames": frames.num_frames, "points": int(frames.points.shape[1]), "fps": float(seq.fps), **preview}
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Stage two over outfits of a subject (or the ``body`` baseline), and novel-scan fitting."""
+"""Stage two over outfits of a subject (or the ``pop`` baseline), and novel-scan fitting."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from typing import Any
 from api.db.models import Artefact, Avatar, Outfit, Scan, Subject
 from worker.inputs import local_file, outfit_folder, row, store_artefact, subject_model
 from worker.runner import InputMissingError, JobContext
+from worker.tasks.export import avatar_preview
 
 AVATAR_MEDIA = "application/octet-stream"
 
@@ -34,9 +35,11 @@ def publish_avatar(ctx: JobContext, avatar: Avatar, model: Any, meta: dict[str, 
 
 
 def run_avatar(ctx: JobContext) -> dict[str, Any]:
-    from fite_core.avatar.baselines import train_body_baseline
-    from fite_core.avatar.train import AvatarTrainConfig, load_outfit_scans, train_avatar
+    from fite_core.avatar.config import AvatarTrainConfig
+    from fite_core.avatar.train import train_avatar
+    from fite_core.eval.baselines import check_trained_baseline, pop_points_for_preset, train_pop_baseline
     from fite_core.template.artefact import load_template
+    from fite_core.template.inputs import STAGE_TWO_MIN_SCANS, load_outfit_scans
 
     avatar = row(ctx, Avatar, ctx.target_id, "avatar")
     subject = row(ctx, Subject, avatar.subject_id, "subject")
@@ -46,24 +49,39 @@ def run_avatar(ctx: JobContext) -> dict[str, Any]:
         overrides["steps"] = int(ctx.params["steps"])
     if ctx.services.settings.torch_threads:
         overrides["num_threads"] = ctx.services.settings.torch_threads
-    config = AvatarTrainConfig.preset(ctx.params.get("preset", "cpu"), **overrides)
+    preset = ctx.params.get("preset", "cpu")
+    config = AvatarTrainConfig.preset(preset, **overrides)
     outfits = [row(ctx, Outfit, oid, "outfit") for oid in avatar.outfit_ids]
-    scans = [load_outfit_scans(outfit_folder(ctx, o), name=o.name) for o in outfits]
+    scans = [
+        load_outfit_scans(outfit_folder(ctx, o), body, name=o.name, min_scans=STAGE_TWO_MIN_SCANS) for o in outfits
+    ]
     ckpt, resume = ctx.checkpoint()
-    if avatar.baseline == "body":
-        result = train_body_baseline(
-            scans, config, body, progress=ctx.progress, checkpoint_path=ckpt, resume_from=resume
+    templates = []
+    for o in outfits:
+        if o.template_id is None:
+            if avatar.baseline is None:
+                raise InputMissingError(f"outfit {o.id} ({o.name}) has no template any more")
+            continue
+        art = row(ctx, Artefact, o.template_id, f"template of outfit {o.name}")
+        templates.append(load_template(local_file(ctx, art.key, f"template of outfit {o.name}")))
+    if avatar.baseline is not None:
+        check_trained_baseline(avatar.baseline)
+        # as many points as the outfits' FITE templates (all of them have one), else the preset's template size
+        counts = [t.points.shape[0] for t in templates] if len(templates) == len(outfits) else None
+        result = train_pop_baseline(
+            scans,
+            config,
+            body,
+            counts or pop_points_for_preset(preset),
+            progress=ctx.progress,
+            checkpoint_path=ckpt,
+            resume_from=resume,
         )
     else:
-        templates = []
-        for o in outfits:
-            if o.template_id is None:
-                raise InputMissingError(f"outfit {o.id} ({o.name}) has no template any more")
-            art = row(ctx, Artefact, o.template_id, f"template of outfit {o.name}")
-            templates.append(load_template(local_file(ctx, art.key, f"template of outfit {o.name}")))
         result = train_avatar(scans, templates, config, body, ctx.progress, checkpoint_path=ckpt, resume_from=resume)
     ctx.progress.check_cancelled()
     art = publish_avatar(ctx, avatar, result.avatar, {"steps": result.train.steps_done})
+    preview = avatar_preview(ctx, avatar.id, result.avatar)
     return {
         "artefact_id": art.id,
         "outfits": result.avatar.outfit_names,
@@ -71,6 +89,7 @@ def run_avatar(ctx: JobContext) -> dict[str, Any]:
         "final_loss": result.train.final_loss,
         "train_seconds": round(result.train.seconds, 1),
         "resumed_from_step": ctx.resumed_from,
+        **preview,
     }
 
 
