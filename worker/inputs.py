@@ -8,14 +8,15 @@ from __future__ import annotations
 
 import logging
 import os
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from api.bodies import subject_body
-from api.db.models import Artefact, Base, Outfit, Scan, Subject
+from api.db.models import Animation, Artefact, Avatar, Base, Outfit, Scan, Subject
 from api.storage import StoredObject
 from worker.runner import InputMissingError, JobContext
 
@@ -38,6 +39,34 @@ def local_file(ctx: JobContext, key: str, what: str) -> Path:
         return ctx.services.store.local_path(key)
     except FileNotFoundError:
         raise InputMissingError(f"{what} is missing from the artefact store ({key})") from None
+
+
+@dataclass(frozen=True)
+class AnimationInputs:
+    """What an animation's job (frames or a mesh export) runs on."""
+
+    animation: Animation
+    model: Any  # fite_core.avatar.Avatar (the trained artefact)
+    poses: Any  # fite_core PoseSequence
+
+
+def animation_inputs(ctx: JobContext, poses_what: str) -> AnimationInputs:
+    """The job's animation row, its avatar's trained model and its pose sequence (the uploaded one, named
+    ``poses_what`` in the error when it is gone, or the built-in motion)."""
+    from fite_core.avatar.artefact import load_avatar
+    from fite_core.data import builtin_motion, load_pose_sequence
+
+    ani = row(ctx, Animation, ctx.target_id, "animation")
+    avatar = row(ctx, Avatar, ani.avatar_id, "avatar")
+    if avatar.artefact_id is None:
+        raise InputMissingError(f"avatar {avatar.id} has no trained artefact any more")
+    art = row(ctx, Artefact, avatar.artefact_id, "avatar artefact")
+    model = load_avatar(local_file(ctx, art.key, "the avatar file"))
+    if ani.poses_key:
+        seq = load_pose_sequence(local_file(ctx, ani.poses_key, poses_what))
+    else:
+        seq = builtin_motion(ani.motion)
+    return AnimationInputs(ani, model, seq)
 
 
 def link_into(src: Path, dest: Path) -> None:

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from api import pointbin
-from api.db.models import Animation, Artefact, Avatar
+from api.db.models import Animation
 from api.storage import file_sha256
-from worker.inputs import local_file, row
+from worker.inputs import animation_inputs
 from worker.runner import InputMissingError, JobContext
 from worker.tasks.export import animation_preview
 
@@ -28,21 +28,11 @@ def run_animation(ctx: JobContext) -> dict[str, Any]:
     import torch
 
     from fite_core.avatar.animate import animate, write_animation
-    from fite_core.avatar.artefact import load_avatar
-    from fite_core.data import builtin_motion, load_pose_sequence
     from fite_core.eval.baselines import animate_lbs
 
     torch.set_num_threads(ctx.services.settings.animate_torch_threads)
-    ani = row(ctx, Animation, ctx.target_id, "animation")
-    avatar = row(ctx, Avatar, ani.avatar_id, "avatar")
-    if avatar.artefact_id is None:
-        raise InputMissingError(f"avatar {avatar.id} has no trained artefact any more")
-    art = row(ctx, Artefact, avatar.artefact_id, "avatar artefact")
-    model = load_avatar(local_file(ctx, art.key, "the avatar file"))
-    if ani.poses_key:
-        seq = load_pose_sequence(local_file(ctx, ani.poses_key, "the uploaded pose sequence"))
-    else:
-        seq = builtin_motion(ani.motion)
+    inputs = animation_inputs(ctx, "the uploaded pose sequence")
+    ani, model, seq = inputs.animation, inputs.model, inputs.poses
     if ani.method == "lbs":
         frames = animate_lbs(model, ani.outfit, seq.poses, seq.transl, batch_size=BATCH, progress=ctx.progress)
     else:

@@ -6,8 +6,8 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from api.db.models import Animation, Artefact, Avatar
-from worker.inputs import local_file, row, store_artefact
+from api.db.models import Animation, Artefact
+from worker.inputs import animation_inputs, store_artefact
 from worker.runner import InputMissingError, JobContext
 
 log = logging.getLogger(__name__)
@@ -22,22 +22,12 @@ def run_export(ctx: JobContext) -> dict[str, Any]:
     """The export job: the animation's poses through the avatar, written in the requested format."""
     import torch
 
-    from fite_core.avatar.artefact import load_avatar
-    from fite_core.data import builtin_motion, load_pose_sequence
     from fite_core.export import export_format, export_motion
 
     torch.set_num_threads(ctx.services.settings.animate_torch_threads)
     spec = export_format(str(ctx.params.get("format")))
-    ani = row(ctx, Animation, ctx.target_id, "animation")
-    avatar = row(ctx, Avatar, ani.avatar_id, "avatar")
-    if avatar.artefact_id is None:
-        raise InputMissingError(f"avatar {avatar.id} has no trained artefact any more")
-    art = row(ctx, Artefact, avatar.artefact_id, "avatar artefact")
-    model = load_avatar(local_file(ctx, art.key, "the avatar file"))
-    if ani.poses_key:
-        seq = load_pose_sequence(local_file(ctx, ani.poses_key, "the animation's pose sequence"))
-    else:
-        seq = builtin_motion(ani.motion)
+    inputs = animation_inputs(ctx, "the animation's pose sequence")
+    ani, model, seq = inputs.animation, inputs.model, inputs.poses
     fps = float(ani.fps or seq.fps)
     result = export_motion(
         model,
