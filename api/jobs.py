@@ -12,14 +12,16 @@ import hashlib
 import json
 import logging
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
+from fastapi import Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from api.db.models import Job, JobKind, JobState, Tenant, utcnow
 from api.errors import ApiError
-from api.schemas.jobs import JobError, JobOut, Progress
+from api.schemas.jobs import JobCommon, JobError, JobOut, Progress
 from api.services import Services
 
 log = logging.getLogger(__name__)
@@ -82,37 +84,45 @@ def find_idempotent(session: Session, tenant: Tenant, key: str | None, digest: s
     return job
 
 
+@dataclass(frozen=True)
+class NewJob:
+    """The job a checked request makes: its target and subject, its params, and what ``add_rows`` adds
+    beside it in the same commit (linking the resource it makes to the job, say)."""
+
+    target_id: str
+    subject_id: str | None
+    params: dict[str, Any]
+    add_rows: Callable[[Session, Job], None] | None = None
+
+
 def create_job(
     services: Services,
     session: Session,
     tenant: Tenant,
     kind: JobKind,
-    target_id: str,
-    subject_id: str | None,
-    params: dict[str, Any],
+    new: NewJob,
     *,
     webhook_url: str | None,
     idempotency_key: str | None,
     digest: str,
-    add_rows: Callable[[Session, Job], None] | None = None,
 ) -> Job:
-    """Commit the tenant's job (and whatever ``add_rows`` adds), then enqueue its task."""
+    """Commit the tenant's job (and whatever ``new.add_rows`` adds), then enqueue its task."""
     services.require_broker()
     job = Job(
         tenant_id=tenant.id,
         kind=kind.value,
         state=JobState.QUEUED.value,
-        target_id=target_id,
-        subject_id=subject_id,
-        params=params,
+        target_id=new.target_id,
+        subject_id=new.subject_id,
+        params=new.params,
         webhook_url=webhook_url,
         idempotency_key=idempotency_key or None,
         request_hash=digest,
     )
     session.add(job)
     session.flush()
-    if add_rows is not None:
-        add_rows(session, job)
+    if new.add_rows is not None:
+        new.add_rows(session, job)
     session.commit()
     try:
         services.send(kind.task_name, [job.id], kind.queue, task_id=job.id)
@@ -132,6 +142,42 @@ def create_job(
         ) from None
     log.info("job %s (%s) queued on %s", job.id, kind.value, kind.queue)
     return job
+
+
+def located(response: Response, job: Job) -> JobOut:
+    """The job's view, its URL in the response's ``Location``."""
+    response.headers["Location"] = f"/v1/jobs/{job.id}"
+    return job_out(job)
+
+
+def submit_job(
+    services: Services,
+    session: Session,
+    tenant: Tenant,
+    response: Response,
+    kind: JobKind,
+    scope_id: str,
+    body: JobCommon,
+    idempotency_key: str | None,
+    new_job: Callable[[], NewJob],
+) -> JobOut:
+    """A job-creating route's work: the job an earlier request with this Idempotency-Key made (the request
+    is hashed with ``kind`` and ``scope_id``, the resource it names), else a new one, which ``new_job``
+    checks the request for (raising what is wrong) and describes; ``Location`` names the job."""
+    digest = request_hash(kind, scope_id, body.model_dump(mode="json"))
+    job = find_idempotent(session, tenant, idempotency_key, digest)
+    if job is None:
+        job = create_job(
+            services,
+            session,
+            tenant,
+            kind,
+            new_job(),
+            webhook_url=str(body.webhook_url) if body.webhook_url else None,
+            idempotency_key=idempotency_key,
+            digest=digest,
+        )
+    return located(response, job)
 
 
 def cancel_job(services: Services, session: Session, job: Job) -> Job:

@@ -16,7 +16,7 @@ from api import pointbin
 from api.db.models import Animation, Avatar, JobKind, Subject, Tenant
 from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
-from api.jobs import IDEMPOTENCY_HEADER, create_job, find_idempotent, job_out, request_hash
+from api.jobs import IDEMPOTENCY_HEADER, NewJob, create_job, find_idempotent, located, request_hash, submit_job
 from api.pagination import LimitQuery, OffsetQuery, paginate
 from api.ranges import download_response
 from api.routes.avatars import get_avatar, trained_artefact
@@ -87,19 +87,10 @@ def _check_outfit(avatar: Avatar, outfit: str) -> None:
         raise ApiError(422, f"the avatar has no outfit {outfit!r}", f"one of {avatar.outfit_names}")
 
 
-def _start(
-    services: ServicesDep,
-    session: SessionDep,
-    tenant: Tenant,
-    avatar: Avatar,
-    outfit: str,
-    method: str,
-    motion: str,
-    poses_key: str | None,
-    webhook_url: str | None,
-    idempotency_key: str | None,
-    digest: str,
-) -> JobOut:
+def _new_animation(
+    session: Session, avatar: Avatar, outfit: str, method: str, motion: str, poses_key: str | None
+) -> NewJob:
+    """The animation row (added, its id known) and its job."""
     ani = Animation(avatar_id=avatar.id, outfit=outfit, method=method, motion=motion, poses_key=poses_key)
     session.add(ani)
     session.flush()
@@ -108,20 +99,7 @@ def _start(
         ani.job_id = job.id
 
     params = {"avatar_id": avatar.id, "outfit": outfit, "method": method, "motion": motion}
-    job = create_job(
-        services,
-        session,
-        tenant,
-        JobKind.ANIMATION,
-        ani.id,
-        avatar.subject_id,
-        params,
-        webhook_url=webhook_url,
-        idempotency_key=idempotency_key,
-        digest=digest,
-        add_rows=link,
-    )
-    return job_out(job)
+    return NewJob(ani.id, avatar.subject_id, params, add_rows=link)
 
 
 @router.post(
@@ -142,29 +120,13 @@ def create_animation(
 ) -> JobOut:
     """Animate an outfit with a built-in motion; the job's ``target_id`` is the animation."""
     avatar = get_avatar(session, tenant, avatar_id)
-    digest = request_hash(JobKind.ANIMATION, avatar.id, body.model_dump(mode="json"))
-    existing = find_idempotent(session, tenant, idempotency_key, digest)
-    if existing is not None:
-        out = job_out(existing)
-    else:
+
+    def new_job() -> NewJob:
         trained_artefact(session, avatar)
         _check_outfit(avatar, body.outfit)
-        webhook = str(body.webhook_url) if body.webhook_url else None
-        out = _start(
-            services,
-            session,
-            tenant,
-            avatar,
-            body.outfit,
-            body.method,
-            body.motion,
-            None,
-            webhook,
-            idempotency_key,
-            digest,
-        )
-    response.headers["Location"] = f"/v1/jobs/{out.id}"
-    return out
+        return _new_animation(session, avatar, body.outfit, body.method, body.motion, None)
+
+    return submit_job(services, session, tenant, response, JobKind.ANIMATION, avatar.id, body, idempotency_key, new_job)
 
 
 def _validate_poses(path: Path, filename: str) -> dict:
@@ -229,8 +191,7 @@ async def create_animation_upload(
         )
         existing = find_idempotent(session, tenant, idempotency_key, digest)
         if existing is not None:
-            response.headers["Location"] = f"/v1/jobs/{existing.id}"
-            return job_out(existing)
+            return located(response, existing)
         await run_in_threadpool(_validate_poses, named, upload.filename)
 
         def normalise() -> str:
@@ -245,11 +206,18 @@ async def create_animation_upload(
         key = await run_in_threadpool(normalise)
     finally:
         form.cleanup()
-    out = _start(
-        services, session, tenant, avatar, outfit, method, upload.filename, key, webhook, idempotency_key, digest
+    new = _new_animation(session, avatar, outfit, method, upload.filename, key)
+    job = create_job(
+        services,
+        session,
+        tenant,
+        JobKind.ANIMATION,
+        new,
+        webhook_url=webhook,
+        idempotency_key=idempotency_key,
+        digest=digest,
     )
-    response.headers["Location"] = f"/v1/jobs/{out.id}"
-    return out
+    return located(response, job)
 
 
 @router.get(

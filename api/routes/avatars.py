@@ -15,7 +15,7 @@ from api import pointbin
 from api.db.models import Artefact, Avatar, JobKind, Outfit, Scan, Subject, Tenant
 from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
-from api.jobs import IDEMPOTENCY_HEADER, create_job, find_idempotent, job_out, request_hash
+from api.jobs import IDEMPOTENCY_HEADER, NewJob, submit_job
 from api.pagination import LimitQuery, OffsetQuery, paginate
 from api.queue import ANIMATE_QUEUE, POSE_TASK
 from api.resources import delete_avatar_files
@@ -80,9 +80,8 @@ def create_avatar(
 ) -> JobOut:
     """Stage two over outfits of one subject; answers the job (its ``target_id`` is the new avatar)."""
     subject = get_subject(session, tenant, body.subject_id)
-    digest = request_hash(JobKind.AVATAR, subject.id, body.model_dump(mode="json"))
-    job = find_idempotent(session, tenant, idempotency_key, digest)
-    if job is None:
+
+    def new_job() -> NewJob:
         if len(set(body.outfit_ids)) != len(body.outfit_ids):
             raise ApiError(422, "outfit_ids repeat", "distinct outfit ids")
         for oid in body.outfit_ids:
@@ -100,24 +99,12 @@ def create_avatar(
         session.flush()
         params = {"preset": body.preset, "steps": body.steps, "baseline": body.baseline, "outfit_ids": body.outfit_ids}
 
-        def link(_session, new_job) -> None:
-            avatar.job_id = new_job.id
+        def link(_session, job) -> None:
+            avatar.job_id = job.id
 
-        job = create_job(
-            services,
-            session,
-            tenant,
-            JobKind.AVATAR,
-            avatar.id,
-            subject.id,
-            params,
-            webhook_url=str(body.webhook_url) if body.webhook_url else None,
-            idempotency_key=idempotency_key,
-            digest=digest,
-            add_rows=link,
-        )
-    response.headers["Location"] = f"/v1/jobs/{job.id}"
-    return job_out(job)
+        return NewJob(avatar.id, subject.id, params, add_rows=link)
+
+    return submit_job(services, session, tenant, response, JobKind.AVATAR, subject.id, body, idempotency_key, new_job)
 
 
 @router.get("/v1/avatars", operation_id="listAvatars", response_model=Page[AvatarOut], responses=problems(422))
@@ -167,9 +154,8 @@ def create_fit_scan_job(
     """Fit an uploaded scan on one of the avatar's outfits' templates (networks frozen, paper 4.4): the
     avatar gains a new outfit."""
     avatar = get_avatar(session, tenant, avatar_id)
-    digest = request_hash(JobKind.FIT_SCAN, avatar.id, body.model_dump(mode="json"))
-    job = find_idempotent(session, tenant, idempotency_key, digest)
-    if job is None:
+
+    def new_job() -> NewJob:
         trained_artefact(session, avatar)
         scan = session.get(Scan, body.scan_id)
         if scan is None or scan.outfit.subject_id != avatar.subject_id:
@@ -180,20 +166,9 @@ def create_fit_scan_job(
         if name in (avatar.outfit_names or []):
             raise ApiError(409, f"the avatar already has an outfit {name!r}", "a new outfit name ('name')")
         params = {"scan_id": scan.id, "outfit": body.outfit, "name": name, "steps": body.steps}
-        job = create_job(
-            services,
-            session,
-            tenant,
-            JobKind.FIT_SCAN,
-            avatar.id,
-            avatar.subject_id,
-            params,
-            webhook_url=str(body.webhook_url) if body.webhook_url else None,
-            idempotency_key=idempotency_key,
-            digest=digest,
-        )
-    response.headers["Location"] = f"/v1/jobs/{job.id}"
-    return job_out(job)
+        return NewJob(avatar.id, avatar.subject_id, params)
+
+    return submit_job(services, session, tenant, response, JobKind.FIT_SCAN, avatar.id, body, idempotency_key, new_job)
 
 
 @router.post(

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 from api.db.models import Animation, Artefact, Job, JobKind, JobState, Tenant
 from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError
-from api.jobs import IDEMPOTENCY_HEADER, create_job, find_idempotent, job_out, request_hash
+from api.jobs import IDEMPOTENCY_HEADER, NewJob, submit_job
 from api.ranges import download_response
 from api.routes.animations import get_animation
 from api.routes.avatars import get_avatar, trained_artefact
@@ -110,9 +110,8 @@ def create_export(
     """Export a computed animation as a mesh file; the job's ``target_id`` is the animation, and the file
     is then at ``GET /v1/animations/{id}/exports/{format}``."""
     ani = get_animation(session, tenant, animation_id)
-    digest = request_hash(JobKind.EXPORT, ani.id, body.model_dump(mode="json"))
-    job = find_idempotent(session, tenant, idempotency_key, digest)
-    if job is None:
+
+    def new_job() -> NewJob:
         _finished(ani)
         avatar = get_avatar(session, tenant, ani.avatar_id)
         trained_artefact(session, avatar)
@@ -120,21 +119,9 @@ def create_export(
             raise ApiError(
                 409, f"the avatar no longer has the outfit {ani.outfit!r}", "an animation of a current outfit"
             )
-        params = {"format": body.format, "normals": body.normals}
-        job = create_job(
-            services,
-            session,
-            tenant,
-            JobKind.EXPORT,
-            ani.id,
-            avatar.subject_id,
-            params,
-            webhook_url=str(body.webhook_url) if body.webhook_url else None,
-            idempotency_key=idempotency_key,
-            digest=digest,
-        )
-    response.headers["Location"] = f"/v1/jobs/{job.id}"
-    return job_out(job)
+        return NewJob(ani.id, avatar.subject_id, {"format": body.format, "normals": body.normals})
+
+    return submit_job(services, session, tenant, response, JobKind.EXPORT, ani.id, body, idempotency_key, new_job)
 
 
 @router.get(

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 from api.db.models import JobKind, Outfit, Scan, Subject, Tenant
 from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
-from api.jobs import IDEMPOTENCY_HEADER, create_job, find_idempotent, job_out, request_hash
+from api.jobs import IDEMPOTENCY_HEADER, NewJob, submit_job
 from api.pagination import LimitQuery, OffsetQuery, paginate
 from api.resources import delete_outfit_files
 from api.routes.subjects import get_subject
@@ -115,9 +115,8 @@ def create_template_job(
 ) -> JobOut:
     """Stage one of the outfit (the subject's diffused skinning field is computed first when missing)."""
     outfit = get_outfit(session, tenant, outfit_id)
-    digest = request_hash(JobKind.TEMPLATE, outfit.id, body.model_dump(mode="json"))
-    existing = find_idempotent(session, tenant, idempotency_key, digest)
-    if existing is None:
+
+    def new_job() -> NewJob:
         n = session.scalar(select(func.count()).where(Scan.outfit_id == outfit.id, Scan.split == "train")) or 0
         if n < MIN_TRAIN_SCANS:
             raise ApiError(
@@ -125,17 +124,6 @@ def create_template_job(
             )
         subject: Subject = outfit.subject
         params = {"preset": body.preset, "steps": body.steps, "resolution": services.settings.skinning_resolution}
-        existing = create_job(
-            services,
-            session,
-            tenant,
-            JobKind.TEMPLATE,
-            outfit.id,
-            subject.id,
-            params,
-            webhook_url=str(body.webhook_url) if body.webhook_url else None,
-            idempotency_key=idempotency_key,
-            digest=digest,
-        )
-    response.headers["Location"] = f"/v1/jobs/{existing.id}"
-    return job_out(existing)
+        return NewJob(outfit.id, subject.id, params)
+
+    return submit_job(services, session, tenant, response, JobKind.TEMPLATE, outfit.id, body, idempotency_key, new_job)
