@@ -10,7 +10,7 @@ from typing import Annotated
 
 import typer
 
-from fite_core.cli.common import fail, library_errors, print_json, progress_bar
+from fite_core.cli.common import fail, library_errors, load_motion, print_json, progress_bar
 
 app = typer.Typer(help="Stage two: point avatars (training).", no_args_is_help=True)
 
@@ -122,13 +122,6 @@ def train(
         typer.echo(f"avatar with outfits {', '.join(summary['outfits'])} written to {out} ({summary['steps']} steps)")
 
 
-def _is_builtin_motion(poses: Path) -> bool:
-    """A built-in motion's name (``dance``) that is not also a file or folder here."""
-    from fite_core.data.poses import BUILTIN_MOTIONS
-
-    return str(poses) in BUILTIN_MOTIONS and not poses.exists()
-
-
 def animate(
     avatar: Annotated[Path, typer.Argument(help="avatar file (.pt) from `fite avatar train`")],
     outfit: Annotated[str, typer.Option("--outfit", help="outfit name in the avatar")],
@@ -148,8 +141,6 @@ def animate(
     from fite_core.avatar.animate import animate as run_animate
     from fite_core.avatar.animate import write_animation
     from fite_core.avatar.artefact import load_avatar
-    from fite_core.data import load_pose_sequence
-    from fite_core.data.poses import builtin_motion
     from fite_core.eval.baselines import animate_lbs
 
     if method not in METHODS:
@@ -157,7 +148,7 @@ def animate(
     with library_errors():
         model = load_avatar(avatar)
         model.outfit(outfit)
-        seq = builtin_motion(str(poses)) if _is_builtin_motion(poses) else load_pose_sequence(poses)
+        seq = load_motion(poses)
         with progress_bar(show_progress and not as_json) as progress:
             if method == "lbs":
                 frames = animate_lbs(model, outfit, seq.poses, seq.transl, batch_size=batch_size, progress=progress)

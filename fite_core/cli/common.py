@@ -13,7 +13,8 @@ import json
 import os
 import sys
 from collections.abc import Iterator
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import typer
 from rich.console import Console
@@ -23,6 +24,9 @@ from typer.core import TyperGroup
 
 from fite_core.errors import FiteError
 from fite_core.progress import Progress, ProgressEvent
+
+if TYPE_CHECKING:
+    from fite_core.data.pose_sequence import PoseSequence
 
 err_console = Console(stderr=True)
 EXIT_ERROR = 2
@@ -35,6 +39,17 @@ REPORT_HINT = (
 _MAX_MESSAGE_CHARS = 300
 # typer's own exceptions (its click) carry exit codes and usage messages: not errors to catch here.
 _CLI_FLOW = (typer.Exit, typer.Abort, typer.TyperException)
+
+
+def load_motion(poses: Path) -> PoseSequence:
+    """The ``--poses`` of a command: a built-in motion's name (``dance``) that is not also a file or
+    folder here, else a pose sequence file (any format of ``fite data``)."""
+    from fite_core.data import load_pose_sequence
+    from fite_core.data.poses import BUILTIN_MOTIONS, builtin_motion
+
+    if str(poses) in BUILTIN_MOTIONS and not poses.exists():
+        return builtin_motion(str(poses))
+    return load_pose_sequence(poses)
 
 
 def fail(message: str, code: int = EXIT_ERROR) -> None:

@@ -10,19 +10,10 @@ from typing import Annotated
 
 import typer
 
-from fite_core.cli.common import fail, library_errors, print_json, progress_bar
+from fite_core.cli.common import fail, library_errors, load_motion, print_json, progress_bar
 
 FORMATS = ("glb", "ply_mesh", "poisson_ply")
 METHODS = ("fite", "lbs")
-
-
-def _motion(poses: Path):  # -> PoseSequence
-    from fite_core.data import load_pose_sequence
-    from fite_core.data.poses import BUILTIN_MOTIONS, builtin_motion
-
-    if str(poses) in BUILTIN_MOTIONS and not poses.exists():
-        return builtin_motion(str(poses))
-    return load_pose_sequence(poses)
 
 
 def export(
@@ -67,7 +58,7 @@ def export(
     with library_errors():
         model = load_avatar(avatar)
         model.outfit(outfit)
-        seq = _motion(poses)
+        seq = load_motion(poses)
         with progress_bar(show_progress and not as_json) as progress:
             result = export_motion(
                 model,
@@ -124,7 +115,7 @@ def preview(
             mesh = canonical_mesh(model, name)
             k = 0
         else:
-            seq = _motion(poses)
+            seq = load_motion(poses)
             if not 0 <= frame < seq.num_frames:
                 fail(f"--frame {frame}; accepted: a frame of the sequence, 0..{seq.num_frames - 1}")
             mesh = animate_mesh(model, name, seq.poses[frame : frame + 1], seq.transl[frame : frame + 1], seq.fps)
