@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,6 +121,21 @@ PLY_HEADER_MAX_BYTES = 64 * 1024
 _PLY_LIST_MIN_ITEMS = 3  # a face lists at least three vertices
 
 
+def _ply_header_words(data: bytes, end: int) -> Iterator[tuple[str, list[str]]]:
+    """The PLY header's lines after ``ply`` up to ``end_header`` (at ``end``), each with its words;
+    blank, ``comment`` and ``obj_info`` lines left out."""
+    for line in data[:end].decode("ascii", errors="replace").splitlines()[1:]:
+        words = line.split()
+        if words and words[0] not in ("comment", "obj_info"):
+            yield line, words
+
+
+def _ply_body_start(data: bytes, end: int) -> int:
+    """Where the body starts: after the newline that ends the ``end_header`` line at ``end``."""
+    newline = data.find(b"\n", end)
+    return len(data) if newline < 0 else newline + 1
+
+
 def _ply_declared(data: bytes, source: str) -> tuple[str, dict[str, int], int, int]:
     """Format, element counts, the least body size the header implies, and where the body starts."""
     end = data.find(b"end_header", 0, PLY_HEADER_MAX_BYTES)
@@ -129,15 +145,11 @@ def _ply_declared(data: bytes, source: str) -> tuple[str, dict[str, int], int, i
             MESH_ACCEPTED,
             source,
         )
-    newline = data.find(b"\n", end)
-    body_start = len(data) if newline < 0 else newline + 1
+    body_start = _ply_body_start(data, end)
     fmt, counts, row_bytes, element = "", {}, {}, None
     line = ""
     try:
-        for line in data[:end].decode("ascii", errors="replace").splitlines()[1:]:
-            words = line.split()
-            if not words or words[0] in ("comment", "obj_info"):
-                continue
+        for line, words in _ply_header_words(data, end):
             if words[0] == "format":
                 fmt = words[1]
             elif words[0] == "element":
@@ -290,14 +302,10 @@ def _points_header(data: bytes, source: str) -> _PlyHeader:
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
         raise InvalidInputError("cannot be parsed as PLY (no 'ply' magic or 'end_header')", POINTS_ACCEPTED, source)
-    newline = data.find(b"\n", end)
-    body_start = len(data) if newline < 0 else newline + 1
+    body_start = _ply_body_start(data, end)
     fmt, count, props, element = "", 0, [], None
     try:
-        for line in data[:end].decode("ascii", errors="replace").splitlines()[1:]:
-            words = line.split()
-            if not words or words[0] in ("comment", "obj_info"):
-                continue
+        for line, words in _ply_header_words(data, end):
             if words[0] == "format":
                 fmt = words[1]
             elif words[0] == "element":
