@@ -31,7 +31,6 @@ import json
 import os
 import re
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -50,6 +49,7 @@ import numpy as np
 import redis
 
 from api.serve import api_args, worker_args
+from tests.ports import free_port
 
 REDIS_DB = 12
 REDIS_URL = f"redis://127.0.0.1:6379/{REDIS_DB}"
@@ -127,12 +127,6 @@ def _big_scan(synth: Path) -> Path:
 
 
 # ---------------------------------------------------------------------------------------------- processes
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _proc_status_kib(pid: int, key: str) -> int:
@@ -241,7 +235,7 @@ class Stack:
         return child
 
     def start_api(self, workers: int = 1) -> tuple[Child, str]:
-        port = _free_port()
+        port = free_port()
         child = self.spawn(f"api-w{workers}-{port}", api_args("127.0.0.1", port, workers))
         url = f"http://127.0.0.1:{port}"
         self._wait(child, lambda: _ready(url), "GET /readyz answering 200")

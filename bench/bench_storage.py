@@ -22,15 +22,14 @@ from pathlib import Path
 import numpy as np
 
 from bench.timing import median_seconds
+from tests.ports import free_port
 
 MIB = 1 << 20
 SIZE_MB = 200
 
 
 def _moto(log: Path) -> tuple[subprocess.Popen, str]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     exe = shutil.which("moto_server", path=str(Path(sys.executable).parent)) or "moto_server"
     with open(log, "ab") as out:
         proc = subprocess.Popen([exe, "-H", "127.0.0.1", "-p", str(port)], stdout=out, stderr=subprocess.STDOUT)

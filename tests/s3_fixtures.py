@@ -17,14 +17,10 @@ from pathlib import Path
 
 import pytest
 
+from tests.ports import free_port
+
 # moto accepts any credentials; boto3 needs some (the same variables a real deployment sets)
 S3_ENV = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @dataclass
@@ -44,7 +40,7 @@ class S3Server:
 
 
 def start_moto(log: Path) -> S3Server:
-    port = _free_port()
+    port = free_port()
     exe = shutil.which("moto_server", path=str(Path(sys.executable).parent)) or "moto_server"
     with open(log, "ab") as out:
         proc = subprocess.Popen(

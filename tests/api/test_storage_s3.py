@@ -17,6 +17,7 @@ from api.services import Services
 from api.settings import Settings
 from api.storage import ArtefactStore, LocalStore, S3Store, StoreUnavailableError, file_sha256, open_store
 from tests.api.test_routes_support import add_template, assert_problem, client_for
+from tests.ports import free_port
 from tests.s3_fixtures import S3Server, s3_bucket, s3_server  # noqa: F401
 
 MB = 1 << 20
@@ -202,11 +203,7 @@ def test_prefixes_share_a_bucket_without_seeing_each_other(s3_server: S3Server, 
 
 
 def test_unreachable_endpoint(tmp_path: Path, s3_server: S3Server) -> None:  # noqa: F811
-    import socket
-
-    with socket.socket() as s:  # a port nobody listens on
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()  # a port nobody listens on
     st = S3Store("fite-x", endpoint_url=f"http://127.0.0.1:{port}", cache_dir=tmp_path, timeout_s=0.5)
     with pytest.raises(OSError, match=r"S3 bucket s3://fite-x/ at http://127\.0\.0\.1"):
         st.ping()
@@ -254,11 +251,7 @@ def test_api_downloads_from_s3_with_etag_and_range(s3_services: Services) -> Non
 
 
 def test_api_with_the_store_down_answers_503(s3_services: Services, tmp_path: Path) -> None:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     with client_for(s3_services) as c:
         sub = c.post("/v1/subjects", json={"name": "s3"}).json()
         out = c.post(f"/v1/subjects/{sub['id']}/outfits", json={"name": "skirt"}).json()
