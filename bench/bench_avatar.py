@@ -29,11 +29,9 @@ from fite_core.avatar.posing import Skeleton  # noqa: E402
 from fite_core.avatar.render import PosMapCache  # noqa: E402
 from fite_core.avatar.train import AvatarTrainTask, entries_from_templates, train_avatar  # noqa: E402
 from fite_core.body.canonical import canonical_pose  # noqa: E402
-from fite_core.body.loaders import load_body  # noqa: E402
 from fite_core.data import builtin_motion  # noqa: E402
-from fite_core.data.synthetic import generate  # noqa: E402
 from fite_core.template.config import STAGE_ONE_PRESETS  # noqa: E402
-from fite_core.template.inputs import load_outfit_scans  # noqa: E402
+from tests.fite_core.avatar.avatar_stage2_fixtures import make_stage2_data  # noqa: E402
 
 TEMPLATE_POINTS = STAGE_ONE_PRESETS["cpu"].extraction.num_points  # what a cpu-preset template has (6000)
 OUTFITS = ("tight", "skirt")
@@ -44,23 +42,14 @@ ANIM_BATCH = 8
 THREE_OUTFIT_BUDGET_MIN = 45.0
 
 
-def _standin(outfit_dir: Path, body):  # noqa: ANN001, ANN202
-    from tests.fite_core.avatar.avatar_stage2_fixtures import standin_template
-
-    return standin_template(outfit_dir, body, TEMPLATE_POINTS)
-
-
 def run() -> list[dict]:
     cfg = AvatarTrainConfig.preset("cpu")
     before = torch.get_num_threads()
     torch.set_num_threads(cfg.num_threads or before)
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            generate(Path(tmp) / "s", outfits=OUTFITS, frames=FRAMES, seed=0, config="test")
-            dirs = [Path(tmp) / "s" / o for o in OUTFITS]
-            body = load_body(dirs[0] / "body.npz")
-            templates = [_standin(d, body) for d in dirs]
-            scans = [load_outfit_scans(d, body) for d in dirs]
+            data = make_stage2_data(Path(tmp), OUTFITS, FRAMES, TEMPLATE_POINTS)
+            body, templates, scans = data.body, data.templates, data.scans
             skeleton = Skeleton.from_body(body, canonical_pose())
             task = AvatarTrainTask(scans, entries_from_templates(scans, templates, cfg.net.geom_dim), skeleton, cfg)
             times = []

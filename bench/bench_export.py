@@ -31,11 +31,11 @@ from fite_core.body.loaders import load_body  # noqa: E402
 from fite_core.data import builtin_motion  # noqa: E402
 from fite_core.data.synthetic import generate  # noqa: E402
 from fite_core.export import export_motion  # noqa: E402
-from fite_core.skinning.reference import nearest_point_skinning  # noqa: E402
 from fite_core.template.artefact import Template  # noqa: E402
 from fite_core.template.config import STAGE_ONE_PRESETS  # noqa: E402
-from fite_core.template.extract import Cube, even_surface_points, mesh_level_set  # noqa: E402
+from fite_core.template.extract import Cube, mesh_level_set  # noqa: E402
 from fite_core.template.inputs import load_outfit_scans  # noqa: E402
+from tests.fite_core.avatar.avatar_stage2_fixtures import mesh_template  # noqa: E402
 
 EXTRACTION = STAGE_ONE_PRESETS["cpu"].extraction
 TEMPLATE_POINTS = EXTRACTION.num_points
@@ -52,19 +52,7 @@ def cpu_size_template(outfit_dir: Path, body) -> Template:  # noqa: ANN001
     grid_points = cube.grid_points(res).reshape(-1, 3)
     winding = igl.fast_winding_number(np.asarray(gt.vertices, np.float64), np.asarray(gt.faces, np.int64), grid_points)
     mesh = mesh_level_set((winding.reshape(res, res, res) - 0.5).astype(np.float32), cube).mesh
-    points, normals = even_surface_points(mesh, TEMPLATE_POINTS, 0)
-    verts = np.asarray(mesh.vertices)
-    return Template(
-        vertices=verts,
-        faces=np.asarray(mesh.faces),
-        vertex_weights=nearest_point_skinning(canon, verts),
-        points=points,
-        normals=normals,
-        point_weights=nearest_point_skinning(canon, points),
-        body_vertices=canon.vertices,
-        template_pose=np.zeros(72),
-        meta={"outfit": OUTFIT, "body_fingerprint": body.fingerprint(), "skinning_fingerprint": "nearest"},
-    )
+    return mesh_template(mesh, body, OUTFIT, TEMPLATE_POINTS)
 
 
 def run() -> list[dict]:

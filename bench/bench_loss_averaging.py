@@ -29,14 +29,12 @@ import torch
 from fite_core.avatar.animate import animate
 from fite_core.avatar.config import AvatarTrainConfig, LossConfig
 from fite_core.avatar.train import train_avatar
-from fite_core.body.loaders import load_body
-from fite_core.data.synthetic import generate
 from fite_core.eval.baselines import animate_lbs
 from fite_core.eval.config import EvalConfig
 from fite_core.eval.inputs import OrientedCloud, TriangleMesh
 from fite_core.eval.metrics import CHAMFER_TABLE_SCALE, point_metrics
 from fite_core.eval.run import load_test_set
-from fite_core.template.inputs import load_outfit_scans
+from tests.fite_core.avatar.avatar_stage2_fixtures import make_stage2_data
 
 OUTFITS = ("tight", "skirt", "dress")
 FRAMES = 12
@@ -48,12 +46,6 @@ REFERENCE = LossConfig()
 OLD = replace(
     REFERENCE, normal=3 * REFERENCE.normal, residual=3 * REFERENCE.residual, correction=3 * REFERENCE.correction
 )
-
-
-def _standin(outfit_dir: Path, body):  # noqa: ANN001, ANN202
-    from tests.fite_core.avatar.avatar_stage2_fixtures import standin_template
-
-    return standin_template(outfit_dir, body, TEMPLATE_POINTS)
 
 
 def _score(frames, test) -> tuple[float, float]:  # noqa: ANN001
@@ -69,11 +61,8 @@ def run() -> list[dict]:
     figures: list[dict] = []
     before = torch.get_num_threads()
     with tempfile.TemporaryDirectory() as tmp:
-        generate(Path(tmp) / "s", outfits=OUTFITS, frames=FRAMES, seed=0, config="test")
-        dirs = [Path(tmp) / "s" / o for o in OUTFITS]
-        body = load_body(dirs[0] / "body.npz")
-        templates = [_standin(d, body) for d in dirs]
-        scans = [load_outfit_scans(d, body) for d in dirs]
+        data = make_stage2_data(Path(tmp), OUTFITS, FRAMES, TEMPLATE_POINTS)
+        dirs, body, templates, scans = data.dirs, data.body, data.templates, data.scans
         splits = {s: [load_test_set(d, s) for d in dirs] for s in ("train", "test")}
         lbs_done = False
         for label, loss in (("reference", REFERENCE), ("old_sum_xyz", OLD)):

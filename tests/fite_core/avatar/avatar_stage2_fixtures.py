@@ -48,9 +48,9 @@ TINY_TRAIN = AvatarTrainConfig(
 )
 
 
-def standin_template(outfit_dir: Path, body: BodyModel, num_points: int = STANDIN_POINTS, seed: int = 0) -> Template:
-    """A stand-in template from the outfit's ground-truth canonical mesh (see the module docstring)."""
-    mesh = trimesh.load(outfit_dir / "gt_canonical.ply", process=False)
+def mesh_template(mesh: trimesh.Trimesh, body: BodyModel, outfit: str, num_points: int, seed: int = 0) -> Template:
+    """A stand-in template on a canonical mesh of ``outfit``: ``num_points`` points spread evenly on it,
+    nearest-body-point skinning weights for them and for the mesh vertices."""
     canon = pose_canonical(body, canonical_pose())
     points, normals = even_surface_points(mesh, num_points, seed)
     verts = np.asarray(mesh.vertices, np.float64)
@@ -63,8 +63,14 @@ def standin_template(outfit_dir: Path, body: BodyModel, num_points: int = STANDI
         point_weights=nearest_point_skinning(canon, points),
         body_vertices=canon.vertices,
         template_pose=np.zeros(72),
-        meta={"outfit": outfit_dir.name, "body_fingerprint": body.fingerprint(), "skinning_fingerprint": "nearest"},
+        meta={"outfit": outfit, "body_fingerprint": body.fingerprint(), "skinning_fingerprint": "nearest"},
     )
+
+
+def standin_template(outfit_dir: Path, body: BodyModel, num_points: int = STANDIN_POINTS, seed: int = 0) -> Template:
+    """A stand-in template from the outfit's ground-truth canonical mesh (see the module docstring)."""
+    mesh = trimesh.load(outfit_dir / "gt_canonical.ply", process=False)
+    return mesh_template(mesh, body, outfit_dir.name, num_points, seed)
 
 
 def with_steps(config: AvatarTrainConfig, steps: int) -> AvatarTrainConfig:
@@ -82,19 +88,24 @@ class Stage2Data:
     scans: list[OutfitScans]
 
 
-@pytest.fixture(scope="session")
-def stage2_data(tmp_path_factory: pytest.TempPathFactory) -> Stage2Data:
-    root = tmp_path_factory.mktemp("stage2")
-    generate(root / "synth", outfits=("tight", "skirt"), frames=6, seed=0, config="test")
-    dirs = [root / "synth" / "tight", root / "synth" / "skirt"]
+def make_stage2_data(root: Path, outfits: tuple[str, ...], frames: int, num_points: int = STANDIN_POINTS) -> Stage2Data:
+    """The synthetic subject (test preset, seed 0) generated in ``root/synth``, with stand-in templates of
+    ``num_points`` points."""
+    generate(root / "synth", outfits=outfits, frames=frames, seed=0, config="test")
+    dirs = [root / "synth" / o for o in outfits]
     body = load_body(dirs[0] / "body.npz")
     return Stage2Data(
         root=root,
         dirs=dirs,
         body=body,
-        templates=[standin_template(d, body) for d in dirs],
+        templates=[standin_template(d, body, num_points) for d in dirs],
         scans=[load_outfit_scans(d, body) for d in dirs],
     )
+
+
+@pytest.fixture(scope="session")
+def stage2_data(tmp_path_factory: pytest.TempPathFactory) -> Stage2Data:
+    return make_stage2_data(tmp_path_factory.mktemp("stage2"), ("tight", "skirt"), 6)
 
 
 @pytest.fixture(scope="session")
