@@ -130,7 +130,10 @@ def test_pose_answered_by_an_animation_worker(client: TestClient, services: Serv
         return {"data": base64.b64encode(pointbin.encode_frames(pts, nrm, encoding=encoding)).decode()}
 
     url = f"/v1/avatars/{avatar_id}/pose"
-    with start_worker(services.celery, pool="solo", perform_ping_check=False, queues=[ANIMATE_QUEUE]):
+    # loglevel: start_worker sets the root logger's level (to ERROR by default) and never puts it back
+    with start_worker(
+        services.celery, pool="solo", perform_ping_check=False, queues=[ANIMATE_QUEUE], loglevel="WARNING"
+    ):
         r = client.post(url, json={"outfit": "skirt", "poses": [POSE] * 3, "transl": [[0, 0, 1]] * 3})
         refused = client.post(url, json={"outfit": "skirt", "poses": [[4.0] + POSE[1:]]})
     assert r.status_code == 200, r.text

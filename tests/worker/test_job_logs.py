@@ -15,7 +15,8 @@ log = logging.getLogger("fite_core.test_job_logs")
 
 
 @pytest.fixture
-def services(make_services):
+def services(make_services, caplog: pytest.LogCaptureFixture):
+    caplog.set_level(logging.INFO)  # whatever level an earlier test left on the root logger
     return make_services(progress_interval_s=0.2, lease_timeout_s=3)
 
 
