@@ -3,8 +3,6 @@ job ``failed`` with what and why naming the limit and the setting that raises it
 
 from __future__ import annotations
 
-import time
-
 import pytest
 
 from api.db.models import LOCAL_TENANT, Job, JobKind, JobState
@@ -37,7 +35,9 @@ def test_every_job_kind_has_a_time_limit_setting(make_services):
     assert defaults.time_limit_s("template")[0] >= 3600 and defaults.time_limit_s("animation")[0] <= 3600
 
 
-def test_a_job_over_its_limit_fails_naming_the_limit_and_its_setting(make_services):
+def test_a_job_over_its_limit_fails_naming_the_limit_and_its_setting(make_services, monkeypatch):
+    now = [1000.0]
+    monkeypatch.setattr(worker_progress, "clock", lambda: now[0])  # the run's time, not the machine's load
     services = make_services(time_limit_template_s=0.01)
     job_id = add_job(services, "template")
     steps: list[int] = []
@@ -46,7 +46,7 @@ def test_a_job_over_its_limit_fails_naming_the_limit_and_its_setting(make_servic
         for step in range(1000):
             ctx.progress.check_cancelled()  # fite_core's safe point
             steps.append(step)
-            time.sleep(0.005)  # the work: after two steps it has certainly run over 0.01 s
+            now[0] += 0.004  # the work: the third step ends at 0.012 s, over the limit
             ctx.progress.update("template.train", step + 1, 1000)
         return {"steps": 1000}
 
@@ -55,7 +55,7 @@ def test_a_job_over_its_limit_fails_naming_the_limit_and_its_setting(make_servic
     assert row.state == JobState.FAILED.value and row.finished_at is not None
     assert row.error_what == "the job ran over its time limit (0.01 s)"
     assert "FITE_TIME_LIMIT_TEMPLATE_S" in row.error_why and "stage template.train" in row.error_why
-    assert 2 <= len(steps) < 1000
+    assert steps == [0, 1, 2]
 
 
 def test_the_limit_is_per_kind_and_counts_from_the_start_of_the_run(make_services, monkeypatch):
