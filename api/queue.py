@@ -27,7 +27,7 @@ def make_celery(settings: Settings) -> Celery:
     app = Celery("fite", broker=url, backend=url, set_as_current=False)
     timeout = settings.broker_timeout_s
     transport = {
-        "visibility_timeout": settings.visibility_timeout_s,
+        "visibility_timeout": settings.redelivery_after_s,
         "socket_connect_timeout": timeout,
         "socket_timeout": max(timeout, 5.0),
         "max_retries": 0,

@@ -16,6 +16,8 @@ from pydantic import AliasChoices, Field, ValidationError, field_validator, mode
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 MB = 1024 * 1024
+# the default visibility timeout's lead over the longest job time limit (a job's own start-up and upload)
+VISIBILITY_MARGIN_S = 1800.0
 
 
 class SettingsError(ValueError):
@@ -38,7 +40,8 @@ class Settings(BaseSettings):
         broker_timeout_s: connect/read timeout towards Redis from the API (job creation answers 503
             after at most about twice this when the broker is down).
         visibility_timeout_s: how long a task taken by a worker that died stays invisible before Redis
-            delivers it again (must exceed the longest job; the job resumes from its checkpoint).
+            delivers it again (the job resumes from its checkpoint). Unset: the longest ``time_limit_*_s``
+            plus :data:`VISIBILITY_MARGIN_S`, so that Redis never hands a running job to a second worker.
         progress_interval_s: at most one progress write to a job row per this many seconds.
         lease_timeout_s: a running job whose worker has not written for this long is presumed dead.
         webhook_secret: HMAC-SHA256 key of the webhook signature header of the ``local`` tenant (open mode);
@@ -83,7 +86,7 @@ class Settings(BaseSettings):
     torch_threads: int | None = Field(default=None, ge=1)
     animate_torch_threads: int = Field(default=1, ge=1)
     broker_timeout_s: float = Field(default=0.8, gt=0)
-    visibility_timeout_s: float = Field(default=7200.0, gt=0)
+    visibility_timeout_s: float | None = Field(default=None, gt=0)
     progress_interval_s: float = Field(default=1.0, ge=0)
     lease_timeout_s: float = Field(default=60.0, gt=0)
     webhook_secret: str = "change-me"
@@ -159,6 +162,12 @@ class Settings(BaseSettings):
         return value or None
 
     @model_validator(mode="after")
+    def _visibility_after_longest_job(self) -> Settings:
+        if self.visibility_timeout_s is None:
+            self.visibility_timeout_s = max(self.time_limits().values()) + VISIBILITY_MARGIN_S
+        return self
+
+    @model_validator(mode="after")
     def _s3_needs_bucket(self) -> Settings:
         if self.store == "s3" and not self.s3_bucket:
             raise ValueError("FITE_STORE=s3 needs FITE_S3_BUCKET (the bucket's name)")
@@ -190,6 +199,16 @@ class Settings(BaseSettings):
     @property
     def json_limit_bytes(self) -> int:
         return int(self.json_limit_kb * 1024)
+
+    def time_limits(self) -> dict[str, float]:
+        """Every job kind's time limit by setting name (``time_limit_avatar_s``: seconds)."""
+        return {n: float(getattr(self, n)) for n in type(self).model_fields if n.startswith("time_limit_")}
+
+    @property
+    def redelivery_after_s(self) -> float:
+        """The broker's visibility timeout (``visibility_timeout_s``, always set after validation)."""
+        assert self.visibility_timeout_s is not None
+        return self.visibility_timeout_s
 
     def time_limit_s(self, kind: str) -> tuple[float, str]:
         """The time limit of a job kind (``template``, ``avatar``, ``fit_scan``, ``animation``) and the

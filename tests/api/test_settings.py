@@ -53,3 +53,16 @@ def test_a_missing_broker_says_how_to_get_one(monkeypatch):
     monkeypatch.delenv("FITE_REDIS_URL", raising=False)
     with pytest.raises(SettingsError, match="REDIS_URL is not set"):
         load_settings().require_redis()
+
+
+def test_the_default_visibility_timeout_outlasts_every_job(monkeypatch):
+    """Redis must never hand a running job to a second worker: unset, the timeout follows the longest
+    job time limit (the avatar's 8 h by default, or a longer one that a deployment sets)."""
+    monkeypatch.delenv("FITE_VISIBILITY_TIMEOUT_S", raising=False)
+    s = load_settings()
+    assert s.redelivery_after_s == 8 * 3600 + 1800
+    assert s.redelivery_after_s > max(s.time_limits().values())
+    monkeypatch.setenv("FITE_TIME_LIMIT_TEMPLATE_S", str(12 * 3600))
+    assert load_settings().redelivery_after_s == 12 * 3600 + 1800
+    monkeypatch.setenv("FITE_VISIBILITY_TIMEOUT_S", "3")  # a test's quick redelivery stays possible
+    assert load_settings().redelivery_after_s == 3

@@ -425,11 +425,11 @@ def _check_values(services: Mapping[str, Any]) -> list[str]:
         problems.append(f"the store is {settings.store!r}: machines share artefacts only through s3")
     if settings.auth_mode != "keys":
         problems.append(f"auth mode {settings.auth_mode!r}: a deployment on a network needs API keys")
-    limits = {n: float(getattr(settings, n)) for n in Settings.model_fields if n.startswith("time_limit_")}
-    if limits and settings.visibility_timeout_s <= max(limits.values()):
+    limits = settings.time_limits()
+    if limits and settings.redelivery_after_s <= max(limits.values()):
         longest = max(limits, key=limits.__getitem__)
         problems.append(
-            f"FITE_VISIBILITY_TIMEOUT_S={settings.visibility_timeout_s:g} does not exceed {longest} "
+            f"FITE_VISIBILITY_TIMEOUT_S={settings.redelivery_after_s:g} does not exceed {longest} "
             f"({limits[longest]:g} s): Redis would hand a running task to a second worker"
         )
     redis = urlsplit(settings.require_redis())

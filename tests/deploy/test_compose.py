@@ -137,7 +137,7 @@ BROKEN = [
     (_set_env("worker-animate", "REDIS_URL", "redis://redis:6379/1"), "worker-animate: its environment differs"),
     (_set_env("api", "FITE_AUTH_MODE", "open"), "auth mode 'open'"),
     (_set_env("api", "FITE_STORE", "local"), "the store is 'local'"),
-    (_set_env("api", "FITE_VISIBILITY_TIMEOUT_S", None), "Redis would hand a running task to a second worker"),
+    (_set_env("api", "FITE_VISIBILITY_TIMEOUT_S", "7200"), "Redis would hand a running task to a second worker"),
     (_set_env("api", "FITE_S3_ENDPOINT_URL", "s3:8333"), "not a valid configuration"),
     (_set_env("api", "FITE_S3_ENDPOINT_URL", "http://s3:9000"), "not the s3 service's probed port"),
     (_set_env("api", "DATABASE_URL", "postgresql://fite:x@db:5432/fite"), "not the postgres service's"),
