@@ -24,18 +24,22 @@ from __future__ import annotations
 import logging
 import os
 import re
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 from urllib.parse import quote
 
 import anyio
+from fastapi import APIRouter
 from starlette.requests import Request
 from starlette.responses import Response, StreamingResponse
 
 from api.errors import ApiError
 
 log = logging.getLogger(__name__)
+
+Endpoint = TypeVar("Endpoint", bound=Callable[..., object])
 
 CHUNK_BYTES = 64 * 1024
 DEFAULT_CACHE_CONTROL = "private, max-age=0, must-revalidate"
@@ -234,3 +238,17 @@ def download_response(
         return Response(body if length == size else body[first : first + length], status, headers, media_type)
     assert path is not None
     return StreamingResponse(_file_chunks(Path(path), first, length), status, headers, media_type)
+
+
+def head_too(router: APIRouter, path: str) -> Callable[[Endpoint], Endpoint]:
+    """Registers a download endpoint on ``path`` for ``HEAD`` as well (FastAPI answers only the methods a
+    route declares; clients and caches ask ``HEAD`` for a file's size and tag). The same function, so the
+    same checks, the router's dependencies (the API key) included; :func:`download_response` sends the
+    headers without the body. Left out of the OpenAPI schema (one operation per download).
+    Use it beside the ``GET`` decorator, with the same path."""
+
+    def register(endpoint: Endpoint) -> Endpoint:
+        router.add_api_route(path, endpoint, methods=["HEAD"], include_in_schema=False)
+        return endpoint
+
+    return register

@@ -18,7 +18,7 @@ from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
 from api.jobs import IDEMPOTENCY_HEADER, NewJob, create_job, find_idempotent, located, request_hash, submit_job
 from api.pagination import LimitQuery, OffsetQuery, paginate
-from api.ranges import download_response
+from api.ranges import download_response, head_too
 from api.routes.avatars import get_avatar, trained_artefact
 from api.schemas.avatars import AnimationOut
 from api.schemas.common import Page, problems
@@ -267,6 +267,7 @@ BINARY_RESPONSES = {
 }
 
 
+@head_too(router, "/v1/animations/{animation_id}/frames/{k}")
 @router.get(
     "/v1/animations/{animation_id}/frames/{k}",
     operation_id="getAnimationFrame",
@@ -301,6 +302,7 @@ def get_frame(
     return download_response(request, etag=f"{sha}-{encoding}", media_type=pointbin.MEDIA_TYPE, data=data)
 
 
+@head_too(router, "/v1/animations/{animation_id}/points")
 @router.get(
     "/v1/animations/{animation_id}/points",
     operation_id="getAnimationPoints",
@@ -342,6 +344,7 @@ def hash_text(text: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
+@head_too(router, "/v1/animations/{animation_id}/archive")
 @router.get(
     "/v1/animations/{animation_id}/archive",
     operation_id="getAnimationArchive",

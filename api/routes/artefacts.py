@@ -10,7 +10,7 @@ from api.db.models import Artefact, Tenant
 from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
 from api.pagination import LimitQuery, OffsetQuery, paginate
-from api.ranges import download_response
+from api.ranges import download_response, head_too
 from api.schemas.artefacts import ArtefactOut
 from api.schemas.common import Page, problems
 
@@ -69,6 +69,7 @@ def read_artefact(artefact_id: str, session: SessionDep, tenant: TenantDep) -> A
     return artefact_out(get_artefact(session, tenant, artefact_id))
 
 
+@head_too(router, "/{artefact_id}/content")
 @router.get(
     "/{artefact_id}/content",
     operation_id="downloadArtefact",

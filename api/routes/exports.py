@@ -13,7 +13,7 @@ from api.db.models import Animation, Artefact, Job, JobKind, JobState, Tenant
 from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError
 from api.jobs import IDEMPOTENCY_HEADER, NewJob, submit_job
-from api.ranges import download_response
+from api.ranges import download_response, head_too
 from api.routes.animations import get_animation
 from api.routes.avatars import get_avatar, trained_artefact
 from api.schemas.common import problems
@@ -136,6 +136,7 @@ def list_exports(animation_id: str, session: SessionDep, tenant: TenantDep) -> l
     return [export_out(a) for a in _owned(session, tenant, EXPORT_KIND, "animation", ani.id)]
 
 
+@head_too(router, "/v1/animations/{animation_id}/exports/{format}")
 @router.get(
     "/v1/animations/{animation_id}/exports/{format}",
     operation_id="downloadExport",
@@ -192,6 +193,7 @@ def _preview(services: ServicesDep, request: Request, found: list[Artefact], wha
     return download_response(request, etag=art.sha256, media_type=PNG, path=path)
 
 
+@head_too(router, "/v1/avatars/{avatar_id}/preview.png")
 @router.get(
     "/v1/avatars/{avatar_id}/preview.png",
     operation_id="getAvatarPreview",
@@ -208,6 +210,7 @@ def avatar_preview(
     return _preview(services, request, found, f"avatar {avatar.id}", "an avatar trained by an avatar job")
 
 
+@head_too(router, "/v1/animations/{animation_id}/preview.png")
 @router.get(
     "/v1/animations/{animation_id}/preview.png",
     operation_id="getAnimationPreview",

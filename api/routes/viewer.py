@@ -21,7 +21,7 @@ from pathlib import Path
 from fastapi import APIRouter, Request, Response
 
 from api.errors import ApiError
-from api.ranges import download_response
+from api.ranges import download_response, head_too
 
 router = APIRouter(include_in_schema=False)
 
@@ -130,6 +130,7 @@ def _send(request: Request, body: bytes, gz: bytes | None, etag: str, media_type
     return response
 
 
+@head_too(router, "/viewer")
 @router.get("/viewer")
 def viewer_page(request: Request) -> Response:
     """The viewer's page (no API key needed). It is told the server's auth mode, so that in keys mode it
@@ -144,6 +145,7 @@ def viewer_page(request: Request) -> Response:
     return response
 
 
+@head_too(router, "/viewer/assets/{name}")
 @router.get("/viewer/assets/{name}")
 def viewer_asset(name: str, request: Request, v: str | None = None) -> Response:
     """One built asset; cached for a year when asked for by its current version."""

@@ -311,3 +311,8 @@ def test_cli_migrates_a_new_database_first(tmp_path) -> None:
     assert r.exit_code == 0, r.output
     assert (tmp_path / "new" / "fite.db").is_file()
     assert [line.split()[:2] for line in r.stdout.splitlines()[1:]] == [["local", "local"]]
+
+
+def test_head_on_a_download_needs_a_key_too(anon: TestClient) -> None:
+    r = anon.head("/v1/artefacts/art_x/content")
+    assert r.status_code == 401 and "bearer" in r.headers["www-authenticate"].lower()

@@ -413,3 +413,28 @@ def test_artefacts(client: TestClient, services: Services, trained, subject: dic
     with services.db.session() as s:
         services.store.delete(s.get(Artefact, other_art).key)
     assert_problem(client.get(f"/v1/artefacts/{other_art}/content"), 404, "missing from the store")
+
+
+def test_downloads_answer_head_with_the_get_headers_and_no_body(
+    client: TestClient, services: Services, trained, tmp_path
+) -> None:
+    """A client (or a cache) asks HEAD for a download's size and tag: the GET's status and headers,
+    Content-Length included, and no body; a range and a matching tag too."""
+    ani_id, _, _ = add_animation(services, trained[0], tmp_path, frames=3, points=20)
+    for url in (
+        f"/v1/artefacts/{trained[1]}/content",
+        f"/v1/animations/{ani_id}/frames/1",
+        f"/v1/animations/{ani_id}/points",
+        f"/v1/animations/{ani_id}/archive",
+    ):
+        got, head = client.get(url), client.head(url)
+        assert (head.status_code, head.content) == (200, b""), url
+        for name in ("content-type", "content-length", "etag", "accept-ranges", "cache-control"):
+            assert head.headers.get(name) == got.headers.get(name), (url, name)
+        assert int(head.headers["content-length"]) == len(got.content)
+        part = client.head(url, headers={"Range": "bytes=2-5"})
+        assert part.status_code == 206 and part.headers["content-length"] == "4" and part.content == b""
+        assert client.head(url, headers={"If-None-Match": got.headers["etag"]}).status_code == 304
+    for missing in (f"/v1/animations/{ani_id}/frames/7", "/v1/artefacts/art_nope/content"):
+        r = client.head(missing)  # the GET's problem answer, its body left out
+        assert r.status_code == 404 and r.headers["content-type"].startswith("application/problem+json")

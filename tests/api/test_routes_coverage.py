@@ -6,6 +6,7 @@ problem+json."""
 from __future__ import annotations
 
 import pytest
+from fastapi.routing import iter_route_contexts
 from fastapi.testclient import TestClient
 
 from tests.api.test_routes_support import (  # noqa: F401
@@ -114,6 +115,20 @@ IDS = {
     "k": "0",
     "format": "glb",
 }
+
+
+def test_every_download_answers_head_and_nothing_else_does(client: TestClient) -> None:
+    """Downloads (the operations that answer 304 to If-None-Match) also answer HEAD, through the same
+    endpoint; HEAD on any other route is 405."""
+    spec = client.get("/openapi.json").json()
+    downloads = {p for p, item in spec["paths"].items() for op in item.values() if "304" in op.get("responses", {})}
+    assert downloads >= {"/v1/artefacts/{artefact_id}/content", "/v1/animations/{animation_id}/archive"}
+    routes = list(iter_route_contexts(client.app.routes))
+    heads = {r.path: r.endpoint for r in routes if r.methods == {"HEAD"}}
+    gets = {r.path: r.endpoint for r in routes if "GET" in (r.methods or ())}
+    assert set(heads) == downloads | {"/viewer", "/viewer/assets/{name}"}
+    assert all(heads[p] is gets[p] for p in heads)
+    assert client.head("/v1/subjects").status_code == 405
 
 
 def test_every_route_is_listed(client: TestClient) -> None:
