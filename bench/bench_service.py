@@ -1,6 +1,6 @@
 """Service figures on the real stack, started here on loopback: the API (uvicorn) and one Celery
 worker per queue (``train``, ``animate``, ``--pool solo``) as child processes, a SQLite database in a
-temporary FITE_DATA_DIR, and the machine's Redis (db :data:`REDIS_DB`, flushed before and after).
+temporary FITE_DATA_DIR, and the machine's Redis (db ``service_stack.REDIS_DB``, flushed before and after).
 
 1. Status polling: :data:`POLL_CLIENTS` asyncio clients (httpx.AsyncClient, one connection each)
    each GET ``/v1/jobs/{id}`` :data:`POLL_REQUESTS` times, back to back ("closed loop", the stress
@@ -30,15 +30,12 @@ import asyncio
 import json
 import os
 import re
-import signal
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -46,21 +43,14 @@ from typing import Any
 import anyio.to_thread
 import httpx
 import numpy as np
-import redis
 
-from api.serve import api_args, worker_args
-from tests.ports import free_port
+from bench.service_stack import AUTH, REDIS_URL, Child, Stack, cpu_seconds, flush_redis, proc_status_kib
 
-REDIS_DB = 12
-REDIS_URL = f"redis://127.0.0.1:6379/{REDIS_DB}"
 CACHE = Path(__file__).resolve().parents[1] / ".bench" / "service"
-SKINNING_RESOLUTION = 32
 # Template steps: posing cost depends on the avatar's sizes (the tiny preset's), not on how well it is
 # trained; 20 steps keep the template job at ~20-40 s instead of the preset's 150 (~2 min on a busy box).
 TEMPLATE_STEPS = 20
-READY_TIMEOUT_S = 120.0
 JOB_TIMEOUT_S = 300.0
-STOP_TIMEOUT_S = 15.0
 
 POLL_CLIENTS = 50
 POLL_REQUESTS = 40
@@ -83,7 +73,6 @@ POSE_P50_TARGET_MS = 500.0
 POSE_ANGLE_SD = 0.15
 
 MIB = 1024 * 1024
-AUTH: dict[str, str] = {}  # the Authorization header of the bench's API key (made by Stack.prepare)
 
 
 # ---------------------------------------------------------------------------------------------- data
@@ -124,176 +113,6 @@ def _big_scan(synth: Path) -> Path:
     os.replace(tmp, path)
     marker.write_text(str(path.stat().st_size))
     return path
-
-
-# ---------------------------------------------------------------------------------------------- processes
-
-
-def _proc_status_kib(pid: int, key: str) -> int:
-    with open(f"/proc/{pid}/status") as fh:
-        for line in fh:
-            if line.startswith(key + ":"):
-                return int(line.split()[1])
-    raise KeyError(key)
-
-
-def _descendants(pid: int) -> list[int]:
-    children: dict[int, list[int]] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as fh:
-                    ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            children.setdefault(ppid, []).append(int(entry))
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        out.append(p)
-        todo.extend(children.get(p, []))
-    return out
-
-
-def _cpu_s(pid: int) -> float:
-    """User + system CPU seconds of ``pid`` and its descendants (the live ones)."""
-    total = 0
-    for p in _descendants(pid):
-        try:
-            with open(f"/proc/{p}/stat") as fh:
-                fields = fh.read().rsplit(")", 1)[1].split()
-            total += int(fields[11]) + int(fields[12])
-        except (OSError, IndexError, ValueError):
-            continue
-    return total / os.sysconf("SC_CLK_TCK")
-
-
-@dataclass
-class Child:
-    name: str
-    popen: subprocess.Popen
-    log: Path
-
-    def tail(self, lines: int = 30) -> str:
-        try:
-            return "\n".join(self.log.read_text(errors="replace").splitlines()[-lines:])
-        except OSError:
-            return ""
-
-
-@dataclass
-class Stack:
-    """The service's processes on loopback, sharing a data dir, a SQLite file and a Redis db."""
-
-    root: Path
-    children: list[Child] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        self.data_dir = self.root / "data"
-        self.db_url = f"sqlite:///{self.data_dir / 'fite.db'}"
-        self.env = dict(os.environ)
-        self.env.update(
-            FITE_DATA_DIR=str(self.data_dir),
-            REDIS_URL=REDIS_URL,
-            DATABASE_URL=self.db_url,
-            FITE_SKINNING_RESOLUTION=str(SKINNING_RESOLUTION),
-            PYOPENGL_PLATFORM="osmesa",
-            PYTHONUNBUFFERED="1",
-            FITE_RATE_LIMIT_PER_MIN="0",  # 50 clients on one address: the per-client rate limit would answer 429
-            FITE_AUTH_MODE="keys",  # as deployed: every request carries a tenant's API key (checked per request)
-        )
-
-    def prepare(self) -> None:
-        from api.db.migrate import upgrade
-
-        self.data_dir.mkdir(parents=True, exist_ok=True)
-        upgrade(self.db_url)
-        from api.auth import create_key
-        from api.db.session import Database
-
-        db = Database(self.db_url)
-        try:
-            with db.session() as s:
-                AUTH["Authorization"] = f"Bearer {create_key(s, 'local', 'bench').key}"
-        finally:
-            db.dispose()
-
-    def spawn(self, name: str, args: list[str]) -> Child:
-        log = self.root / f"{name}.log"
-        with log.open("wb") as out:
-            popen = subprocess.Popen(
-                [sys.executable, *args],
-                env=self.env,
-                cwd=Path(__file__).resolve().parents[1],
-                stdin=subprocess.DEVNULL,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )
-        child = Child(name, popen, log)
-        self.children.append(child)
-        return child
-
-    def start_api(self, workers: int = 1) -> tuple[Child, str]:
-        port = free_port()
-        child = self.spawn(f"api-w{workers}-{port}", api_args("127.0.0.1", port, workers))
-        url = f"http://127.0.0.1:{port}"
-        self._wait(child, lambda: _ready(url), "GET /readyz answering 200")
-        return child, url
-
-    def start_worker(self, queue: str) -> Child:
-        return self.spawn(f"worker-{queue}", worker_args(queue, f"bench-{queue}-{os.getpid()}@%h"))
-
-    def wait_worker(self, child: Child) -> None:
-        self._wait(child, lambda: " ready." in child.log.read_text(errors="replace"), "the worker's 'ready.' line")
-
-    def _wait(self, child: Child, ok: Callable[[], bool], what: str) -> None:
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        while time.monotonic() < deadline:
-            if child.popen.poll() is not None:
-                raise RuntimeError(f"{child.name} exited with code {child.popen.returncode}:\n{child.tail()}")
-            if ok():
-                return
-            time.sleep(0.2)
-        raise RuntimeError(f"{child.name}: no {what} within {READY_TIMEOUT_S:.0f} s:\n{child.tail()}")
-
-    def stop(self, child: Child) -> None:
-        """SIGTERM to the API's process group, SIGQUIT (cold shutdown) to a worker's; SIGKILL after a while."""
-        if child.popen.poll() is None:
-            sig = signal.SIGTERM if child.name.startswith("api") else signal.SIGQUIT
-            try:
-                os.killpg(child.popen.pid, sig)
-            except ProcessLookupError:
-                pass
-            try:
-                child.popen.wait(timeout=STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                os.killpg(child.popen.pid, signal.SIGKILL)
-                child.popen.wait()
-        if child in self.children:
-            self.children.remove(child)
-
-    def stop_all(self) -> None:
-        for child in list(self.children):
-            try:
-                self.stop(child)
-            except Exception as err:  # keep stopping the others
-                sys.stderr.write(f"[bench service] stopping {child.name}: {err}\n")
-
-
-def _ready(url: str) -> bool:
-    try:
-        return httpx.get(url + "/readyz", timeout=2).status_code == 200
-    except httpx.HTTPError:
-        return False
-
-
-def _flush_redis() -> None:
-    client = redis.Redis.from_url(REDIS_URL)
-    try:
-        client.flushdb()
-    finally:
-        client.close()
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -370,7 +189,7 @@ async def _poll_clients(url: str, path: str, clients: int, count: int, interval_
 
 
 def _poll_figures(label: str, url: str, pid: int, path: str, interval_s: float, target: float | None) -> list[dict]:
-    cpu0, client0, t0 = _cpu_s(pid), time.process_time(), time.perf_counter()
+    cpu0, client0, t0 = cpu_seconds(pid), time.process_time(), time.perf_counter()
     lat = asyncio.run(_poll_clients(url, path, POLL_CLIENTS, POLL_REQUESTS, interval_s))
     wall = time.perf_counter() - t0 - 0.5  # less the start-up pause
     n = len(lat)
@@ -379,7 +198,7 @@ def _poll_figures(label: str, url: str, pid: int, path: str, interval_s: float, 
         "requests_per_client": POLL_REQUESTS,
         "interval_s": interval_s or None,
         "throughput_rps": round(n / wall, 1),
-        "server_cpu_ms_per_request": round((_cpu_s(pid) - cpu0 - 0.0) * 1000 / n, 3),
+        "server_cpu_ms_per_request": round((cpu_seconds(pid) - cpu0 - 0.0) * 1000 / n, 3),
         "client_cpu_ms_per_request": round((time.process_time() - client0) * 1000 / n, 3),
     }
     ms = [x * 1000 for x in lat]
@@ -534,7 +353,7 @@ class _RssSampler(threading.Thread):
 
     def run(self) -> None:
         while not self._halt.is_set():
-            kib = _proc_status_kib(self.pid, "VmRSS")
+            kib = proc_status_kib(self.pid, "VmRSS")
             self.peak_kib = max(self.peak_kib, kib)
             self.series.append((time.perf_counter(), kib))
             self._halt.wait(RSS_SAMPLE_S)
@@ -548,7 +367,7 @@ class _RssSampler(threading.Thread):
 
 
 def _upload_figures(c: httpx.Client, pid: int, outfit_id: str, path: Path) -> list[dict]:
-    before_kib = _proc_status_kib(pid, "VmRSS")
+    before_kib = proc_status_kib(pid, "VmRSS")
     try:  # reset VmHWM to the current RSS (Linux: "5" to clear_refs), so VmHWM is this upload's peak
         Path(f"/proc/{pid}/clear_refs").write_text("5")
         hwm_reset = True
@@ -570,7 +389,7 @@ def _upload_figures(c: httpx.Client, pid: int, outfit_id: str, path: Path) -> li
         body.close()
         sampler.stop()
     scans = _ok(r)["scans"]
-    hwm_kib = _proc_status_kib(pid, "VmHWM")
+    hwm_kib = proc_status_kib(pid, "VmHWM")
     peak_kib = max(sampler.peak_kib, hwm_kib) if hwm_reset else sampler.peak_kib
     size_mib = body.size / MIB
     sent = (body.done_at or t0 + total) - t0
@@ -680,7 +499,7 @@ def run() -> list[dict]:
     big = _big_scan(synth)
     figures: list[dict] = []
     _log(f"data ready in {time.perf_counter() - t_data:.1f} s ({big.stat().st_size / MIB:.0f} MiB scan)")
-    _flush_redis()
+    flush_redis()
     with tempfile.TemporaryDirectory(prefix="fite-bench-service-") as tmp:
         stack = Stack(Path(tmp))
         try:
@@ -693,7 +512,7 @@ def run() -> list[dict]:
                 figures += _scenario(stack, c, url, pid, synth, big, (train, animate))
         finally:
             stack.stop_all()
-            _flush_redis()
+            flush_redis()
     return figures
 
 
