@@ -190,15 +190,13 @@ def training_budget(avatar: Avatar) -> str:
     seconds = s.get("seconds")
     if isinstance(seconds, int | float):
         parts.append(f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s")
-    stage_one = sorted(
-        {
-            str(avatar.outfit(n).meta["train_steps"])
-            for n in avatar.outfit_names
-            if "train_steps" in avatar.outfit(n).meta
-        }
-    )
+    stage_one = [
+        f"{n} {avatar.outfit(n).meta['train_steps']}"
+        for n in avatar.outfit_names
+        if "train_steps" in avatar.outfit(n).meta
+    ]
     if stage_one:
-        parts.append(f"after stage one: {'/'.join(stage_one)} steps per template")
+        parts.append(f"after stage one ({', '.join(stage_one)} template steps)")
     return ", ".join(parts)
 
 

@@ -2,6 +2,7 @@
 """The `pop` and `lbs` baselines: POP's settings, FITE's budget, the LBS maths against a direct evaluation,
 and `fite avatar train --baseline pop`."""
 
+import copy
 import json
 
 import numpy as np
@@ -82,6 +83,15 @@ def test_pop_baseline_trains_without_a_corrector_and_animates(stage2_data):
     assert "2 steps x batch 2" in text and "no corrector" in text and "400/500 points per outfit" in text
     with pytest.raises(InvalidInputError, match="one point count per outfit"):
         train_pop_baseline(d.scans, with_steps(TINY_TRAIN, 1), d.body, [POP_POINTS])
+
+
+def test_the_budget_names_each_outfits_stage_one_steps(trained):
+    """Per outfit, in the avatar's order (two outfits with the same count are both named)."""
+    avatar = copy.deepcopy(trained.avatar)  # the fixture is shared
+    for entry, steps in zip((avatar.outfit(n) for n in avatar.outfit_names), (700, 700), strict=True):
+        entry.meta["train_steps"] = steps
+    names = avatar.outfit_names
+    assert f"after stage one ({names[0]} 700, {names[1]} 700 template steps)" in training_budget(avatar)
 
 
 def test_lbs_baseline_matches_direct_lbs(stage2_data, trained):
