@@ -162,12 +162,6 @@ class Settings(BaseSettings):
         return value or None
 
     @model_validator(mode="after")
-    def _visibility_after_longest_job(self) -> Settings:
-        if self.visibility_timeout_s is None:
-            self.visibility_timeout_s = max(self.time_limits().values()) + VISIBILITY_MARGIN_S
-        return self
-
-    @model_validator(mode="after")
     def _s3_needs_bucket(self) -> Settings:
         if self.store == "s3" and not self.s3_bucket:
             raise ValueError("FITE_STORE=s3 needs FITE_S3_BUCKET (the bucket's name)")
@@ -206,9 +200,11 @@ class Settings(BaseSettings):
 
     @property
     def redelivery_after_s(self) -> float:
-        """The broker's visibility timeout (``visibility_timeout_s``, always set after validation)."""
-        assert self.visibility_timeout_s is not None
-        return self.visibility_timeout_s
+        """The broker's visibility timeout: ``visibility_timeout_s``, else the longest job time limit plus
+        :data:`VISIBILITY_MARGIN_S`."""
+        if self.visibility_timeout_s is not None:
+            return self.visibility_timeout_s
+        return max(self.time_limits().values()) + VISIBILITY_MARGIN_S
 
     def time_limit_s(self, kind: str) -> tuple[float, str]:
         """The time limit of a job kind (``template``, ``avatar``, ``fit_scan``, ``animation``) and the
