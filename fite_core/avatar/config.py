@@ -19,6 +19,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from fite_core.avatar.batches import OUTFIT_SAMPLINGS, steps_per_epoch
 from fite_core.avatar.render import RenderConfig
 from fite_core.config_io import check_positive, config_from_dict
 from fite_core.errors import InvalidInputError
@@ -263,7 +264,11 @@ class AvatarTrainConfig:
         batch_size: scans per step (the reference: 4).
         epochs: passes over every training scan when ``steps`` is None (the reference: 401).
         steps: total optimizer steps (None: from ``epochs``).
-        points_per_step: template points used per step (None: all).
+        outfit_sampling: how batches draw scans from the outfits (:mod:`fite_core.avatar.batches`):
+            ``"frames"`` (the reference's: one shuffled dataset of every outfit's scans, so a batch
+            mixes outfits) or ``"balanced"`` (each outfit equally often, whatever its scan count).
+        points_per_step: template points used per pose per step (None: all; with outfits of
+            different sizes, the smallest template's count).
         gt_points_per_step: GT points per scan per step (None: all).
         num_threads: torch threads during training (None: leave torch's setting).
         seed: seed of the features' init and of every step's sampling.
@@ -280,6 +285,7 @@ class AvatarTrainConfig:
     batch_size: int = 4
     epochs: int = 401
     steps: int | None = None
+    outfit_sampling: str = "frames"
     points_per_step: int | None = None
     gt_points_per_step: int | None = None
     num_threads: int | None = None
@@ -298,6 +304,8 @@ class AvatarTrainConfig:
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low):
                 what = "an integer >= 0" if name == "steps" else "a positive integer"
                 raise InvalidInputError(f"{name} = {value!r}", what + ("" if name == "batch_size" else " or None"))
+        if self.outfit_sampling not in OUTFIT_SAMPLINGS:
+            raise InvalidInputError(f"outfit_sampling = {self.outfit_sampling!r}", " | ".join(OUTFIT_SAMPLINGS))
         if self.render.resolution != self.net.resolution:
             raise InvalidInputError(
                 f"render resolution {self.render.resolution} != U-Net resolution {self.net.resolution}",
@@ -316,10 +324,10 @@ class AvatarTrainConfig:
         return replace(AVATAR_TRAIN_PRESETS[name], **overrides)
 
     def total_steps(self, scans_per_outfit: list[int]) -> int:
-        """``steps``, or ``epochs`` x the steps of one pass over every outfit's scans."""
+        """``steps``, or ``epochs`` x the batches of one pass over every outfit's scans."""
         if self.steps is not None:
             return self.steps
-        return self.epochs * sum(math.ceil(s / self.batch_size) for s in scans_per_outfit)
+        return self.epochs * steps_per_epoch(scans_per_outfit, self.batch_size, self.outfit_sampling)  # type: ignore[arg-type]
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

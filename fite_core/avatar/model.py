@@ -16,6 +16,11 @@ Per point k (canonical template point p_k with skinning weights w_k and feature 
 - r_k = ``residual_scale`` x R_k r̂_k, n_k = normalise(R_k n̂_k);
 - q_k = T_k (p_k + c_k) + r_k (+ transl).
 
+A batch may mix outfits (stage two's training draws every batch from all outfits' frames, as
+the reference does): then ``points``, ``weights``, ``geom`` and ``uv`` carry a leading batch
+dimension, one point set per pose (each pose's own outfit's template points, the same count N
+for all), and the decoder's BatchNorm normalises over all of them at once.
+
 Dimension legend: B batch (poses), V views, H/W map size, N template points, J joints,
 G C_geom, P C_pose.
 """
@@ -47,14 +52,15 @@ class AvatarOutput:
         points: q_k, the clothed points.
         normals: unit normals n_k.
         residuals: r_k, the posed, scaled residuals (metres), for the residual regulariser.
-        corrections: c_k, the template corrections in canonical space (metres), for their regulariser.
+        corrections: c_k, the template corrections in canonical space (metres), for their regulariser
+            (one row per point, or per pose and point when the point sets are per pose).
         lbs_points: T_k (p_k + c_k) + transl, the corrected template posed by LBS only.
     """
 
     points: Float[Tensor, "B N 3"]
     normals: Float[Tensor, "B N 3"]
     residuals: Float[Tensor, "B N 3"]
-    corrections: Float[Tensor, "N 3"]
+    corrections: Float[Tensor, "N 3"] | Float[Tensor, "B N 3"]
     lbs_points: Float[Tensor, "B N 3"]
 
 
@@ -86,41 +92,47 @@ class PointAvatar(nn.Module):
     def forward(
         self,
         posmaps: Float[Tensor, "B V 3 H W"],
-        points: Float[Tensor, "N 3"],
-        weights: Float[Tensor, "N J"],
-        geom: Float[Tensor, "N G"],
+        points: Float[Tensor, "N 3"] | Float[Tensor, "B N 3"],
+        weights: Float[Tensor, "N J"] | Float[Tensor, "B N J"],
+        geom: Float[Tensor, "N G"] | Float[Tensor, "B N G"],
         transforms: Float[Tensor, "B J 4 4"],
         transl: Float[Tensor, "B 3"] | None = None,
-        uv: Float[Tensor, "V N 2"] | None = None,
+        uv: Float[Tensor, "V N 2"] | Float[Tensor, "B V N 2"] | None = None,
     ) -> AvatarOutput:
-        """Clothed points and normals of one outfit's template in B poses.
+        """Clothed points and normals of template points in B poses.
 
         Args:
             posmaps: position maps of the poses (root orientation removed, no translation).
-            points: canonical template points p_k (any subset of the template, e.g. a random batch).
-            weights: their skinning weights.
-            geom: their geometric features g_k (the outfit's rows of :class:`GeometricFeatures`).
+            points: canonical template points p_k (any subset of the template, e.g. a random batch),
+                one set for every pose (N x 3) or one per pose (B x N x 3: poses of several outfits).
+            weights: their skinning weights (N x J, or B x N x J with per-pose points).
+            geom: their geometric features g_k (the outfit's rows of :class:`GeometricFeatures`;
+                B x N x G with per-pose points).
             transforms: relative joint transforms canonical -> posed, root orientation included.
             transl: translation added at the end (None: none, or already in ``transforms``).
-            uv: ``project_template(points)`` if already computed.
+            uv: ``project_template(points)`` if already computed (B x V x N x 2 with per-pose points).
         """
         cfg = self.config
-        b, n = posmaps.shape[0], points.shape[0]
+        b = posmaps.shape[0]
         res = cfg.resolution
         _shape("posmaps", posmaps, (None, cfg.num_views, 3, res, res), f"B x {cfg.num_views} x 3 x {res} x {res}")
-        _shape("points", points, (None, 3), "N x 3")
-        _shape("weights", weights, (n, None), f"{n} x J (one row per point)")
-        _shape("geom", geom, (n, cfg.geom_dim), f"{n} x {cfg.geom_dim}")
-        j = weights.shape[1]
+        per_pose = points.ndim == 3
+        lead: tuple[int, ...] = (b,) if per_pose else ()
+        lead_text = f"{b} x " if per_pose else ""
+        _shape("points", points, (*lead, None, 3), f"{lead_text}N x 3")
+        n = points.shape[-2]
+        _shape("weights", weights, (*lead, n, None), f"{lead_text}{n} x J (one row per point)")
+        _shape("geom", geom, (*lead, n, cfg.geom_dim), f"{lead_text}{n} x {cfg.geom_dim}")
+        j = weights.shape[-1]
         _shape("transforms", transforms, (b, j, 4, 4), f"{b} x {j} x 4 x 4 (one per pose and joint)")
         if transl is not None:
             _shape("transl", transl, (b, 3), f"{b} x 3")
         if uv is None:
-            uv = self.project_template(points)
-        _shape("uv", uv, (cfg.num_views, n, 2), f"{cfg.num_views} x {n} x 2")
+            uv = torch.stack([self.project_template(p) for p in points]) if per_pose else self.project_template(points)
+        _shape("uv", uv, (*lead, cfg.num_views, n, 2), f"{lead_text}{cfg.num_views} x {n} x 2")
 
         pose_feat = sample_features(self.encoder(posmaps), uv)
-        corrections = self.corrector(geom) if self.corrector is not None else geom.new_zeros(n, 3)
+        corrections = self.corrector(geom) if self.corrector is not None else geom.new_zeros(*geom.shape[:-1], 3)
         local = self.decoder(pose_feat, geom.expand(b, -1, -1), points.expand(b, -1, -1))
 
         blended = blend_transforms(weights, transforms)

@@ -1,14 +1,18 @@
 """Stage two's training: several outfits of one subject at once, through the project's one loop.
 
 Shared: the U-Nets, the corrector C and the decoder D (:class:`PointAvatar`); per outfit: its
-template and its geometric features (:class:`GeometricFeatures`). Step ``s`` trains outfit
-``s mod K`` (round robin) on ``batch_size`` of its training scans. All randomness of a step
-(which scans, which template points, which GT points) comes from a generator seeded by
-``(seed, step)``, so a resumed run repeats exactly what an uninterrupted one would do, with no
-extra state in the checkpoint.
+template and its geometric features (:class:`GeometricFeatures`). Every batch draws its
+``batch_size`` scans from all outfits at once, as the reference does (one shuffled dataset of
+every outfit's scans: :mod:`fite_core.avatar.batches`), so BatchNorm's statistics and Adam's
+moments follow all outfits rather than whichever came last; each pose of the batch carries its
+own outfit's template points, and one decoder pass normalises over all of them. All randomness
+of a step (which scans, which template points, which GT points) comes from generators seeded by
+``(seed, step)`` and ``(seed, epoch)``, so a resumed run repeats exactly what an uninterrupted one
+would do, with no extra state in the checkpoint.
 
-Subsampling (the ``cpu`` preset): each step uses a random subset of the template points and, per
-scan, a random subset of the GT points of about the same density, so both Chamfer directions
+Subsampling (the ``cpu`` preset): each pose of a step uses its own random subset of its
+template's points (the same count for every pose: ``points_per_step``, or the smallest template
+of the batch) and a random subset of its scan's GT points of about the same density, so both Chamfer directions
 stay balanced; the whole template is used at animation. Position maps and transforms of the
 training poses are computed once, before the first step (through a :class:`PosMapCache`).
 
@@ -34,6 +38,7 @@ import torch
 
 from fite_core.avatar.animate import batch_inputs, outfit_tensors
 from fite_core.avatar.artefact import Avatar, OutfitEntry
+from fite_core.avatar.batches import BatchItem, batch_items
 from fite_core.avatar.config import AVATAR_TRAIN_PRESETS, AvatarTrainConfig
 from fite_core.avatar.decoder import GeometricFeatures
 from fite_core.avatar.losses import avatar_loss
@@ -72,6 +77,11 @@ def check_templates(outfits: list[OutfitScans], templates: list[Template], body:
             raise IncompatibleArtefactError(
                 f"template of {o.name} has {t.point_weights.shape[1]} weight columns", f"{body.num_joints} (the body's)"
             )
+
+
+def _rows(x: torch.Tensor, sel: torch.Tensor | None, dim: int = 0) -> torch.Tensor:
+    """``x``'s rows ``sel`` along ``dim`` (all of them for None)."""
+    return x if sel is None else x.index_select(dim, sel)
 
 
 class _Prepared:
@@ -129,36 +139,55 @@ class AvatarTrainTask:
     def _rng(self, step: int) -> np.random.Generator:
         return np.random.default_rng([self.config.seed, step])
 
+    def batch(self, step: int) -> list[BatchItem]:
+        """The (outfit, scan) pairs of step ``step``'s batch, drawn from all outfits."""
+        cfg = self.config
+        counts = [p.scans.num_scans for p in self.outfits]
+        return batch_items(counts, step, cfg.batch_size, cfg.seed, cfg.outfit_sampling)  # type: ignore[arg-type]
+
     def compute_loss(self, step: int) -> LossOutput:
         cfg = self.config
-        prep = self.outfits[step % len(self.outfits)]
+        items = self.batch(step)
         rng = self._rng(step)
-        s = prep.scans.num_scans
-        frames = rng.choice(s, size=min(cfg.batch_size, s), replace=False)
-        n = prep.entry.num_points
-        idx = (
-            np.sort(rng.choice(n, size=cfg.points_per_step, replace=False))
-            if cfg.points_per_step and cfg.points_per_step < n
-            else None
+        preps = [self.outfits[it.outfit] for it in items]
+        n = min(p.entry.num_points for p in preps)
+        if cfg.points_per_step:
+            n = min(n, cfg.points_per_step)
+        m = min(p.gt[it.scan].shape[0] for p, it in zip(preps, items, strict=True))
+        if cfg.gt_points_per_step:
+            m = min(m, cfg.gt_points_per_step)
+        pts, w, geom, uv, posmaps, transforms, transl, gt, gt_n = ([] for _ in range(9))
+        for prep, it in zip(preps, items, strict=True):
+            t = prep.tensors
+            rows = self.geom(prep.entry.name)
+            sel = (
+                torch.as_tensor(np.sort(rng.choice(prep.entry.num_points, size=n, replace=False)), device=rows.device)
+                if n < prep.entry.num_points
+                else None
+            )
+            pts.append(_rows(t["points"], sel))
+            w.append(_rows(t["point_weights"], sel))
+            geom.append(_rows(rows, sel))
+            uv.append(_rows(self.uv[prep.entry.name], sel, dim=1))
+            x = prep.inputs
+            posmaps.append(x.posmaps[it.scan])
+            transforms.append(x.transforms[it.scan])
+            transl.append(x.transl[it.scan])
+            g = torch.as_tensor(rng.choice(prep.gt[it.scan].shape[0], size=m, replace=False))
+            gt.append(prep.gt[it.scan][g])
+            gt_n.append(prep.gt_n[it.scan][g])
+        g_rows = torch.stack(geom)
+        out = self.model(
+            torch.stack(posmaps),
+            torch.stack(pts),
+            torch.stack(w),
+            g_rows,
+            torch.stack(transforms),
+            torch.stack(transl),
+            torch.stack(uv),
         )
-        gt, gt_n = [], []
-        m_min = min(prep.gt[f].shape[0] for f in frames)
-        m = min(cfg.gt_points_per_step or m_min, m_min)
-        for f in frames:
-            sel = torch.as_tensor(rng.choice(prep.gt[f].shape[0], size=m, replace=False))
-            gt.append(prep.gt[f][sel])
-            gt_n.append(prep.gt_n[f][sel])
-        t = prep.tensors
-        geom = self.geom(prep.entry.name)
-        pts, w, uv = t["points"], t["point_weights"], self.uv[prep.entry.name]
-        if idx is not None:
-            it = torch.as_tensor(idx, device=pts.device)
-            pts, w, geom, uv = pts[it], w[it], geom[it], uv[:, it]
-        fi = torch.as_tensor(frames, device=pts.device)
-        x = prep.inputs
-        out = self.model(x.posmaps[fi], pts, w, geom, x.transforms[fi], x.transl[fi], uv)
         weight = cfg.loss.normal_weight_at(step, max(self.total_steps, 1))
-        terms = avatar_loss(out, geom, torch.stack(gt), torch.stack(gt_n), cfg.loss, weight)
+        terms = avatar_loss(out, g_rows, torch.stack(gt), torch.stack(gt_n), cfg.loss, weight)
         return LossOutput(total=terms.total, terms={k: v for k, v in terms.as_dict().items() if k != "total"})
 
     def extra_state(self) -> dict[str, Any]:

@@ -130,3 +130,28 @@ def test_bad_inputs_say_what_is_accepted() -> None:
         model(maps, pts, w, geom[:5], tr)
     with pytest.raises(ShapeError, match="B x 4 x 3 x 16 x 16"):
         model(maps[..., :8], pts, w, geom, tr)
+
+
+def test_per_pose_point_sets_equal_one_shared_set_and_mix_outfits() -> None:
+    """Points, weights, features and uv given per pose (B x N x ...) give exactly what the shared
+    set gives; with two different sets each pose gets its own set's output (eval mode: BatchNorm
+    by its running statistics, so the poses do not see each other)."""
+    torch.manual_seed(0)
+    model = PointAvatar(TINY).eval()
+    maps, pts, _, w, tr = _inputs(TINY)
+    geom = 0.1 * torch.randn(N, TINY.geom_dim)
+    with torch.no_grad():
+        shared = model(maps, pts, w, geom, tr)
+        per_pose = model(maps, pts.expand(2, -1, -1), w.expand(2, -1, -1), geom.expand(2, -1, -1), tr)
+        assert per_pose.corrections.shape == (2, N, 3)
+        for a, b in ((shared.points, per_pose.points), (shared.normals, per_pose.normals)):
+            assert torch.allclose(a, b, atol=1e-6)
+        other_pts, _ = sphere_points(N)
+        other_pts = 0.5 * other_pts[torch.randperm(N)]
+        other_geom = 0.1 * torch.randn(N, TINY.geom_dim)
+        mixed = model(maps, torch.stack([pts, other_pts]), torch.stack([w, w]), torch.stack([geom, other_geom]), tr)
+        alone = model(maps[1:], other_pts, w, other_geom, tr[1:])
+    assert torch.allclose(mixed.points[0], shared.points[0], atol=1e-6)
+    assert torch.allclose(mixed.points[1], alone.points[0], atol=1e-6)
+    with pytest.raises(ShapeError, match="2 x 64 x 8|geom"):
+        model(maps, pts.expand(2, -1, -1), w.expand(2, -1, -1), geom, tr)
