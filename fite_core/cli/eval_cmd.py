@@ -7,11 +7,14 @@ anything is animated; ``OUT_PREFIX.md`` and ``OUT_PREFIX.json`` are written atom
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from fite_core.cli.common import err_console, fail, library_errors, print_json, progress_bar
+
+if TYPE_CHECKING:
+    from fite_core.body.model import BodyModel
 
 METHOD_SEPARATOR = ","
 
@@ -20,7 +23,7 @@ def _parse_methods(text: str | None, has_pop: bool) -> list[str]:
     from fite_core.eval.run import DEFAULT_METHODS, EVAL_METHODS
 
     if text is None:
-        return [*DEFAULT_METHODS, *(["pop"] if has_pop else [])]
+        return [*DEFAULT_METHODS, *(["pop", "body"] if has_pop else [])]
     methods = [m.strip() for m in text.split(METHOD_SEPARATOR) if m.strip()]
     unknown = [m for m in methods if m not in EVAL_METHODS]
     if not methods or unknown:
@@ -31,6 +34,15 @@ def _parse_methods(text: str | None, has_pop: bool) -> list[str]:
             "(an avatar from `fite avatar train ... --baseline pop`); accepted: give it, or leave out pop"
         )
     return methods
+
+
+def _subject_body(outfit_dirs: list[Path]) -> BodyModel:
+    """The body the outfit folders were made on (their ``body.npz``, as `fite avatar train` reads it)."""
+    from fite_core.body.loaders import load_body
+    from fite_core.template.inputs import folder_body_path
+
+    saved = folder_body_path(outfit_dirs[0]) if outfit_dirs else None
+    return load_body(saved) if saved is not None else load_body("default")
 
 
 def evaluate(
@@ -44,7 +56,10 @@ def evaluate(
     ] = None,
     methods: Annotated[
         str | None,
-        typer.Option("--methods", help="comma-separated: fite,lbs,pop (default: fite,lbs, plus pop if given)"),
+        typer.Option(
+            "--methods",
+            help="comma-separated: fite,lbs,pop,body (default: fite,lbs, plus pop and body if --pop-baseline is given)",
+        ),
     ] = None,
     preset: Annotated[str, typer.Option("--preset", help="evaluation preset: paper | fast | points")] = "paper",
     split: Annotated[str, typer.Option("--split", help="scan folder inside each outfit folder")] = "test",
@@ -55,8 +70,9 @@ def evaluate(
     show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show a progress bar")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="print the results as JSON instead of the table")] = False,
 ) -> None:
-    """Score the avatar (fite), its template by LBS only (lbs) and the POP-like baseline (pop) on held-out scans;
-    the table states each method's training budget."""
+    """Score the avatar (fite), its template by LBS only (lbs), the POP-like baseline (pop) and the minimal body
+    posed by LBS (body) on held-out scans; the table states each method's training budget and flags a trained
+    method worse than its floor (fite: lbs, pop: body)."""
     from fite_core.avatar.artefact import load_avatar
     from fite_core.eval.config import EvalConfig
     from fite_core.eval.run import eval_output_paths, evaluate_avatar, load_test_set
@@ -68,10 +84,12 @@ def evaluate(
         model = load_avatar(avatar)
         for d in outfit_dirs:
             model.outfit(d.name)  # unknown outfit: the error lists the avatar's outfits
-        pop_model = load_avatar(pop_baseline) if pop_baseline is not None and "pop" in chosen else None
+        wants_pop = pop_baseline is not None and ("pop" in chosen or "body" in chosen)
+        pop_model = load_avatar(pop_baseline) if wants_pop and pop_baseline is not None else None
+        body = _subject_body(outfit_dirs) if "body" in chosen and pop_model is None else None
         tests = [load_test_set(d, split, max_frames) for d in outfit_dirs]
         with progress_bar(show_progress and not as_json) as progress:
-            table = evaluate_avatar(model, tests, chosen, pop_model, config, batch_size, progress)
+            table = evaluate_avatar(model, tests, chosen, pop_model, config, batch_size, progress, body=body)
         table.write_markdown(md_path)
         table.write_json(json_path)
     if as_json:

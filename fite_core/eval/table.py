@@ -4,7 +4,9 @@
 the frames themselves). :meth:`EvalTable.to_markdown` writes it like paper Table 1: methods as
 rows, outfits as columns, each cell ``chamfer/cosine`` (e.g. ``0.455/0.963``), ``n/a`` where a
 method has no result for an outfit; with :attr:`EvalTable.budgets`, a last column says how each
-method was trained. :meth:`EvalTable.to_dict` gives the raw numbers (JSON).
+method was trained; with :attr:`EvalTable.floors`, a trained method's cell that is worse (higher
+Chamfer) than its floor's (the same model before training) is marked and explained under the table.
+:meth:`EvalTable.to_dict` gives the raw numbers (JSON).
 Files are written atomically (:mod:`fite_core.atomic`).
 """
 
@@ -26,6 +28,7 @@ DEFAULT_DIGITS = 3
 MISSING_CELL = "n/a"
 METHOD_HEADER = "Method"
 BUDGET_HEADER = "Training budget"
+FLOOR_MARK = " (worse than its floor)"
 JSON_INDENT = 2
 FORMAT_VERSION = 1
 
@@ -84,6 +87,8 @@ class EvalTable:
         digits: decimals in the markdown cells.
         budgets: per method, how it was trained (its training budget); when given, the markdown
             has a last column with it and the JSON a ``budgets`` entry.
+        floors: trained method -> its floor method (both rows of the table): a cell worse than the
+            floor's cell of the same outfit is marked ``(worse than its floor)``.
     """
 
     methods: tuple[str, ...]
@@ -92,6 +97,7 @@ class EvalTable:
     config: dict[str, Any] | None = None
     digits: int = DEFAULT_DIGITS
     budgets: Mapping[str, str] | None = None
+    floors: Mapping[str, str] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "methods", _check_names("method", self.methods))
@@ -101,6 +107,11 @@ class EvalTable:
                 raise InvalidInputError(f"budget of unknown method {method!r}", f"one of {list(self.methods)}")
             if not isinstance(text, str) or "|" in text or "\n" in text:
                 raise InvalidInputError(f"budget of {method!r}: {text!r}", "one line of text without '|'")
+        for method, floor in (self.floors or {}).items():
+            if method not in self.methods or floor not in self.methods or method == floor:
+                raise InvalidInputError(
+                    f"floor {floor!r} of {method!r}", f"two different methods of {list(self.methods)}"
+                )
         for method, row in self.cells.items():
             if method not in self.methods:
                 raise InvalidInputError(f"results for unknown method {method!r}", f"one of {list(self.methods)}")
@@ -127,11 +138,18 @@ class EvalTable:
     def cell(self, method: str, outfit: str) -> CellResult | None:
         return self.cells.get(method, {}).get(outfit)
 
+    def worse_than_floor(self, method: str, outfit: str) -> bool:
+        """The method's Chamfer on the outfit is higher than its floor's (False without a floor or cell)."""
+        floor = (self.floors or {}).get(method)
+        c, f = self.cell(method, outfit), self.cell(floor, outfit) if floor else None
+        return c is not None and f is not None and c.chamfer > f.chamfer
+
     def format_cell(self, method: str, outfit: str) -> str:
         c = self.cell(method, outfit)
         if c is None:
             return MISSING_CELL
-        return f"{c.chamfer_scaled:.{self.digits}f}/{c.cosine:.{self.digits}f}"
+        mark = FLOOR_MARK if self.worse_than_floor(method, outfit) else ""
+        return f"{c.chamfer_scaled:.{self.digits}f}/{c.cosine:.{self.digits}f}{mark}"
 
     def to_markdown(self) -> str:
         """The table in markdown (header, separator, one row per method; the budget column last when
@@ -146,6 +164,10 @@ class EvalTable:
             if self.budgets is not None:
                 cells.append(self.budgets.get(method, MISSING_CELL))
             lines.append("| " + " | ".join(cells) + " |")
+        flagged = [f"{m} on {o}" for m in self.methods for o in self.outfits if self.worse_than_floor(m, o)]
+        if flagged:
+            floors = ", ".join(f"{m}'s is {f}" for m, f in (self.floors or {}).items())
+            lines += ["", f"Worse than its floor ({floors}): {', '.join(flagged)}. A bug to find, not a result."]
         return "\n".join(lines) + "\n"
 
     def to_dict(self) -> dict[str, Any]:
@@ -163,6 +185,7 @@ class EvalTable:
                         "chamfer_x1e5": c.chamfer_scaled,
                         "cosine": c.cosine,
                         "num_frames": len(c.frames),
+                        "worse_than_floor": self.worse_than_floor(method, outfit),
                         "frames": [f.to_dict() for f in c.frames],
                     }
                 )
@@ -177,6 +200,7 @@ class EvalTable:
             "outfits": list(self.outfits),
             "config": self.config,
             "budgets": dict(self.budgets) if self.budgets is not None else None,
+            "floors": dict(self.floors) if self.floors is not None else None,
             "results": results,
         }
 

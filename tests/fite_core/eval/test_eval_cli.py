@@ -40,7 +40,7 @@ def test_eval_writes_table(tiny_avatar, stage2_data):
     assert res.exit_code == 0, res.output
     md, js = prefix.with_suffix(".md"), prefix.with_suffix(".json")
     assert md.is_file() and js.is_file()
-    lines = md.read_text().splitlines()
+    lines = [line for line in md.read_text().splitlines() if line.startswith("|")]  # a floor note may follow
     assert lines[0].split("|")[1:-1] == [" Method ", " tight ", " Training budget "]
     rows = {line.split("|")[1].strip(): line.split("|")[2].strip() for line in lines[2:]}
     budgets = {line.split("|")[1].strip(): line.split("|")[3].strip() for line in lines[2:]}
@@ -70,8 +70,8 @@ def test_eval_bad_inputs_write_nothing(tiny_avatar, stage2_data, tmp_path):
     tight = str(stage2_data.dirs[0])
     res = runner.invoke(app, ["eval", str(avatar), tight, "--methods", "pop", "--out", str(prefix)])
     assert res.exit_code == 2 and "needs --pop-baseline" in _text(res)
-    res = runner.invoke(app, ["eval", str(avatar), tight, "--methods", "fite,body", "--out", str(prefix)])
-    assert res.exit_code == 2 and "unknown methods ['body']" in _text(res) and "fite, lbs, pop" in _text(res)
+    res = runner.invoke(app, ["eval", str(avatar), tight, "--methods", "fite,coat", "--out", str(prefix)])
+    assert res.exit_code == 2 and "unknown methods ['coat']" in _text(res) and "fite, lbs, pop, body" in _text(res)
     assert not (tmp_path / "bad").exists()
 
 
@@ -98,6 +98,8 @@ def test_evaluate_avatar_pop_method(tiny_avatar, stage2_data, tmp_path):
     with pytest.raises(InvalidInputError, match="not trained as the pop baseline"):
         evaluate_avatar(model, tests, ("pop",), pop_avatar=model)
     with pytest.raises(InvalidInputError, match="unknown methods"):
+        evaluate_avatar(model, tests, ("fite", "coat"))
+    with pytest.raises(InvalidInputError, match="'body' needs the body model"):
         evaluate_avatar(model, tests, ("fite", "body"))
     prefix = tmp_path / "t"
     args = ["eval", str(tiny_avatar[1]), str(d.dirs[0]), "--pop-baseline", str(pop.save(tmp_path / "pop.pt"))]
@@ -106,7 +108,28 @@ def test_evaluate_avatar_pop_method(tiny_avatar, stage2_data, tmp_path):
             app, [*args, "--preset", "points", "--max-frames", "1", "--out", str(prefix), "--no-progress"]
         )
     assert res.exit_code == 0, res.output
-    rows = [line.split("|")[1].strip() for line in prefix.with_suffix(".md").read_text().splitlines()[2:]]
-    assert rows == ["fite", "lbs", "pop"]
+    lines = prefix.with_suffix(".md").read_text().splitlines()
+    rows = [line.split("|")[1].strip() for line in lines[2:6]]
+    assert rows == ["fite", "lbs", "pop", "body"]  # with --pop-baseline: pop and its floor
+    assert json.loads(prefix.with_suffix(".json").read_text())["floors"] == {"fite": "lbs", "pop": "body"}
     with pytest.raises(InvalidInputError, match="max_frames"):
         load_test_set(stage2_data.dirs[0], max_frames=0)
+
+
+def test_body_floor_is_pop_before_training(stage2_data):
+    """`body` is pop's starting point: the body's points posed by LBS, the same from the pop avatar's
+    own points and from the body model; pop trained 0 steps (zero-initialised residuals) scores the same."""
+    from fite_core.eval.baselines import train_pop_baseline
+    from fite_core.eval.run import evaluate_avatar, load_test_set
+
+    d = stage2_data
+    with single_thread():
+        pop = train_pop_baseline(d.scans, with_steps(TINY_TRAIN, 0), d.body, 600).avatar
+        tests = [load_test_set(d.dirs[1], max_frames=1)]
+        with_pop = evaluate_avatar(pop, tests, ("fite", "body"), pop_avatar=pop, config="points")
+        from_body = evaluate_avatar(pop, tests, ("lbs", "body"), body=d.body, config="points")
+    untrained, floor = with_pop.cell("fite", "skirt"), with_pop.cell("body", "skirt")
+    assert untrained is not None and floor is not None and from_body.cell("body", "skirt") is not None
+    assert floor.chamfer == pytest.approx(untrained.chamfer, rel=1e-6)
+    assert from_body.cell("body", "skirt").chamfer == pytest.approx(floor.chamfer, rel=1e-6)
+    assert with_pop.budgets["body"].startswith("no training: the minimal body")

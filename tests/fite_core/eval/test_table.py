@@ -82,3 +82,25 @@ def test_bad_tables_raise(kwargs, match) -> None:
 def test_empty_cell_raises() -> None:
     with pytest.raises(InvalidInputError, match="no frames"):
         CellResult.from_frames([])
+
+
+def test_a_trained_method_worse_than_its_floor_is_flagged() -> None:
+    scores = {
+        "fite": {"tight": (1.0e-5, 0.95), "dress": (3.0e-5, 0.90)},
+        "lbs": {"tight": (2.0e-5, 0.94), "dress": (2.5e-5, 0.91)},
+    }
+    table = EvalTable.from_scores(scores)
+    plain = table.to_markdown()
+    assert "floor" not in plain
+    flagged = EvalTable(table.methods, table.outfits, table.cells, floors={"fite": "lbs"})
+    assert flagged.worse_than_floor("fite", "dress") and not flagged.worse_than_floor("fite", "tight")
+    assert not flagged.worse_than_floor("lbs", "dress")  # a floor has no floor
+    md = flagged.to_markdown()
+    assert "| fite | 1.000/0.950 | 3.000/0.900 (worse than its floor) |" in md
+    assert "Worse than its floor (fite's is lbs): fite on dress." in md
+    data = flagged.to_dict()
+    assert data["floors"] == {"fite": "lbs"}
+    assert data["results"]["fite"]["dress"]["worse_than_floor"] is True
+    assert data["results"]["fite"]["tight"]["worse_than_floor"] is False
+    with pytest.raises(InvalidInputError, match="floor 'pop' of 'fite'"):
+        EvalTable(table.methods, table.outfits, table.cells, floors={"fite": "pop"})
