@@ -29,9 +29,10 @@ Dimension legend: K outfits, S scans of an outfit, B batch, N template points, M
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -52,7 +53,7 @@ from fite_core.errors import IncompatibleArtefactError, InvalidInputError
 from fite_core.progress import NULL_PROGRESS, Progress
 from fite_core.template.artefact import Template
 from fite_core.template.inputs import OutfitScans
-from fite_core.train import LossOutput, TrainLoopConfig, TrainResult, run_training
+from fite_core.train import Callback, LossOutput, TrainLoopConfig, TrainResult, run_training
 
 log = logging.getLogger(__name__)
 
@@ -199,6 +200,12 @@ class AvatarTrainTask:
             raise IncompatibleArtefactError(f"checkpoint has outfits {state.get('outfits')}", f"the outfits {names}")
 
 
+class TaskMonitor(Protocol):
+    """A loop callback that needs the training task (its networks and features) to do its work."""
+
+    def bind(self, task: AvatarTrainTask) -> Callback: ...
+
+
 @dataclass(frozen=True)
 class AvatarTrainResult:
     """The trained avatar and the loop's result."""
@@ -237,13 +244,15 @@ def train_avatar(
     checkpoint_path: str | Path | None = None,
     resume_from: str | Path | None = None,
     summary: dict[str, Any] | None = None,
+    monitors: Sequence[TaskMonitor] = (),
 ) -> AvatarTrainResult:
     """Train stage two on ``outfits`` (one template each, same order) and build the avatar.
 
     ``body`` defaults to the first outfit folder's ``body.npz`` (or the built-in body).
     Raises :class:`InvalidInputError` / :class:`IncompatibleArtefactError` before any training
     on mismatched inputs. Nothing is written but the checkpoint; save the avatar with
-    :meth:`Avatar.save`.
+    :meth:`Avatar.save`. ``monitors`` are bound to the training task (``monitor.bind(task)``) and
+    run as callbacks of the loop (e.g. :class:`~fite_core.eval.convergence.ConvergenceMonitor`).
     """
     if body is None:
         body = load_body(outfits[0].body_path) if outfits and outfits[0].body_path else load_body("default")
@@ -259,6 +268,7 @@ def train_avatar(
             task,
             loop,
             progress,
+            callbacks=[m.bind(task) for m in monitors],
             checkpoint_path=checkpoint_path,
             resume_from=resume_from,
             meta={"config": config.to_dict()},

@@ -66,6 +66,15 @@ def train(
     checkpoint: Annotated[Path | None, typer.Option("--checkpoint", help="checkpoint file (default: OUT.ckpt)")] = None,
     resume: Annotated[Path | None, typer.Option("--resume", help="resume from this checkpoint")] = None,
     threads: Annotated[int | None, typer.Option("--threads", help="torch threads (default: the preset's)")] = None,
+    curve: Annotated[
+        Path | None,
+        typer.Option(
+            "--curve",
+            help="write the convergence curve here (JSON): held-out Chamfer of each folder's test scans while training",
+        ),
+    ] = None,
+    curve_every: Annotated[int, typer.Option("--curve-every", help="--curve: steps between scores")] = 100,
+    curve_frames: Annotated[int, typer.Option("--curve-frames", help="--curve: test scans per outfit")] = 4,
     show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show a progress bar")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
 ) -> None:
@@ -74,6 +83,8 @@ def train(
     from fite_core.avatar.train import train_avatar
     from fite_core.body.loaders import load_body
     from fite_core.eval.baselines import TRAINED_BASELINES, pop_points_for_preset, train_pop_baseline
+    from fite_core.eval.convergence import ConvergenceMonitor
+    from fite_core.eval.run import load_test_set
     from fite_core.template.artefact import load_template
     from fite_core.template.inputs import STAGE_TWO_MIN_SCANS, folder_body_path, load_outfit_scans
 
@@ -98,15 +109,30 @@ def train(
         model = load_body(body if body is not None else folder_body if folder_body is not None else "default")
         scans = [load_outfit_scans(d, model, min_scans=STAGE_TWO_MIN_SCANS) for d in outfit_dirs]
         ckpt = checkpoint or out.with_suffix(out.suffix + ".ckpt")
+        monitors = []
+        if curve is not None:
+            tests = [load_test_set(d) for d in outfit_dirs]
+            monitors.append(ConvergenceMonitor(tests, baseline or "fite", curve_every, curve_frames))
         with progress_bar(show_progress and not as_json) as progress:
             if baseline is not None:
                 counts = [t.points.shape[0] for t in tpls] if tpls else points or pop_points_for_preset(preset)
                 result = train_pop_baseline(
-                    scans, config, model, counts, progress=progress, checkpoint_path=ckpt, resume_from=resume
+                    scans,
+                    config,
+                    model,
+                    counts,
+                    progress=progress,
+                    checkpoint_path=ckpt,
+                    resume_from=resume,
+                    monitors=monitors,
                 )
             else:
-                result = train_avatar(scans, tpls, config, model, progress, checkpoint_path=ckpt, resume_from=resume)
+                result = train_avatar(
+                    scans, tpls, config, model, progress, checkpoint_path=ckpt, resume_from=resume, monitors=monitors
+                )
         result.avatar.save(out)
+        if curve is not None:
+            monitors[0].curve.write_json(curve)
     summary = {
         "out": str(out),
         "checkpoint": str(ckpt),
@@ -116,6 +142,9 @@ def train(
         "seconds": result.train.seconds,
         "baseline": baseline,
     }
+    if curve is not None:
+        summary["curve"] = str(curve)
+        summary["converged"] = monitors[0].curve.converged().describe()
     if as_json:
         print_json(summary)
     else:

@@ -97,3 +97,25 @@ def evaluate(
     else:
         typer.echo(table.to_markdown(), nl=False)
         err_console.print(f"written to {md_path} and {json_path}", highlight=False)
+
+
+def plot_curves(
+    curves: Annotated[list[Path], typer.Argument(help="curve JSON files from `fite avatar train --curve`")],
+    out: Annotated[Path, typer.Option("--out", help="PNG to write")],
+    title: Annotated[str, typer.Option("--title", help="the plot's title")] = "",
+    as_json: Annotated[bool, typer.Option("--json", help="print the verdicts as JSON")] = False,
+) -> None:
+    """Plot convergence curves (held-out Chamfer while training) into one PNG and say whether each converged."""
+    from fite_core.eval.convergence import load_curve
+    from fite_core.eval.convergence import plot_curves as draw
+
+    with library_errors():
+        loaded = [load_curve(c) for c in curves]
+        draw(loaded, out, title)
+        verdicts = {c.method: c.converged() for c in loaded}
+    if as_json:
+        print_json({"out": str(out), "verdicts": {m: v.describe() for m, v in verdicts.items()}})
+    else:
+        for method, verdict in verdicts.items():
+            typer.echo(f"{method}: {verdict.describe()}")
+        err_console.print(f"written to {out}", highlight=False)

@@ -42,6 +42,7 @@ app.command("fit-scan")(avatar_cmd.fit_scan)
 app.command("template")(template_cmd.template)
 app.command("template-quality")(template_cmd.template_quality)
 app.command("eval")(eval_cmd.evaluate)
+app.command("plot-curves")(eval_cmd.plot_curves)
 app.command("export")(export_cmd.export)
 app.command("preview")(export_cmd.preview)
 

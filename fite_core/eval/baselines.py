@@ -37,7 +37,7 @@ from fite_core.avatar.animate import DEFAULT_BATCH, AnimationFrames
 from fite_core.avatar.artefact import Avatar, OutfitEntry
 from fite_core.avatar.config import AvatarTrainConfig
 from fite_core.avatar.posing import Skeleton, canonical_transforms, check_motion, pose_normals, pose_template
-from fite_core.avatar.train import AvatarTrainResult, train_avatar
+from fite_core.avatar.train import AvatarTrainResult, TaskMonitor, train_avatar
 from fite_core.body.canonical import canonical_pose, pose_canonical
 from fite_core.body.model import BodyModel
 from fite_core.errors import InvalidInputError
@@ -117,6 +117,7 @@ def train_pop_baseline(
     progress: Progress = NULL_PROGRESS,
     checkpoint_path: str | Path | None = None,
     resume_from: str | Path | None = None,
+    monitors: Sequence[TaskMonitor] = (),
 ) -> AvatarTrainResult:
     """The ``pop`` baseline on every outfit: one body template per outfit (``num_points`` each, or
     one count per outfit: those of the FITE templates), own features, FITE's budget (``config``)
@@ -133,6 +134,7 @@ def train_pop_baseline(
         checkpoint_path,
         resume_from,
         summary={"baseline": POP, "template_points": dict(zip([o.name for o in outfits], counts, strict=True))},
+        monitors=monitors,
     )
 
 

@@ -97,7 +97,10 @@ class StepInfo:
 
 class Callback(Protocol):
     def __call__(self, info: StepInfo) -> bool | None:
-        """Called after each step; return ``True`` to stop training early."""
+        """Called after each step; return ``True`` to stop training early.
+
+        A callback may also have an ``on_start(step: int) -> None`` method: it is called once, with
+        the state the run starts from (step 0, or the step it resumed from), before the first step."""
         ...
 
 
@@ -305,6 +308,10 @@ def run_training(
     params = [p for m in task.modules.values() for p in m.parameters()]
     for m in task.modules.values():
         m.train()
+    for cb in callbacks:
+        on_start = getattr(cb, "on_start", None)
+        if callable(on_start):
+            on_start(step)
     start = time.monotonic()
     loss_value = math.nan
     stopped_early = False
