@@ -3,7 +3,7 @@
 :class:`AvatarNetConfig` holds the sizes of the pose encoder (one U-Net per view,
 :class:`UNetConfig`), the shape decoder D (:class:`DecoderConfig`), the template corrector C
 (:class:`CorrectorConfig`) and the per-outfit geometric features. :class:`LossConfig` holds the
-weights of paper Eq. 10-13 and the schedule of the normal term. Presets: ``paper`` (the
+weights of paper Eq. 10-13 and the schedules of the normal and residual terms. Presets: ``paper`` (the
 reference's sizes: 256² maps, 7 down-sampling levels, ~2.6M parameters per U-Net, D 4 x 256) and
 ``cpu`` (128² maps, a narrower U-Net and decoder, chosen by measuring forward + backward on 2 CPU
 cores: see ``bench/bench_avatar_nets.py``). All values are plain numbers, strings and tuples so a
@@ -182,18 +182,50 @@ class AvatarNetConfig:
         return config_from_dict(cls, d, _SECTIONS, "avatar network")
 
 
+def stepped_factor(step: int, total: int, start_fraction: float, every_fraction: float, rate: float) -> float:
+    """``rate ** ((step - start) // every)`` from ``start`` on, 1 before (POP's ``adjust_loss_weights``
+    with steps for epochs): ``start = round(start_fraction x total)``, ``every = max(1, round(every_fraction
+    x total))`` steps. POP's 250 and 400 of 500 epochs are the fractions 0.5 and 0.8."""
+    if total < 1 or step < 0:
+        raise InvalidInputError(f"step {step} of {total}", "0 <= step and total >= 1")
+    start = int(round(start_fraction * total))
+    if step < start:
+        return 1.0
+    every = max(1, int(round(every_fraction * total)))
+    return float(rate ** ((step - start) // every))
+
+
+_FRACTIONS = ("normal_start_fraction", "residual_decay_start_fraction")
+_PERIODS = ("normal_ramp_every_fraction", "residual_decay_every_fraction")
+_RATES = ("normal_ramp", "residual_decay")
+
+
 @dataclass(frozen=True)
 class LossConfig:
-    """Weights of paper Eq. 10-13 (the reference's values) and the schedule of the normal term.
+    """Weights of paper Eq. 10-13 (the reference's values) and the schedules of the normal and residual terms.
+
+    The schedules work on the step's fraction of the run (FITE's and POP's epochs become steps).
+    With the defaults (FITE's behaviour) the normal term is ``normal_warmup`` then ``normal`` and the
+    residual term is ``residual`` throughout; POP's schedule (``pop_config`` of the ``pop`` baseline) ramps
+    the first and decays the second in steps (:func:`stepped_factor`).
 
     Attributes:
         point_to_plane: weight of the pred -> GT point-to-plane Chamfer term (squared, metres²).
         point_to_point: weight of the GT -> pred point-to-point Chamfer term (squared, metres²).
         normal: weight of the normal L1 term once it is switched on.
-        normal_warmup: weight of the normal term before it is switched on ("held at ~0").
+        normal_warmup: weight of the normal term before it is switched on ("held at ~0"; POP:
+            ``normal`` x 1e-6).
         normal_start_fraction: fraction of training after which the normal term gets ``normal``
-            (the reference: epoch 250 of 401).
+            (the reference: epoch 250 of 401; POP: 250 of 500).
+        normal_ramp: from the start on, the normal weight is multiplied by this every
+            ``normal_ramp_every_fraction`` of the run (1: constant, FITE; POP: 1.05 every 400 epochs).
+        normal_ramp_every_fraction: the ramp's period as a fraction of the run (POP: 400 / 500 = 0.8).
         residual: weight of the L2 regulariser of the residuals r_k (metres²).
+        residual_decay: from ``residual_decay_start_fraction`` on, the residual weight is multiplied by
+            this every ``residual_decay_every_fraction`` of the run (1: constant, FITE; POP: 0.85 every
+            400 epochs from epoch 250).
+        residual_decay_start_fraction: when the decay starts (POP: 250 / 500 = 0.5).
+        residual_decay_every_fraction: the decay's period as a fraction of the run (POP: 0.8).
         correction: weight of the L2 regulariser of the template corrections c_k (metres²).
         geom: weight of the L2 regulariser of the geometric features g_k.
     """
@@ -203,29 +235,52 @@ class LossConfig:
     normal: float = 1.0
     normal_warmup: float = 0.0
     normal_start_fraction: float = REFERENCE_NORMAL_START_EPOCH / REFERENCE_EPOCHS
+    normal_ramp: float = 1.0
+    normal_ramp_every_fraction: float = 1.0
     residual: float = 2e3
+    residual_decay: float = 1.0
+    residual_decay_start_fraction: float = 1.0
+    residual_decay_every_fraction: float = 1.0
     correction: float = 4e2
     geom: float = 1.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
             _non_negative(f.name, getattr(self, f.name))
-        if self.normal_start_fraction > 1:
-            raise InvalidInputError(f"normal_start_fraction = {self.normal_start_fraction}", "a fraction in [0, 1]")
+        for name in _FRACTIONS:
+            if getattr(self, name) > 1:
+                raise InvalidInputError(f"{name} = {getattr(self, name)}", "a fraction in [0, 1]")
+        for name in _PERIODS:
+            check_positive(name, getattr(self, name), "a positive fraction of the run")
+        for name in _RATES:
+            check_positive(name, getattr(self, name), "a positive factor (1: constant)")
 
     def normal_weight_at(self, epoch: int, num_epochs: int) -> float:
-        """The normal term's weight in ``epoch`` (0-based) of ``num_epochs``.
+        """The normal term's weight in ``epoch`` (0-based) of ``num_epochs`` (or step of steps).
 
-        ``normal`` from epoch ``round(normal_start_fraction x num_epochs)`` on (250 of 401 with the
-        reference's values), ``normal_warmup`` before.
+        ``normal_warmup`` before epoch ``round(normal_start_fraction x num_epochs)`` (250 of 401 with
+        the reference's values), then ``normal`` x ``normal_ramp`` ** (periods since the start).
         """
         if num_epochs < 1 or epoch < 0:
             raise InvalidInputError(f"epoch {epoch} of {num_epochs}", "0 <= epoch and num_epochs >= 1")
-        return self.normal if epoch >= self.normal_start_epoch(num_epochs) else self.normal_warmup
+        if epoch < self.normal_start_epoch(num_epochs):
+            return self.normal_warmup
+        ramp = stepped_factor(
+            epoch, num_epochs, self.normal_start_fraction, self.normal_ramp_every_fraction, self.normal_ramp
+        )
+        return self.normal * ramp
 
     def normal_start_epoch(self, num_epochs: int) -> int:
         """First epoch with the full normal weight."""
         return int(round(self.normal_start_fraction * num_epochs))
+
+    def residual_weight_at(self, step: int, total: int) -> float:
+        """The residual regulariser's weight at ``step`` (0-based) of ``total``: ``residual``, times
+        ``residual_decay`` ** (periods since ``residual_decay_start_fraction``) once the decay has started."""
+        decay = stepped_factor(
+            step, total, self.residual_decay_start_fraction, self.residual_decay_every_fraction, self.residual_decay
+        )
+        return self.residual * decay
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -20,8 +20,8 @@ correction weights x 3; ``bench/bench_loss_averaging.py`` measures both on a sma
 
 Nearest neighbours come from :mod:`fite_core.avatar.nearest` (indices without gradient, then a
 differentiable gather). :func:`chamfer_terms` is the data part; :func:`avatar_loss` adds the
-regularisers and weights, with the normal weight of the current epoch passed in (see
-:meth:`LossConfig.normal_weight_at`).
+regularisers and weights, with the normal and residual weights of the current step passed in (see
+:meth:`LossConfig.normal_weight_at` and :meth:`LossConfig.residual_weight_at`).
 
 Dimension legend: B batch (poses), N predicted points, M ground-truth points, G C_geom.
 """
@@ -60,6 +60,7 @@ class LossTerms:
     correction: float
     geom: float
     normal_weight: float
+    residual_weight: float
 
     def as_dict(self) -> dict[str, float]:
         return {
@@ -71,6 +72,7 @@ class LossTerms:
             "correction": self.correction,
             "geom": self.geom,
             "normal_weight": self.normal_weight,
+            "residual_weight": self.residual_weight,
         }
 
 
@@ -116,19 +118,22 @@ def avatar_loss(
     config: LossConfig,
     normal_weight: float | None = None,
     method: str = "auto",
+    residual_weight: float | None = None,
 ) -> LossTerms:
-    """Weighted loss of one batch; ``normal_weight`` defaults to ``config.normal`` (pass
-    ``config.normal_weight_at(epoch, num_epochs)`` to follow the schedule)."""
+    """Weighted loss of one batch; ``normal_weight`` defaults to ``config.normal`` and ``residual_weight``
+    to ``config.residual`` (pass ``config.normal_weight_at(step, total)`` and
+    ``config.residual_weight_at(step, total)`` to follow the schedules)."""
     data = chamfer_terms(output.points, output.normals, gt_points, gt_normals, method)
     residual = (output.residuals**2).mean()
     correction = (output.corrections**2).mean()
     geom_reg = (geom**2).mean()
     w_normal = config.normal if normal_weight is None else normal_weight
+    w_residual = config.residual if residual_weight is None else residual_weight
     total = (
         config.point_to_plane * data.point_to_plane
         + config.point_to_point * data.point_to_point
         + w_normal * data.normal
-        + config.residual * residual
+        + w_residual * residual
         + config.correction * correction
         + config.geom * geom_reg
     )
@@ -141,6 +146,7 @@ def avatar_loss(
         correction=float(correction.detach()),
         geom=float(geom_reg.detach()),
         normal_weight=float(w_normal),
+        residual_weight=float(w_residual),
     )
 
 
@@ -150,7 +156,7 @@ def total_from_terms(terms: LossTerms, config: LossConfig) -> float:
         config.point_to_plane * terms.point_to_plane
         + config.point_to_point * terms.point_to_point
         + terms.normal_weight * terms.normal
-        + config.residual * terms.residual
+        + terms.residual_weight * terms.residual
         + config.correction * terms.correction
         + config.geom * terms.geom
     )

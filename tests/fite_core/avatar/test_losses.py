@@ -124,6 +124,12 @@ def test_loss_matches_a_brute_force_computation() -> None:
     # the schedule's weight replaces config.normal
     off = avatar_loss(out, geom, gt, gt_n, cfg, normal_weight=0.0)
     assert float(off.total) == pytest.approx(want["total"] - 0.7 * want["normal"], rel=1e-9)
+    # and the residual schedule's weight replaces config.residual
+    assert terms.residual_weight == 2e3
+    half = avatar_loss(out, geom, gt, gt_n, cfg, residual_weight=1e3)
+    assert float(half.total) == pytest.approx(want["total"] - 1e3 * want["residual"], rel=1e-9)
+    assert half.as_dict()["residual_weight"] == 1e3
+    assert float(half.total) == pytest.approx(total_from_terms(half, cfg), rel=1e-9)
 
 
 def test_normal_schedule_follows_the_reference() -> None:
@@ -143,3 +149,52 @@ def test_normal_schedule_follows_the_reference() -> None:
     assert LossConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(InvalidInputError, match="fraction"):
         LossConfig(normal_start_fraction=1.5)
+
+
+def _pop_adjust(init: float, epoch: int, mode: str, start: int, every: int) -> float:
+    """POP's adjust_loss_weights, epoch by epoch (qianlim/POP lib/utils_train.py), as the reference."""
+    if epoch < start:
+        return init * 1e-6 if mode == "rise" else init
+    return init * ((1.05 if mode == "rise" else 0.85) ** ((epoch - start) // every))
+
+
+def _pop_schedule(epochs: int) -> LossConfig:
+    """POP's schedule (start 250, every 400 epochs) as fractions of ``epochs``."""
+    return LossConfig(
+        normal_warmup=1e-6,
+        normal_start_fraction=250 / epochs,
+        normal_ramp=1.05,
+        normal_ramp_every_fraction=400 / epochs,
+        residual_decay=0.85,
+        residual_decay_start_fraction=250 / epochs,
+        residual_decay_every_fraction=400 / epochs,
+    )
+
+
+@pytest.mark.parametrize("epochs", [500, 2000])
+def test_stepped_schedules_follow_pops_adjust_loss_weights(epochs: int) -> None:
+    """500: POP's own run (the ramp and the decay never reach their first period); 2000: four periods."""
+    cfg = _pop_schedule(epochs)
+    for e in range(epochs):
+        assert cfg.normal_weight_at(e, epochs) == pytest.approx(_pop_adjust(1.0, e, "rise", 250, 400), rel=1e-12)
+        assert cfg.residual_weight_at(e, epochs) == pytest.approx(_pop_adjust(2e3, e, "decay", 250, 400), rel=1e-12)
+    last = epochs - 1
+    assert cfg.normal_weight_at(last, epochs) == pytest.approx(1.05 ** ((last - 250) // 400))
+    if epochs == 2000:
+        assert cfg.residual_weight_at(1849, 2000) == pytest.approx(2e3 * 0.85**3)
+        assert cfg.residual_weight_at(1850, 2000) == pytest.approx(2e3 * 0.85**4)
+
+
+def test_default_schedules_are_fites() -> None:
+    cfg = LossConfig()
+    assert all(cfg.residual_weight_at(s, 401) == 2e3 for s in range(401))
+    assert all(cfg.normal_weight_at(s, 401) == 1.0 for s in range(250, 401))
+    assert LossConfig.from_dict(_pop_schedule(500).to_dict()) == _pop_schedule(500)
+    with pytest.raises(InvalidInputError, match="residual_decay_start_fraction"):
+        LossConfig(residual_decay_start_fraction=1.2)
+    with pytest.raises(InvalidInputError, match="normal_ramp_every_fraction"):
+        LossConfig(normal_ramp_every_fraction=0.0)
+    with pytest.raises(InvalidInputError, match="residual_decay"):
+        LossConfig(residual_decay=0.0)
+    with pytest.raises(InvalidInputError, match="step -1"):
+        cfg.residual_weight_at(-1, 10)
