@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any
+from typing import Any, Literal, get_args
 
 from fite_core.avatar.render import RenderConfig
 from fite_core.config_io import check_positive, config_from_dict
@@ -31,6 +31,9 @@ REFERENCE_CORRECTION_SCALE = 0.005  # metres per unit of the corrector's output
 REFERENCE_GEOM_INIT_STD = 0.01
 REFERENCE_EPOCHS = 401
 REFERENCE_NORMAL_START_EPOCH = 250
+
+GeomFeatureKind = Literal["per_point", "body_surface"]
+GEOM_FEATURE_KINDS: tuple[str, ...] = get_args(GeomFeatureKind)
 
 
 def _non_negative(name: str, value: float) -> None:
@@ -131,7 +134,14 @@ class AvatarNetConfig:
         unet, decoder, corrector: the sections above.
         num_views: views of the position maps (one U-Net each; the reference: 4).
         geom_dim: C_geom, size of the per-point geometric feature g_k.
-        geom_init_std: g_k is initialised N(0, geom_init_std²).
+        geom_init_std: g_k is initialised N(0, geom_init_std²) (``body_surface``: the vertex codes).
+        geom_features: how g_k is made during training. ``per_point`` (FITE): one auto-decoded row
+            per template point. ``body_surface`` (the ``pop`` baseline, POP's feature map): auto-decoded
+            codes on the vertices of the outfit's canonical mesh, smoothed over the mesh by
+            ``geom_smoothing_layers`` graph convolutions shared across outfits, interpolated
+            barycentrically at each point (:mod:`fite_core.avatar.surface_features`). Either way the
+            trained avatar stores one row per point.
+        geom_smoothing_layers: graph convolutions of ``body_surface`` (POP: 3 conv layers; 0: none).
         residual_scale: metres per unit of the residual head (the reference: 0.01; POP: 0.02).
         use_corrector: build the template corrector C (FITE); False: no C, c_k = 0 (POP has none).
         zero_init_outputs: zero the last layer of the residual head and of C, so that with g = 0
@@ -145,6 +155,8 @@ class AvatarNetConfig:
     num_views: int = NUM_VIEWS
     geom_dim: int = 64
     geom_init_std: float = REFERENCE_GEOM_INIT_STD
+    geom_features: GeomFeatureKind = "per_point"
+    geom_smoothing_layers: int = 3
     residual_scale: float = REFERENCE_RESIDUAL_SCALE
     use_corrector: bool = True
     zero_init_outputs: bool = True
@@ -154,6 +166,11 @@ class AvatarNetConfig:
         check_positive("num_views", self.num_views)
         check_positive("geom_dim", self.geom_dim)
         _non_negative("geom_init_std", self.geom_init_std)
+        if self.geom_features not in GEOM_FEATURE_KINDS:
+            raise InvalidInputError(f"geom_features = {self.geom_features!r}", " | ".join(GEOM_FEATURE_KINDS))
+        n = self.geom_smoothing_layers
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise InvalidInputError(f"geom_smoothing_layers = {n!r}", "an integer >= 0")
         check_positive("residual_scale", self.residual_scale, "a positive scale in metres")
 
     @property

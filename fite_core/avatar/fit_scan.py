@@ -9,6 +9,11 @@ The features start from the source outfit's (``init="outfit"``, the default: a s
 only has to explain the difference) or from N(0, geom_init_std²) (``init="random"``, the
 paper's auto-decoding of a fresh code).
 
+An avatar trained with body-surface features (``net.geom_features = "body_surface"``, the ``pop``
+baseline) keeps only their per-point rows (its vertex codes and smoothing layers are not part of the
+avatar), so a fit optimises per-point rows for it too, as for FITE: POP's own fit optimises its
+feature map instead.
+
 Dimension legend: N template points, M scan points, G C_geom.
 """
 

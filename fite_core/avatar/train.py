@@ -35,11 +35,11 @@ import torch
 from fite_core.avatar.animate import batch_inputs, outfit_tensors
 from fite_core.avatar.artefact import Avatar, OutfitEntry
 from fite_core.avatar.config import AVATAR_TRAIN_PRESETS, AvatarTrainConfig
-from fite_core.avatar.decoder import GeometricFeatures
 from fite_core.avatar.losses import avatar_loss
 from fite_core.avatar.model import PointAvatar
 from fite_core.avatar.posing import Skeleton
 from fite_core.avatar.render import PosMapCache
+from fite_core.avatar.surface_features import build_geometric_features
 from fite_core.body.canonical import canonical_pose
 from fite_core.body.loaders import load_body
 from fite_core.body.model import BodyModel
@@ -106,15 +106,11 @@ class AvatarTrainTask:
         net_cfg = replace(config.net, device=dev)
         torch.manual_seed(config.seed)
         self.model = PointAvatar(net_cfg)
-        self.geom = GeometricFeatures(
-            {e.name: e.num_points for e in entries}, net_cfg.geom_dim, net_cfg.geom_init_std, dev
-        )
+        geom = build_geometric_features(entries, net_cfg, config.lr_geom, config.lr_net, dev)
+        self.geom = geom.module  # per_point or body_surface (net.geom_features): forward(outfit) -> N x G
         self.modules: dict[str, torch.nn.Module] = {"net": self.model, "geom": self.geom}
         self.optimizer = torch.optim.Adam(
-            [
-                {"params": list(self.model.parameters()), "lr": config.lr_net},
-                {"params": list(self.geom.parameters()), "lr": config.lr_geom},
-            ]
+            [{"params": list(self.model.parameters()), "lr": config.lr_net}, *geom.param_groups]
         )
         cache = cache if cache is not None else PosMapCache()
         self.outfits: list[_Prepared] = []
