@@ -1,20 +1,43 @@
 """The two baselines of the evaluation, built from stage two's own code.
 
-- ``pop``: a POP-like point avatar (Ma et al. 2021; its settings in FITE_NOTES). What it shares
-  with POP: its points lie on the minimally-clothed body in the canonical pose (spread evenly,
-  with the body's own skinning weights, interpolated barycentrically), each with an auto-decoded
-  geometric feature (C_geom as FITE's, init N(0, 0.01²)); its pose feature is read from a U-Net
-  over a position map of the posed *body*; a per-point MLP predicts a residual in the point's
-  local frame, 0.02 m per unit (POP's ``transf_scaling``), and a normal; no template corrector;
-  POP's losses (the same terms and weights as FITE's data and residual terms, averaged the same
-  way). Where it differs from POP, and why: the default body has no UV layout, so the position
-  map is the 4-view orthographic projection FITE uses (of the body mesh, not of a template)
-  instead of POP's UV map, and the geometric features are per point instead of a UV feature map
-  smoothed by convolutions; the local frame is the blended LBS rotation at the point instead of
-  the body surface's tangent frame. Its number of points is that of the FITE template it is
-  compared with (:func:`pop_points_for_preset` when no template is at hand) and its training
-  budget is FITE's (the same :class:`~fite_core.avatar.config.AvatarTrainConfig`: steps, batch,
-  learning rates, points per step) with only the two settings above changed (:func:`pop_config`).
+- ``pop``: a POP-like point avatar (Ma et al. 2021; its settings in FITE_NOTES "POP"). What it
+  shares with POP:
+
+  - its points lie on the minimally-clothed body in the canonical pose (spread evenly, with the
+    body's own skinning weights, interpolated barycentrically);
+  - its geometric features live on the body's surface (``geom_features="body_surface"``,
+    :mod:`fite_core.avatar.surface_features`): per outfit, auto-decoded codes (C_geom as FITE's,
+    init N(0, 0.01²), the geometric features' learning rate), smoothed by three trainable layers
+    without bias or activation shared across outfits (the networks' learning rate), read at each
+    point; every point of an outfit is moved, through the codes, by each step that uses the outfit;
+  - its pose feature is read from a U-Net over a position map of the posed *body*; a per-point MLP
+    predicts a residual in the point's local frame, 0.02 m per unit (POP's ``transf_scaling``),
+    and a normal; no template corrector;
+  - POP's losses (the same terms and weights as FITE's data and residual terms, averaged the same
+    way) and POP's schedule (``adjust_loss_weights``, epochs as fractions of the run): normal
+    weight x 1e-6 until half the run, then x 1.05 every 0.8 of the run (400 of 500 epochs);
+    residual weight constant until half the run, then x 0.85 every 0.8 of the run. As in POP's own
+    500 epochs ((499 - 250) // 400 = 0), neither step is reached within the run: the normal weight
+    is 1e-6 x, then 1 x; the residual weight stays 2e3.
+
+  Where it differs from POP, and why:
+
+  - no UV map: the default body has no UV layout, so the pose encoder reads the 4-view
+    orthographic position maps FITE uses (of the body mesh, not of a template) instead of POP's UV
+    position map, and the geometric features are codes on the body's vertices (the default body:
+    13,348), interpolated barycentrically, instead of a 128² UV feature map read bilinearly;
+  - smoothing: graph convolutions over the mesh's one-ring (``x' = W_self x + W_nbr A x``, A the
+    neighbour mean) instead of 5 x 5 convolutions on the UV map; the geometric regulariser is
+    taken on the interpolated rows a step uses (POP: on the raw feature map);
+  - the local frame is the blended LBS rotation at the point, not the body surface's tangent frame;
+  - the point count is that of the FITE template it is compared with (6,000 at ``cpu``,
+    :func:`pop_points_for_preset` when no template is at hand), not POP's ~50k UV points at 256²;
+  - the budget is FITE's (the same :class:`~fite_core.avatar.config.AvatarTrainConfig`: steps,
+    batch, learning rates, points per step), not POP's 500 epochs of batch 16; only the settings
+    above change (:func:`pop_config`);
+  - the trained avatar stores each point's interpolated row (as FITE's per-point features), so a
+    novel-scan fit of a ``pop`` avatar (:mod:`fite_core.avatar.fit_scan`) optimises per-point rows,
+    not vertex codes (POP optimises its feature map).
 - ``lbs``: the learned template posed by LBS only, no residuals (:func:`lbs_frames`).
 
 Both give :class:`~fite_core.avatar.animate.AnimationFrames`, the format of ``animate``.
@@ -54,6 +77,15 @@ BASELINES: tuple[str, ...] = (POP, LBS)
 TRAINED_BASELINES: tuple[str, ...] = (POP,)  # the ones `fite avatar train --baseline` / the API train
 POP_RESIDUAL_SCALE = 0.02  # metres per unit of the residual head: POP's transf_scaling
 POP_SKINNING = "body-weights"
+POP_SMOOTHING_LAYERS = 3  # POP's GeomConvLayers: three convolutions
+# POP's loss schedule (qianlim/POP config_parser and adjust_loss_weights): 500 epochs; normal x 1e-6 before
+# epoch 250, then x 1.05 every 400 epochs; residual weight constant until epoch 250, then x 0.85 every 400.
+POP_EPOCHS = 500
+POP_SCHEDULE_START = 250
+POP_SCHEDULE_EVERY = 400
+POP_NORMAL_WARMUP = 1e-6  # times the normal weight
+POP_NORMAL_RAMP = 1.05
+POP_RESIDUAL_DECAY = 0.85
 
 
 def check_trained_baseline(name: object) -> str:
@@ -71,8 +103,26 @@ def pop_points_for_preset(preset: str) -> int:
 
 
 def pop_config(config: AvatarTrainConfig) -> AvatarTrainConfig:
-    """FITE's training config with POP's two differences: residual scale 0.02 m, no corrector."""
-    return replace(config, net=replace(config.net, residual_scale=POP_RESIDUAL_SCALE, use_corrector=False))
+    """FITE's training config with POP's differences: residual scale 0.02 m, no corrector, features on
+    the body's surface (three smoothing layers), POP's normal and residual schedules."""
+    net = replace(
+        config.net,
+        residual_scale=POP_RESIDUAL_SCALE,
+        use_corrector=False,
+        geom_features="body_surface",
+        geom_smoothing_layers=POP_SMOOTHING_LAYERS,
+    )
+    loss = replace(
+        config.loss,
+        normal_warmup=POP_NORMAL_WARMUP * config.loss.normal,
+        normal_start_fraction=POP_SCHEDULE_START / POP_EPOCHS,
+        normal_ramp=POP_NORMAL_RAMP,
+        normal_ramp_every_fraction=POP_SCHEDULE_EVERY / POP_EPOCHS,
+        residual_decay=POP_RESIDUAL_DECAY,
+        residual_decay_start_fraction=POP_SCHEDULE_START / POP_EPOCHS,
+        residual_decay_every_fraction=POP_SCHEDULE_EVERY / POP_EPOCHS,
+    )
+    return replace(config, net=net, loss=loss)
 
 
 def pop_template(body: BodyModel, num_points: int, seed: int = 0) -> Template:
@@ -187,6 +237,8 @@ def training_budget(avatar: Avatar) -> str:
         f"residual {net.get('residual_scale', '?')} m/unit",
         "corrector" if net.get("use_corrector", True) else "no corrector",
     ]
+    if net.get("geom_features") == "body_surface":
+        parts.append(f"body-surface features ({net.get('geom_smoothing_layers', '?')} smoothing layers)")
     seconds = s.get("seconds")
     if isinstance(seconds, int | float):
         parts.append(f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s")
