@@ -18,9 +18,11 @@
 #   SYNTH_PRESET=default|test      `fite synth` preset;  SKINNING_RES=64  the field's resolution
 # A smoke run (a few minutes): PRESET=tiny TEMPLATE_STEPS=20 AVATAR_STEPS=10 FIT_STEPS=5 SYNTH_PRESET=test \
 #   EVAL_PRESET=points MAX_FRAMES=1 SKINNING_RES=32 tools/eval_protocol.sh /tmp/smoke 6
+#   CURVE_EVERY=100 CURVE_FRAMES=4 the convergence curves of fite and pop (OUT_DIR/curves.png)
 # Rerunning with the same OUT_DIR skips the steps whose outputs exist (use a new OUT_DIR per setting).
 # Wall times of every step are appended to OUT_DIR/times.txt; results land in
-# OUT_DIR/<outfit>.template_quality.json (stage one against the ground truth), OUT_DIR/eval.md|json,
+# OUT_DIR/<outfit>.template_quality.json (stage one against the ground truth), OUT_DIR/eval.md|json (fite, lbs,
+# pop, body), OUT_DIR/curve_{fite,pop}.json and curves.png (convergence),
 # OUT_DIR/dance_check.json, OUT_DIR/fit_scan.md|json and OUT_DIR/settings.txt (what ran).
 set -euo pipefail
 OUT=${1:?usage: tools/eval_protocol.sh OUT_DIR [FRAMES]}
@@ -78,18 +80,24 @@ done
 # stage two and the pop baseline side by side (the cpu preset trains on one thread), with the same
 # preset and steps; --templates makes pop use as many points per outfit as each FITE template
 TEMPLATES=("$OUT/tight.template.npz" "$OUT/skirt.template.npz" "$OUT/dress.template.npz")
+# each with its convergence curve (held-out Chamfer of CURVE_FRAMES test scans per outfit every CURVE_EVERY steps)
+CURVE_ARGS=(--curve-every "${CURVE_EVERY:-100}" --curve-frames "${CURVE_FRAMES:-4}")
 (step avatar.train "$OUT/avatar.pt" "$FITE" avatar train "$OUT/data/tight" "$OUT/data/skirt" "$OUT/data/dress" \
-    --templates "${TEMPLATES[@]}" --preset "$PRESET" "${AVATAR_STEPS_ARGS[@]}" --out "$OUT/avatar.pt" --no-progress) &
+    --templates "${TEMPLATES[@]}" --preset "$PRESET" "${AVATAR_STEPS_ARGS[@]}" --out "$OUT/avatar.pt" \
+    --curve "$OUT/curve_fite.json" "${CURVE_ARGS[@]}" --no-progress) &
 fite_pid=$!
 (step avatar.train_pop_baseline "$OUT/pop.pt" "$FITE" avatar train "$OUT/data/tight" "$OUT/data/skirt" "$OUT/data/dress" \
     --templates "${TEMPLATES[@]}" --baseline pop --preset "$PRESET" "${AVATAR_STEPS_ARGS[@]}" --out "$OUT/pop.pt" \
-    --no-progress) &
+    --curve "$OUT/curve_pop.json" "${CURVE_ARGS[@]}" --no-progress) &
 pop_pid=$!
 wait "$fite_pid"
 wait "$pop_pid"
+step curves "$OUT/curves.png" "$FITE" plot-curves "$OUT/curve_fite.json" "$OUT/curve_pop.json" --out "$OUT/curves.png" \
+    --title "stage two, $SKIRT_MODEL data: held-out Chamfer while training"
 
+# fite with its floor lbs (its templates posed by LBS), pop with its floor body (the minimal body posed by LBS)
 step eval "$OUT/eval.json" "$FITE" eval "$OUT/avatar.pt" "$OUT/data/tight" "$OUT/data/skirt" "$OUT/data/dress" \
-    --pop-baseline "$OUT/pop.pt" "${EVAL_ARGS[@]}" --out "$OUT/eval" --no-progress
+    --pop-baseline "$OUT/pop.pt" --methods fite,lbs,pop,body "${EVAL_ARGS[@]}" --out "$OUT/eval" --no-progress
 
 # the shared dance: finite, and within 10 cm of the LBS-posed template
 for o in tight skirt dress; do

@@ -1,7 +1,9 @@
 """Stage two's training: several outfits of one subject at once, through the project's one loop.
 
 Shared: the U-Nets, the corrector C and the decoder D (:class:`PointAvatar`); per outfit: its
-template and its geometric features (:class:`GeometricFeatures`). Every batch draws its
+template and its geometric features (per template point, :class:`GeometricFeatures`, for FITE;
+codes on the body's vertices smoothed over the mesh, :mod:`fite_core.avatar.surface_features`,
+for the ``pop`` baseline: ``AvatarNetConfig.geom_features``). Every batch draws its
 ``batch_size`` scans from all outfits at once, as the reference does (one shuffled dataset of
 every outfit's scans: :mod:`fite_core.avatar.batches`), so BatchNorm's statistics and Adam's
 moments follow all outfits rather than whichever came last; each pose of the batch carries its
@@ -12,12 +14,12 @@ would do, with no extra state in the checkpoint.
 
 Subsampling (the ``cpu`` preset): each pose of a step uses its own random subset of its
 template's points (the same count for every pose: ``points_per_step``, or the smallest template
-of the batch) and a random subset of its scan's GT points of about the same density, so both Chamfer directions
-stay balanced; the whole template is used at animation. Position maps and transforms of the
+of the batch) and a random subset of its scan's GT points of about the same density, so both
+Chamfer directions stay balanced; the whole template is used at animation. Position maps and transforms of the
 training poses are computed once, before the first step (through a :class:`PosMapCache`).
 
-The normal term follows :meth:`LossConfig.normal_weight_at` with the step's fraction of the run
-in place of the epoch's.
+The normal and residual terms follow :meth:`LossConfig.normal_weight_at` and
+:meth:`LossConfig.residual_weight_at` with the step's fraction of the run in place of the epoch's.
 
 The training settings are :class:`~fite_core.avatar.config.AvatarTrainConfig` (presets in
 :data:`~fite_core.avatar.config.AVATAR_TRAIN_PRESETS`); the scans are
@@ -154,9 +156,10 @@ class AvatarTrainTask:
         if cfg.gt_points_per_step:
             m = min(m, cfg.gt_points_per_step)
         pts, w, geom, uv, posmaps, transforms, transl, gt, gt_n = ([] for _ in range(9))
+        features = {p.entry.name: self.geom(p.entry.name) for p in preps}  # once per outfit of the batch
         for prep, it in zip(preps, items, strict=True):
             t = prep.tensors
-            rows = self.geom(prep.entry.name)
+            rows = features[prep.entry.name]
             sel = (
                 torch.as_tensor(np.sort(rng.choice(prep.entry.num_points, size=n, replace=False)), device=rows.device)
                 if n < prep.entry.num_points
@@ -183,8 +186,11 @@ class AvatarTrainTask:
             torch.stack(transl),
             torch.stack(uv),
         )
-        weight = cfg.loss.normal_weight_at(step, max(self.total_steps, 1))
-        terms = avatar_loss(out, g_rows, torch.stack(gt), torch.stack(gt_n), cfg.loss, weight)
+        total = max(self.total_steps, 1)
+        w_normal = cfg.loss.normal_weight_at(step, total)
+        w_residual = cfg.loss.residual_weight_at(step, total)
+        gt_points, gt_normals = torch.stack(gt), torch.stack(gt_n)
+        terms = avatar_loss(out, g_rows, gt_points, gt_normals, cfg.loss, w_normal, residual_weight=w_residual)
         return LossOutput(total=terms.total, terms={k: v for k, v in terms.as_dict().items() if k != "total"})
 
     def extra_state(self) -> dict[str, Any]:
