@@ -25,7 +25,8 @@ The training settings are :class:`~fite_core.avatar.config.AvatarTrainConfig` (p
 :data:`~fite_core.avatar.config.AVATAR_TRAIN_PRESETS`); the scans are
 :class:`~fite_core.template.inputs.OutfitScans` (checked against the body as stage one checks them).
 
-Dimension legend: K outfits, S scans of an outfit, B batch, N template points, M GT points.
+Dimension legend: K outfits, S scans of an outfit, B batch, N template points, M GT points,
+V views, H/W map size, J joints, G C_geom.
 """
 
 from __future__ import annotations
@@ -38,13 +39,16 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
+from jaxtyping import Float
+from torch import Tensor
 
 from fite_core.avatar.animate import batch_inputs, outfit_tensors
 from fite_core.avatar.artefact import Avatar, OutfitEntry
 from fite_core.avatar.batches import BatchItem, batch_items
 from fite_core.avatar.config import AVATAR_TRAIN_PRESETS, AvatarTrainConfig
+from fite_core.avatar.diagnostics import mode_agreement
 from fite_core.avatar.losses import avatar_loss
-from fite_core.avatar.model import PointAvatar
+from fite_core.avatar.model import AvatarOutput, PointAvatar
 from fite_core.avatar.posing import Skeleton
 from fite_core.avatar.render import PosMapCache
 from fite_core.avatar.surface_features import build_geometric_features
@@ -85,6 +89,23 @@ def check_templates(outfits: list[OutfitScans], templates: list[Template], body:
 def _rows(x: torch.Tensor, sel: torch.Tensor | None, dim: int = 0) -> torch.Tensor:
     """``x``'s rows ``sel`` along ``dim`` (all of them for None)."""
     return x if sel is None else x.index_select(dim, sel)
+
+
+@dataclass(frozen=True)
+class StepBatch:
+    """One step's inputs: per pose of the batch, its outfit's template points (a random subset), their
+    weights, features and view coordinates, the pose's maps and transforms, and its scan's GT points."""
+
+    items: list[BatchItem]
+    posmaps: Float[Tensor, "B V 3 H W"]
+    points: Float[Tensor, "B N 3"]
+    weights: Float[Tensor, "B N J"]
+    geom: Float[Tensor, "B N G"]
+    transforms: Float[Tensor, "B J 4 4"]
+    transl: Float[Tensor, "B 3"]
+    uv: Float[Tensor, "B V N 2"]
+    gt_points: Float[Tensor, "B M 3"]
+    gt_normals: Float[Tensor, "B M 3"]
 
 
 class _Prepared:
@@ -144,7 +165,8 @@ class AvatarTrainTask:
         counts = [p.scans.num_scans for p in self.outfits]
         return batch_items(counts, step, cfg.batch_size, cfg.seed, cfg.outfit_sampling)  # type: ignore[arg-type]
 
-    def compute_loss(self, step: int) -> LossOutput:
+    def step_batch(self, step: int) -> StepBatch:
+        """Everything step ``step`` feeds the model and the loss (see the module docstring)."""
         cfg = self.config
         items = self.batch(step)
         rng = self._rng(step)
@@ -176,21 +198,31 @@ class AvatarTrainTask:
             g = torch.as_tensor(rng.choice(prep.gt[it.scan].shape[0], size=m, replace=False))
             gt.append(prep.gt[it.scan][g])
             gt_n.append(prep.gt_n[it.scan][g])
-        g_rows = torch.stack(geom)
-        out = self.model(
-            torch.stack(posmaps),
-            torch.stack(pts),
-            torch.stack(w),
-            g_rows,
-            torch.stack(transforms),
-            torch.stack(transl),
-            torch.stack(uv),
+        return StepBatch(
+            items=items,
+            posmaps=torch.stack(posmaps),
+            points=torch.stack(pts),
+            weights=torch.stack(w),
+            geom=torch.stack(geom),
+            transforms=torch.stack(transforms),
+            transl=torch.stack(transl),
+            uv=torch.stack(uv),
+            gt_points=torch.stack(gt),
+            gt_normals=torch.stack(gt_n),
         )
+
+    def forward(self, b: StepBatch) -> AvatarOutput:
+        """The model on a step's batch (in the modules' current train/eval mode)."""
+        return self.model(b.posmaps, b.points, b.weights, b.geom, b.transforms, b.transl, b.uv)
+
+    def compute_loss(self, step: int) -> LossOutput:
+        cfg = self.config
+        b = self.step_batch(step)
+        out = self.forward(b)
         total = max(self.total_steps, 1)
         w_normal = cfg.loss.normal_weight_at(step, total)
         w_residual = cfg.loss.residual_weight_at(step, total)
-        gt_points, gt_normals = torch.stack(gt), torch.stack(gt_n)
-        terms = avatar_loss(out, g_rows, gt_points, gt_normals, cfg.loss, w_normal, residual_weight=w_residual)
+        terms = avatar_loss(out, b.geom, b.gt_points, b.gt_normals, cfg.loss, w_normal, residual_weight=w_residual)
         return LossOutput(total=terms.total, terms={k: v for k, v in terms.as_dict().items() if k != "total"})
 
     def extra_state(self) -> dict[str, Any]:
@@ -275,6 +307,13 @@ def train_avatar(
             resume_from=resume_from,
             meta={"config": config.to_dict()},
         )
+        agreement = mode_agreement(task)
+    log.info(
+        "stage two: BatchNorm train/eval-mode Chamfer on the training batches %.4g / %.4g (x%.3f)",
+        agreement.train_mode,
+        agreement.eval_mode,
+        agreement.ratio,
+    )
     trained = {
         e.name: replace(e, geom=task.geom(e.name).detach().cpu().numpy().astype(np.float32), _mesh=[]) for e in entries
     }
@@ -286,6 +325,7 @@ def train_avatar(
         "seconds": result.seconds,
         "config": config.to_dict(),
         "outfits": {o.name: o.num_scans for o in outfits},
+        "batchnorm": agreement.to_dict(),
     } | (summary or {})
     avatar = Avatar(
         net_config=config.net,

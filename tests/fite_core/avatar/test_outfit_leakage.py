@@ -51,7 +51,7 @@ def _tight_chamfer(method: str, data: Stage2Data, count: int, tests: list[Outfit
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", ["fite"])  # pop: with its body-surface features (issue 17 item 2)
+@pytest.mark.parametrize("method", ["fite"])
 def test_tight_trained_beside_skirt_and_dress_scores_as_tight_alone(method, three_outfits, tight_test):
     alone = _tight_chamfer(method, three_outfits, 1, tight_test)
     beside = _tight_chamfer(method, three_outfits, 3, tight_test)
@@ -85,3 +85,26 @@ def test_outfits_of_different_sizes_share_a_batch(three_outfits):
         result = train_avatar(data.scans[:2], [small, data.templates[1]], cfg, data.body)
     assert result.train.steps_done == 3 and torch.isfinite(torch.tensor(result.train.final_loss))
     assert result.avatar.outfit("skirt").num_points == POINTS and result.avatar.outfit("tight").num_points == 400
+
+
+def test_batchnorm_modes_are_measured_and_left_as_they_were(three_outfits):
+    """The training batches' Chamfer in train mode (batch statistics) and eval mode (running statistics),
+    recorded in the avatar's summary; measuring changes nothing of the trained networks."""
+    from fite_core.avatar.diagnostics import mode_agreement
+
+    data = three_outfits
+    cfg = AvatarTrainConfig.preset("tiny", steps=6)
+    skeleton = Skeleton.from_body(data.body, canonical_pose())
+    with single_thread():
+        result = train_avatar(data.scans, data.templates, cfg, data.body)
+        entries = entries_from_templates(data.scans, data.templates, cfg.net.geom_dim)
+        task = AvatarTrainTask(data.scans, entries, skeleton, cfg)
+        before = {k: v.clone() for k, v in task.model.state_dict().items()}
+        agreement = mode_agreement(task, batches=3)
+    bn = result.avatar.summary["batchnorm"]
+    assert bn["batches"] == 6 and bn["train_mode"] > 0 and bn["eval_mode"] > 0  # 12 scans, batch 2: 6 per epoch
+    assert bn["ratio"] == pytest.approx(bn["eval_mode"] / bn["train_mode"])
+    assert agreement.batches == 3 and agreement.train_mode > 0
+    assert task.model.training  # the mode it was in
+    after = task.model.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)  # running statistics restored
