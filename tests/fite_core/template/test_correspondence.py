@@ -12,6 +12,7 @@ from fite_core.template.correspondence import (
     search_correspondences_reference,
     skin_with_field,
 )
+from tests.fite_core.template.agreement import assert_searches_agree
 from tests.fite_core.template.analytic_body import (
     CANONICAL_JOINTS,
     analytic_transforms,
@@ -108,8 +109,10 @@ def test_chunking_gives_the_same_result(posed_set):
     whole = search_correspondences(posed, transforms, analytic_weights, CorrespondenceConfig(chunk_size=1 << 20))
     per_chunk = CorrespondenceConfig(chunk_size=9 * 37 + 5)  # 37 points a chunk, the last one partial
     chunked = search_correspondences(posed, transforms, analytic_weights, per_chunk)
-    assert torch.equal(whole.valid, chunked.valid)
-    assert torch.allclose(whole.candidates, chunked.candidates, atol=1e-6)
+    # Chunks change the float summation order (BLAS blocking, thread count): rows on the tolerance
+    # and long trajectories may differ, merged twins may swap, nothing else (see agreement.py).
+    assert_searches_agree(whole, chunked, per_chunk.tolerance, per_chunk.merge_distance, per_chunk.max_steps // 2)
+    assert whole.has_candidate.float().mean() > 0.9 and whole.valid.sum() > 100  # a real comparison
     assert (whole.steps != chunked.steps).float().mean() < 0.01
 
 

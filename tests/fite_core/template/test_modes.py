@@ -16,6 +16,7 @@ from fite_core.template.correspondence import (
 )
 from fite_core.template.network import OccupancyNetwork
 from fite_core.template.sampling import sample_training_set
+from tests.fite_core.template.agreement import agreeing_points, assert_searches_agree
 from tests.fite_core.template.analytic_body import analytic_transforms, analytic_weights, random_pose
 
 
@@ -43,23 +44,31 @@ def test_cached_and_recompute_give_the_same_loss_and_gradients():
     torch.manual_seed(0)
     net = OccupancyNetwork(CPU_NETWORK)
 
-    def loss_and_grads(provider):
-        prepared = provider.prepare(samples)
-        batch = prepared.select([2, 0])
-        corr = provider.get(batch)
+    def corr_of(provider):
+        batch = provider.prepare(samples).select([2, 0])
+        return batch, provider.get(batch)
+
+    def loss_and_grads(batch, corr, points):
         net.zero_grad()
         occ = training_occupancy(net, corr.candidates, corr.valid, poses[batch.scan_index])
-        loss = masked_bce(occ.value, batch.labels, occ.has_candidate)
+        loss = masked_bce(occ.value, batch.labels, occ.has_candidate & points)
         loss.backward()
-        return loss.detach(), [p.grad.clone() for p in net.parameters()], corr
+        return loss.detach(), [p.grad.clone() for p in net.parameters()]
 
     cached = make_correspondence_provider(search, transforms, "cached")
     recompute = make_correspondence_provider(search, transforms, "recompute")
     assert isinstance(cached, CachedCorrespondences) and isinstance(recompute, RecomputeCorrespondences)
-    loss_c, grads_c, corr_c = loss_and_grads(cached)
-    loss_r, grads_r, corr_r = loss_and_grads(recompute)
+    (batch_c, corr_c), (batch_r, corr_r) = corr_of(cached), corr_of(recompute)
+    assert torch.equal(batch_c.points, batch_r.points)
     assert corr_c.has_candidate.float().mean() > 0.9
-    assert torch.equal(corr_c.valid, corr_r.valid)
+    # The cache searched all three scans at once, recompute only the batch: another summation order,
+    # so compare as chunked searches are compared, and the losses over the points whose masks agree.
+    cfg = search.config
+    assert_searches_agree(corr_c, corr_r, cfg.tolerance, cfg.merge_distance, cfg.max_steps // 2)
+    same = agreeing_points(corr_c, corr_r)
+    assert same.float().mean() > 0.99
+    loss_c, grads_c = loss_and_grads(batch_c, corr_c, same)
+    loss_r, grads_r = loss_and_grads(batch_r, corr_r, same)
     assert torch.allclose(loss_c, loss_r, rtol=1e-5, atol=1e-7)
     for gc, gr in zip(grads_c, grads_r, strict=True):
         assert torch.allclose(gc, gr, rtol=1e-4, atol=1e-7)
