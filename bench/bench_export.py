@@ -29,7 +29,7 @@ from fite_core.avatar.train import train_avatar  # noqa: E402
 from fite_core.body.canonical import canonical_pose, pose_canonical  # noqa: E402
 from fite_core.body.loaders import load_body  # noqa: E402
 from fite_core.data import builtin_motion  # noqa: E402
-from fite_core.data.synthetic import generate  # noqa: E402
+from fite_core.synthetic import generate  # noqa: E402
 from fite_core.export import export_motion  # noqa: E402
 from fite_core.template.artefact import Template  # noqa: E402
 from fite_core.template.config import STAGE_ONE_PRESETS  # noqa: E402

@@ -80,7 +80,7 @@ MIB = 1024 * 1024
 
 def _synth_root() -> Path:
     """`fite synth` skirt data (6 frames: 3 train + 3 test scans), made once under .bench/."""
-    from fite_core.data.synthetic import generate
+    from fite_core.synthetic import generate
 
     root = CACHE / "synth"
     if not (root / "skirt" / "manifest.json").is_file():

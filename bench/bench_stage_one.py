@@ -30,9 +30,9 @@ import torch
 
 from fite_core.body import canonical_pose, load_body
 from fite_core.data.mesh_io import load_mesh
-from fite_core.data.synthetic import generate
-from fite_core.data.synthetic.generator import CANONICAL_FRAMES_FILE, CANONICAL_MESH_FILE
 from fite_core.skinning import compute_diffused_skinning, skinning_preset
+from fite_core.synthetic import generate
+from fite_core.synthetic.generator import CANONICAL_FRAMES_FILE, CANONICAL_MESH_FILE
 from fite_core.template.config import StageOneConfig
 from fite_core.template.inputs import load_outfit_scans
 from fite_core.template.quality import template_quality, volumetric_iou

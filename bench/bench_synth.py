@@ -13,8 +13,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from fite_core.data.synthetic import generate
 from fite_core.progress import Progress, ProgressEvent
+from fite_core.synthetic import generate
 
 OUTFITS = "tight,skirt,dress"
 FRAMES = 24

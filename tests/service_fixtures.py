@@ -31,7 +31,7 @@ TEST_PG_URL = os.environ.get("FITE_TEST_PG_URL", "postgresql+psycopg://postgres@
 
 
 def make_synth(out: Path, outfits: tuple[str, ...] = ("skirt",), frames: int = 6) -> Path:
-    from fite_core.data.synthetic import generate
+    from fite_core.synthetic import generate
 
     generate(out, list(outfits), frames=frames, seed=0)
     return out

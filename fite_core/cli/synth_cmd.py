@@ -55,7 +55,7 @@ def synth(
 
     Writes OUT/<outfit>/train/*.npz, test/*.npz, gt_canonical.ply, body.npz and manifest.json.
     """
-    from fite_core.data.synthetic import SynthConfig, generate
+    from fite_core.synthetic import SynthConfig, generate
 
     overrides: dict[str, object] = {}
     if points is not None:

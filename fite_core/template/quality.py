@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 from jaxtyping import Float, Int
 
-from fite_core.data.synthetic.generator import CANONICAL_FRAMES_FILE, CANONICAL_MESH_FILE
 from fite_core.errors import InvalidInputError
+from fite_core.synthetic.generator import CANONICAL_FRAMES_FILE, CANONICAL_MESH_FILE
 from fite_core.template.sampling import inside_mask
 
 DEFAULT_IOU_POINTS = 200_000
@@ -104,7 +104,7 @@ def template_quality(
         InvalidInputError: the folder has no ``gt_canonical.ply``.
     """
     from fite_core.data.mesh_io import load_mesh
-    from fite_core.data.synthetic.extract import section_loops
+    from fite_core.synthetic.extract import section_loops
 
     root = Path(outfit_dir)
     gt_path = root / CANONICAL_MESH_FILE

@@ -20,7 +20,7 @@ from fite_core.avatar.train import AvatarTrainResult, train_avatar
 from fite_core.body.canonical import canonical_pose, pose_canonical
 from fite_core.body.loaders import load_body
 from fite_core.body.model import BodyModel
-from fite_core.data.synthetic import generate
+from fite_core.synthetic import generate
 from fite_core.skinning.reference import nearest_point_skinning
 from fite_core.template.artefact import Template
 from fite_core.template.extract import even_surface_points

@@ -35,7 +35,7 @@ def test_betas_from_npz(tmp_path):
 
 
 def test_betas_from_a_fite_scan_npz(tmp_path):
-    from fite_core.data.synthetic import generate
+    from fite_core.synthetic import generate
 
     generate(tmp_path / "s", outfits=("tight",), frames=2, seed=0, config="test")
     scan = sorted((tmp_path / "s" / "tight" / "train").glob("*.npz"))[0]

@@ -6,8 +6,8 @@ import functools
 from pathlib import Path
 
 from fite_core.body import BodyModel, canonical_pose, load_body
-from fite_core.data.synthetic import generate
 from fite_core.skinning import SkinningField, compute_diffused_skinning, skinning_preset
+from fite_core.synthetic import generate
 
 FIELD_RESOLUTION = 32
 

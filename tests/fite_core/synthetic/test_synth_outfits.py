@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from fite_core.data.synthetic import OUTFIT_NAMES, resolve_outfits
-from fite_core.data.synthetic.extract import section_loops
-from fite_core.data.synthetic.layers import layer_fields
 from fite_core.errors import InvalidInputError
-from tests.fite_core.data.synthetic.synth_fixtures import built
+from fite_core.synthetic import OUTFIT_NAMES, resolve_outfits
+from fite_core.synthetic.extract import section_loops
+from fite_core.synthetic.layers import layer_fields
+from tests.fite_core.synthetic.synth_fixtures import built
 
 # Face counts the default preset is sized for (moderate meshes for the pipeline).
 FACE_RANGE = (20_000, 60_000)

@@ -43,9 +43,9 @@ import numpy as np
 from jaxtyping import Float
 
 from fite_core.body import SMPL_JOINT_NAMES
-from fite_core.data.synthetic.canonical_body import CanonicalBody
-from fite_core.data.synthetic.layers import LayerSpec, layer_fields
-from fite_core.data.synthetic.sdf import closest_point_weights, sigmoid, smoothstep
+from fite_core.synthetic.canonical_body import CanonicalBody
+from fite_core.synthetic.layers import LayerSpec, layer_fields
+from fite_core.synthetic.sdf import closest_point_weights, sigmoid, smoothstep
 
 
 @dataclass(frozen=True)

@@ -19,10 +19,10 @@ import numpy as np
 from jaxtyping import Float
 
 from fite_core.body import SMPL_JOINT_NAMES
-from fite_core.data.synthetic.canonical_body import CanonicalBody
-from fite_core.data.synthetic.garment_skinning import SkirtRegion
-from fite_core.data.synthetic.layers import LayerSpec, layer_fields
-from fite_core.data.synthetic.sdf import BodySDF, EllipseLoft, loft_sdf, smooth_union, smoothstep
+from fite_core.synthetic.canonical_body import CanonicalBody
+from fite_core.synthetic.garment_skinning import SkirtRegion
+from fite_core.synthetic.layers import LayerSpec, layer_fields
+from fite_core.synthetic.sdf import BodySDF, EllipseLoft, loft_sdf, smooth_union, smoothstep
 
 # Body parts a skirt is fitted around (the rest, e.g. the hands of an A-pose body, is ignored).
 LOWER_BODY_JOINTS = (

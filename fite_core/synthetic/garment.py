@@ -18,14 +18,14 @@ from jaxtyping import Float, Int
 
 from fite_core.body.lbs import relative_transforms, skin_points
 from fite_core.data.sampling import vertex_normals
-from fite_core.data.synthetic.canonical_body import POSE_DTYPE, CanonicalBody
-from fite_core.data.synthetic.deformation import hem_swing_offsets, wrinkle_offsets
-from fite_core.data.synthetic.extract import ClosedMesh, extract_closed_mesh
-from fite_core.data.synthetic.garment_skinning import GarmentSkinning, WeightsFn, garment_skinning
-from fite_core.data.synthetic.layers import max_thickness
-from fite_core.data.synthetic.outfits import Outfit
-from fite_core.data.synthetic.sdf import BodySDF, Grid, body_sdf, closest_point_weights
-from fite_core.data.synthetic.shapes import SkirtShape, clothed_field, fit_skirt, loft_bounds
+from fite_core.synthetic.canonical_body import POSE_DTYPE, CanonicalBody
+from fite_core.synthetic.deformation import hem_swing_offsets, wrinkle_offsets
+from fite_core.synthetic.extract import ClosedMesh, extract_closed_mesh
+from fite_core.synthetic.garment_skinning import GarmentSkinning, WeightsFn, garment_skinning
+from fite_core.synthetic.layers import max_thickness
+from fite_core.synthetic.outfits import Outfit
+from fite_core.synthetic.sdf import BodySDF, Grid, body_sdf, closest_point_weights
+from fite_core.synthetic.shapes import SkirtShape, clothed_field, fit_skirt, loft_bounds
 
 # Truncation band of the body SDF and the band with closest-point data, in grid cells beyond the
 # thickest layer and the widest fillet (marching cubes interpolates between neighbouring samples).
@@ -99,7 +99,7 @@ def build_canonical_outfit(
     canon: CanonicalBody, shape_grid: ShapeGrid, outfit: Outfit, skirt_weights_fn: WeightsFn | None = None
 ) -> CanonicalOutfit:
     """Build the closed canonical clothed mesh of ``outfit`` and its skinning (``skirt_weights_fn``:
-    see :func:`fite_core.data.synthetic.garment_skinning.garment_skinning`)."""
+    see :func:`fite_core.synthetic.garment_skinning.garment_skinning`)."""
     skirt = fit_skirt(canon, outfit.skirt) if outfit.skirt is not None else None
     blend = outfit.skirt.blend_m if outfit.skirt is not None else 0.0
     values = clothed_field(

@@ -1,9 +1,9 @@
 """Synthetic clothed people with known canonical geometry (tight, skirt, dress), posed by a real
 motion and written as a FITE data set; see :func:`generate`."""
 
-from fite_core.data.synthetic.extract import ClosedMesh, SynthesisError
-from fite_core.data.synthetic.garment import CanonicalOutfit, build_canonical_outfit, pose_outfit, prepare_grid
-from fite_core.data.synthetic.generator import (
+from fite_core.synthetic.extract import ClosedMesh, SynthesisError
+from fite_core.synthetic.garment import CanonicalOutfit, build_canonical_outfit, pose_outfit, prepare_grid
+from fite_core.synthetic.generator import (
     SYNTH_PRESETS,
     OutfitResult,
     SynthConfig,
@@ -11,7 +11,7 @@ from fite_core.data.synthetic.generator import (
     canonical_outfits,
     generate,
 )
-from fite_core.data.synthetic.outfits import OUTFIT_NAMES, OUTFITS, Outfit, resolve_outfits
+from fite_core.synthetic.outfits import OUTFIT_NAMES, OUTFITS, Outfit, resolve_outfits
 
 __all__ = [
     "OUTFITS",

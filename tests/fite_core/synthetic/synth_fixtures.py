@@ -5,10 +5,10 @@ from __future__ import annotations
 import functools
 
 from fite_core.body import BodyModel, load_body
-from fite_core.data.synthetic import OUTFITS, CanonicalOutfit, SynthConfig, canonical_outfits
-from fite_core.data.synthetic.canonical_body import CanonicalBody
-from fite_core.data.synthetic.garment import ShapeGrid
-from tests.fite_core.data.synthetic.standin_body import make_standin_body
+from fite_core.synthetic import OUTFITS, CanonicalOutfit, SynthConfig, canonical_outfits
+from fite_core.synthetic.canonical_body import CanonicalBody
+from fite_core.synthetic.garment import ShapeGrid
+from tests.fite_core.synthetic.standin_body import make_standin_body
 
 
 @functools.cache

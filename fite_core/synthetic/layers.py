@@ -16,8 +16,8 @@ import numpy as np
 from jaxtyping import Float
 
 from fite_core.body import SMPL_JOINT_NAMES
-from fite_core.data.synthetic.sdf import smoothstep
 from fite_core.errors import InvalidInputError
+from fite_core.synthetic.sdf import smoothstep
 
 # Coverage ramps from 0 to 1 while the layer's joints' summed weight goes from 0.35 to 0.65.
 COVERAGE_RAMP = (0.35, 0.65)

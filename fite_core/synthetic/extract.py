@@ -14,8 +14,8 @@ from scipy.sparse.csgraph import connected_components
 from skimage.measure import marching_cubes
 
 from fite_core.data.repair import signed_volume
-from fite_core.data.synthetic.sdf import Grid
 from fite_core.errors import FiteError
+from fite_core.synthetic.sdf import Grid
 
 
 class SynthesisError(FiteError):

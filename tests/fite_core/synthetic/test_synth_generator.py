@@ -13,12 +13,12 @@ from fite_core.body import canonical_pose, load_body
 from fite_core.cli.main import app
 from fite_core.data.mesh_io import load_mesh
 from fite_core.data.scan import load_scan
-from fite_core.data.synthetic import SynthConfig, generate
-from fite_core.data.synthetic.extract import section_loops
-from fite_core.data.synthetic.garment import pose_outfit, pose_outfit_reference
-from fite_core.data.synthetic.poses import load_motion, spread_frames
 from fite_core.errors import InvalidInputError, ResourceLimitError
-from tests.fite_core.data.synthetic.synth_fixtures import built, default_body, standin
+from fite_core.synthetic import SynthConfig, generate
+from fite_core.synthetic.extract import section_loops
+from fite_core.synthetic.garment import pose_outfit, pose_outfit_reference
+from fite_core.synthetic.poses import load_motion, spread_frames
+from tests.fite_core.synthetic.synth_fixtures import built, default_body, standin
 
 FRAMES = 4
 OUTFITS = ("tight", "skirt", "dress")

@@ -13,11 +13,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from fite_core.data.synthetic.deformation import HemSwing, WrinkleSite
-from fite_core.data.synthetic.garment_skinning import SkirtSkinning
-from fite_core.data.synthetic.layers import LayerSpec
-from fite_core.data.synthetic.shapes import SkirtSpec
 from fite_core.errors import InvalidInputError
+from fite_core.synthetic.deformation import HemSwing, WrinkleSite
+from fite_core.synthetic.garment_skinning import SkirtSkinning
+from fite_core.synthetic.layers import LayerSpec
+from fite_core.synthetic.shapes import SkirtSpec
 
 TORSO = ("pelvis", "spine1", "spine2", "spine3")
 SHOULDERS = ("left_collar", "right_collar", "left_shoulder", "right_shoulder")

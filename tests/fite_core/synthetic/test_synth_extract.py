@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from fite_core.data.synthetic.extract import SynthesisError, extract_closed_mesh, largest_component, section_loops
-from fite_core.data.synthetic.sdf import Grid
-from tests.fite_core.data.synthetic.synth_fixtures import built
+from fite_core.synthetic.extract import SynthesisError, extract_closed_mesh, largest_component, section_loops
+from fite_core.synthetic.sdf import Grid
+from tests.fite_core.synthetic.synth_fixtures import built
 
 
 def _spheres(grid: Grid, spheres: list[tuple[tuple[float, float, float], float]]) -> np.ndarray:

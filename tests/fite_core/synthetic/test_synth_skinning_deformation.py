@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from fite_core.body import JOINT_INDEX
-from fite_core.data.synthetic.deformation import (
+from fite_core.synthetic.deformation import (
     HemSwing,
     WrinkleSite,
     hem_swing_offsets,
@@ -10,15 +10,15 @@ from fite_core.data.synthetic.deformation import (
     wrinkle_offsets,
     wrinkle_offsets_reference,
 )
-from fite_core.data.synthetic.garment_skinning import (
+from fite_core.synthetic.garment_skinning import (
     SkirtRegion,
     SkirtSkinning,
     garment_skinning,
     skirt_fields,
     skirt_weights_reference,
 )
-from fite_core.data.synthetic.generator import SynthConfig, diffused_weights_fn
-from tests.fite_core.data.synthetic.synth_fixtures import built
+from fite_core.synthetic.generator import SynthConfig, diffused_weights_fn
+from tests.fite_core.synthetic.synth_fixtures import built
 
 REGION = SkirtRegion(top_y=-0.1, hem_y=-0.5, centre_x=0.0, knee_y=-0.62)
 SKIN = SkirtSkinning(leg_share=0.7, knee_share=0.3, lateral_width_m=0.06, body_blend_m=0.05)

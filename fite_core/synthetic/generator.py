@@ -36,9 +36,12 @@ from fite_core.body import BodyModel, load_body
 from fite_core.data.mesh_io import save_mesh_ply
 from fite_core.data.sampling import sample_surface
 from fite_core.data.scan import Scan
-from fite_core.data.synthetic.canonical_body import CanonicalBody, synthetic_canonical
-from fite_core.data.synthetic.files import write_json, write_npz_reproducible, write_scan
-from fite_core.data.synthetic.garment import (
+from fite_core.errors import InvalidInputError, ResourceLimitError
+from fite_core.progress import NULL_PROGRESS, Progress
+from fite_core.skinning import SkinningConfig, SkinningField, compute_diffused_skinning
+from fite_core.synthetic.canonical_body import CanonicalBody, synthetic_canonical
+from fite_core.synthetic.files import write_json, write_npz_reproducible, write_scan
+from fite_core.synthetic.garment import (
     CanonicalOutfit,
     ShapeGrid,
     build_canonical_outfit,
@@ -46,12 +49,9 @@ from fite_core.data.synthetic.garment import (
     pose_outfit,
     prepare_grid,
 )
-from fite_core.data.synthetic.garment_skinning import SKIRT_DIFFUSED, SKIRT_MODELS, WeightsFn
-from fite_core.data.synthetic.outfits import OUTFIT_NAMES, OUTFITS, Outfit, resolve_outfits
-from fite_core.data.synthetic.poses import FramePoses, choose_poses, load_motion
-from fite_core.errors import InvalidInputError, ResourceLimitError
-from fite_core.progress import NULL_PROGRESS, Progress
-from fite_core.skinning import SkinningConfig, SkinningField, compute_diffused_skinning
+from fite_core.synthetic.garment_skinning import SKIRT_DIFFUSED, SKIRT_MODELS, WeightsFn
+from fite_core.synthetic.outfits import OUTFIT_NAMES, OUTFITS, Outfit, resolve_outfits
+from fite_core.synthetic.poses import FramePoses, choose_poses, load_motion
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +80,7 @@ class SynthConfig:
         canonical_hip_deg: the canonical pose's hip spread (FITE uses 15 degrees).
         motion: motion npz (poses, trans) the frames are taken from; ``None``: the built-in dance.
         skirt_model: how skirts and dresses move (see
-            :mod:`fite_core.data.synthetic.garment_skinning`): ``"diffused"`` (the body's diffused
+            :mod:`fite_core.synthetic.garment_skinning`): ``"diffused"`` (the body's diffused
             skinning field, FITE's model) or ``"blended"`` (hanging from the hips).
         skinning_resolution: grid of the diffused field the ``"diffused"`` model solves.
         rest_frame: frame 0 (a training frame) is a calibration scan in the canonical pose, with the
@@ -176,7 +176,7 @@ def frame_scan(
     deformed: Float[np.ndarray, "M 3"] | None = None,
 ) -> Scan:
     """The posed scan of frame ``k`` (mesh and uniform samples with unit normals); ``deformed``: the
-    frame's :func:`~fite_core.data.synthetic.garment.deformed_canonical`, if already computed."""
+    frame's :func:`~fite_core.synthetic.garment.deformed_canonical`, if already computed."""
     posed = pose_outfit(co, canon, poses.poses[k], poses.transl[k], deformed)
     samples = sample_surface(posed, co.faces, config.points_per_scan, seed=_sample_seed(seed, co.outfit.name, k))
     return Scan(

@@ -3,8 +3,9 @@ import math
 import numpy as np
 import pytest
 
-from fite_core.data.synthetic.canonical_body import synthetic_canonical
-from fite_core.data.synthetic.sdf import (
+from fite_core.errors import InvalidInputError
+from fite_core.synthetic.canonical_body import synthetic_canonical
+from fite_core.synthetic.sdf import (
     EllipseLoft,
     Grid,
     body_sdf,
@@ -15,8 +16,7 @@ from fite_core.data.synthetic.sdf import (
     round_cone_sdf,
     smooth_union,
 )
-from fite_core.errors import InvalidInputError
-from tests.fite_core.data.synthetic.synth_fixtures import standin
+from tests.fite_core.synthetic.synth_fixtures import standin
 
 
 def test_grid_covers_box_with_padding():

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from fite_core.body import SMPL_JOINT_NAMES, SMPL_PARENTS, BodyModel
-from fite_core.data.synthetic.extract import extract_closed_mesh
-from fite_core.data.synthetic.sdf import Grid, capsule_sdf, round_cone_sdf, smooth_union
+from fite_core.synthetic.extract import extract_closed_mesh
+from fite_core.synthetic.sdf import Grid, capsule_sdf, round_cone_sdf, smooth_union
 
 J = {n: i for i, n in enumerate(SMPL_JOINT_NAMES)}
 _MID = {
