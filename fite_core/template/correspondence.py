@@ -28,19 +28,16 @@ parameter (the skinning field is fixed), so they carry no gradient; the loss is 
 evaluating the occupancy network *at* the candidates (:mod:`fite_core.template.aggregation`).
 This is also why they can be cached.
 
-Modes (one interface, :class:`CorrespondenceProvider`):
-    ``recompute``: every :meth:`~CorrespondenceProvider.get` runs the search (the reference's way,
-    the clear baseline). ``cached``: :meth:`~CorrespondenceProvider.prepare` searches once for a
-    whole sample set and stores the result with the samples; ``get`` only slices it.
+The two modes of using it in training (``recompute``, ``cached``) are in
+:mod:`fite_core.template.correspondence_modes`, above the training samples that carry the cache.
 
-Dimension legend: B batch (scans), N posed points, I initialisations, J joints, S scans of a
-sample set, R rows (points x initialisations of a chunk), A active rows.
+Dimension legend: B batch (scans), N posed points, I initialisations, J joints, S scans,
+R rows (points x initialisations of a chunk), A active rows.
 """
 
 from __future__ import annotations
 
 import logging
-from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -54,16 +51,10 @@ from fite_core.body.joints import POSE_DIM
 from fite_core.body.lbs import relative_transforms, skin_points
 from fite_core.errors import InvalidInputError, ShapeError
 from fite_core.template.broyden import BroydenResult, broyden_solve, broyden_solve_reference
-from fite_core.template.config import (
-    JACOBIAN_FINITE_DIFFERENCE,
-    MODE_CACHED,
-    MODE_RECOMPUTE,
-    CorrespondenceConfig,
-)
+from fite_core.template.config import JACOBIAN_FINITE_DIFFERENCE, CorrespondenceConfig
 
 if TYPE_CHECKING:
     from fite_core.body.model import BodyModel
-    from fite_core.template.sampling import TrainingSamples
 
 log = logging.getLogger(__name__)
 
@@ -322,81 +313,3 @@ class CorrespondenceSearch:
 
     def __call__(self, points: Float[Tensor, "B N 3"], transforms: Float[Tensor, "B J 4 4"]) -> Correspondences:
         return search_correspondences(points, transforms, self.weights_fn, self.config, self.bounds)
-
-
-# ---------------------------------------------------------------------------------------- modes
-
-
-class CorrespondenceProvider(ABC):
-    """Correspondences of training batches; ``recompute`` and ``cached`` behind one interface.
-
-    Args:
-        search: the configured search.
-        scan_transforms: canonical-to-posed transforms of every scan (indexed by ``scan_index``).
-    """
-
-    mode: str
-
-    def __init__(self, search: CorrespondenceSearch, scan_transforms: Float[Tensor, "S J 4 4"]) -> None:
-        if scan_transforms.ndim != 4 or scan_transforms.shape[2:] != (4, 4):
-            raise ShapeError(f"scan_transforms have shape {tuple(scan_transforms.shape)}", accepted="S x J x 4 x 4")
-        self.search = search
-        self.scan_transforms = scan_transforms
-
-    def transforms_of(self, samples: TrainingSamples) -> Float[Tensor, "B J 4 4"]:
-        index = samples.scan_index.to(self.scan_transforms.device)
-        if index.numel() and (int(index.min()) < 0 or int(index.max()) >= self.scan_transforms.shape[0]):
-            raise InvalidInputError(
-                f"scan indices {index.tolist()}", f"indices below {self.scan_transforms.shape[0]} (the known scans)"
-            )
-        return self.scan_transforms[index].to(samples.points.device)
-
-    @abstractmethod
-    def prepare(self, samples: TrainingSamples) -> TrainingSamples:
-        """Called once when a new sample set is drawn; returns the samples to batch from."""
-
-    @abstractmethod
-    def get(self, batch: TrainingSamples) -> Correspondences:
-        """Correspondences of a batch taken from the prepared samples (``samples.select``)."""
-
-
-class RecomputeCorrespondences(CorrespondenceProvider):
-    """Search at every call (the reference's way)."""
-
-    mode = MODE_RECOMPUTE
-
-    def prepare(self, samples: TrainingSamples) -> TrainingSamples:
-        return samples
-
-    def get(self, batch: TrainingSamples) -> Correspondences:
-        return self.search(batch.points, self.transforms_of(batch))
-
-
-class CachedCorrespondences(CorrespondenceProvider):
-    """Search once per sample set; the result travels with the samples."""
-
-    mode = MODE_CACHED
-
-    def prepare(self, samples: TrainingSamples) -> TrainingSamples:
-        return samples.with_correspondences(self.search(samples.points, self.transforms_of(samples)))
-
-    def get(self, batch: TrainingSamples) -> Correspondences:
-        if batch.correspondences is None:
-            raise InvalidInputError(
-                "the batch carries no cached correspondences", "a batch selected from samples returned by prepare()"
-            )
-        return batch.correspondences
-
-
-def make_correspondence_provider(
-    search: CorrespondenceSearch, scan_transforms: Float[Tensor, "S J 4 4"], mode: str | None = None
-) -> CorrespondenceProvider:
-    """The provider of ``mode`` (default: ``search.config.mode``)."""
-    mode = mode or search.config.mode
-    providers: dict[str, type[CorrespondenceProvider]] = {
-        MODE_RECOMPUTE: RecomputeCorrespondences,
-        MODE_CACHED: CachedCorrespondences,
-    }
-    if mode not in providers:
-        raise InvalidInputError(f"correspondence mode {mode!r}", " | ".join(providers))
-    return providers[mode](search, scan_transforms)

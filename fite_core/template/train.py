@@ -34,12 +34,8 @@ from fite_core.skinning.field import SkinningField
 from fite_core.template.aggregation import evaluation_logits, masked_bce, training_occupancy
 from fite_core.template.artefact import Template
 from fite_core.template.config import StageOneConfig
-from fite_core.template.correspondence import (
-    CorrespondenceProvider,
-    CorrespondenceSearch,
-    make_correspondence_provider,
-    pose_transforms,
-)
+from fite_core.template.correspondence import CorrespondenceSearch, pose_transforms
+from fite_core.template.correspondence_modes import CorrespondenceProvider, make_correspondence_provider
 from fite_core.template.extract import (
     Cube,
     ExtractedSurface,

@@ -7,12 +7,11 @@ from fite_core.data.scan import Scan
 from fite_core.errors import InvalidInputError
 from fite_core.template.aggregation import masked_bce, training_occupancy
 from fite_core.template.config import CPU_NETWORK, CorrespondenceConfig, SamplingConfig
-from fite_core.template.correspondence import (
+from fite_core.template.correspondence import CorrespondenceSearch, skin_with_field
+from fite_core.template.correspondence_modes import (
     CachedCorrespondences,
-    CorrespondenceSearch,
     RecomputeCorrespondences,
     make_correspondence_provider,
-    skin_with_field,
 )
 from fite_core.template.network import OccupancyNetwork
 from fite_core.template.sampling import sample_training_set
