@@ -31,7 +31,7 @@ from fite_core.avatar.train import AvatarTrainTask, entries_from_templates, trai
 from fite_core.body.canonical import canonical_pose  # noqa: E402
 from fite_core.data import builtin_motion  # noqa: E402
 from fite_core.template.config import STAGE_ONE_PRESETS  # noqa: E402
-from tests.fite_core.avatar.avatar_stage2_fixtures import make_stage2_data  # noqa: E402
+from testkit.stage2 import make_stage2_data  # noqa: E402
 
 TEMPLATE_POINTS = STAGE_ONE_PRESETS["cpu"].extraction.num_points  # what a cpu-preset template has (6000)
 OUTFITS = ("tight", "skirt")

@@ -29,13 +29,13 @@ from fite_core.avatar.train import train_avatar  # noqa: E402
 from fite_core.body.canonical import canonical_pose, pose_canonical  # noqa: E402
 from fite_core.body.loaders import load_body  # noqa: E402
 from fite_core.data import builtin_motion  # noqa: E402
-from fite_core.synthetic import generate  # noqa: E402
 from fite_core.export import export_motion  # noqa: E402
+from fite_core.synthetic import generate  # noqa: E402
 from fite_core.template.artefact import Template  # noqa: E402
 from fite_core.template.config import STAGE_ONE_PRESETS  # noqa: E402
 from fite_core.template.extract import Cube, mesh_level_set  # noqa: E402
 from fite_core.template.inputs import load_outfit_scans  # noqa: E402
-from tests.fite_core.avatar.avatar_stage2_fixtures import mesh_template  # noqa: E402
+from testkit.stage2 import mesh_template  # noqa: E402
 
 EXTRACTION = STAGE_ONE_PRESETS["cpu"].extraction
 TEMPLATE_POINTS = EXTRACTION.num_points

@@ -34,7 +34,7 @@ from fite_core.eval.config import EvalConfig
 from fite_core.eval.inputs import OrientedCloud, TriangleMesh
 from fite_core.eval.metrics import CHAMFER_TABLE_SCALE, point_metrics
 from fite_core.eval.run import load_test_set
-from tests.fite_core.avatar.avatar_stage2_fixtures import make_stage2_data
+from testkit.stage2 import make_stage2_data
 
 OUTFITS = ("tight", "skirt", "dress")
 FRAMES = 12

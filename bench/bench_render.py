@@ -51,7 +51,7 @@ def _mesh_and_poses(batch: int) -> tuple[str, RenderMesh, np.ndarray]:
         poses[:, :3] = 0.0
         return "default_body", mesh, body.pose(poses.astype(np.float32)).vertices.numpy()
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from tests.fite_core.avatar.render.human_blob import make_human_blob, posed_positions
+    from testkit.human_blob import make_human_blob, posed_positions
 
     blob = make_human_blob(BLOB_VOXEL)
     return "human_blob", RenderMesh(blob.vertices, blob.faces), posed_positions(blob, batch, seed=SEED)

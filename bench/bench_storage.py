@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.timing import median_seconds
-from tests.ports import free_port
+from testkit.ports import free_port
 
 MIB = 1 << 20
 SIZE_MB = 200

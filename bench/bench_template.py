@@ -25,7 +25,7 @@ from fite_core.template.config import CorrespondenceConfig, NetworkConfig, Templ
 from fite_core.template.correspondence import search_correspondences, skin_with_field
 from fite_core.template.network import OccupancyNetwork
 from fite_core.train import count_parameters
-from tests.fite_core.template.analytic_body import analytic_transforms, analytic_weights, points_near_bones, random_pose
+from testkit.analytic_body import analytic_transforms, analytic_weights, points_near_bones, random_pose
 
 log = logging.getLogger(__name__)
 

@@ -18,7 +18,7 @@ import httpx
 import redis
 
 from api.serve import api_args, worker_args
-from tests.ports import free_port
+from testkit.ports import free_port
 
 REDIS_DB = 12
 REDIS_URL = f"redis://127.0.0.1:6379/{REDIS_DB}"

@@ -148,7 +148,7 @@ def test_broker_down_is_reported_not_raised(make_services, caplog: pytest.LogCap
 def test_two_api_processes_add_up(tmp_path: Path, db_url: str, redis_url: str) -> None:
     """uvicorn --workers 2 with PROMETHEUS_MULTIPROC_DIR (as ``fite serve`` runs it): whichever
     process answers a scrape counts the requests both answered."""
-    from tests.ports import free_port
+    from testkit.ports import free_port
 
     port = free_port()
     mp = tmp_path / "metrics"

@@ -16,8 +16,8 @@ import pytest
 from api.services import Services
 from api.settings import Settings
 from api.storage import ArtefactStore, LocalStore, S3Store, StoreUnavailableError, file_sha256, open_store
+from testkit.ports import free_port
 from tests.api.test_routes_support import add_template, assert_problem, client_for
-from tests.ports import free_port
 from tests.s3_fixtures import S3Server, s3_bucket, s3_server  # noqa: F401
 
 MB = 1 << 20

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from api.serve import api_args, wait_until_ok, worker_args
-from tests.ports import free_port
+from testkit.ports import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -12,8 +12,7 @@ from fite_core.template.correspondence import (
     search_correspondences_reference,
     skin_with_field,
 )
-from tests.fite_core.template.agreement import assert_searches_agree
-from tests.fite_core.template.analytic_body import (
+from testkit.analytic_body import (
     CANONICAL_JOINTS,
     analytic_transforms,
     analytic_weights,
@@ -21,6 +20,7 @@ from tests.fite_core.template.analytic_body import (
     points_near_bones,
     random_pose,
 )
+from tests.fite_core.template.agreement import assert_searches_agree
 
 TOL = 1e-5
 ALL_BONES = list(range(24))

@@ -15,8 +15,8 @@ from fite_core.template.correspondence_modes import (
 )
 from fite_core.template.network import OccupancyNetwork
 from fite_core.template.sampling import sample_training_set
+from testkit.analytic_body import analytic_transforms, analytic_weights, random_pose
 from tests.fite_core.template.agreement import agreeing_points, assert_searches_agree
-from tests.fite_core.template.analytic_body import analytic_transforms, analytic_weights, random_pose
 
 
 def _scans(poses: torch.Tensor) -> list[Scan]:

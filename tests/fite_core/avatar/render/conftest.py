@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fite_core.avatar.render import RenderMesh, osmesa_available
-from tests.fite_core.avatar.render.human_blob import HumanBlob, make_human_blob, posed_positions
+from testkit.human_blob import HumanBlob, make_human_blob, posed_positions
 
 BLOB_VOXEL = 0.02  # ~14k faces
 

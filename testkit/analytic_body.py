@@ -1,4 +1,4 @@
-"""An analytic, smooth skinning field on an SMPL-like 24-joint skeleton, for the template tests.
+"""An analytic, smooth skinning field on an SMPL-like 24-joint skeleton, for the template tests and benchmarks.
 
 Weights: softmax over joints of ``-d_j(p)² / τ`` with d_j the distance of p to the bone segment of
 joint j (from the joint to its chosen child, or a short stub for end joints). Smooth, positive,
