@@ -33,7 +33,7 @@ def make_celery(settings: Settings) -> Celery:
         "max_retries": 0,
     }
     app.conf.update(
-        task_queues=[Queue(TRAIN_QUEUE), Queue(ANIMATE_QUEUE)],
+        task_queues=[Queue(name) for name in QUEUES],
         task_default_queue=TRAIN_QUEUE,
         task_routes={"fite.animation": {"queue": ANIMATE_QUEUE}, POSE_TASK: {"queue": ANIMATE_QUEUE}},
         task_serializer="json",

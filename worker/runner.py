@@ -31,6 +31,7 @@ from api.auth import effective_limit, touch_tenant
 from api.db.models import Job, JobKind, JobState, Tenant, utcnow
 from api.jobs import job_out
 from api.logcontext import job_context
+from api.queue import TRAIN_QUEUE
 from api.services import Services
 from api.settings import Settings
 from api.webhooks import deliver, tenant_secret
@@ -107,7 +108,7 @@ class Waiting:
 
 def running_training_jobs(session: Session, tenant_id: str, lease_timeout_s: float, exclude: str) -> int:
     """The tenant's train-queue jobs that run under a live worker (a silent one's job does not hold a slot)."""
-    kinds = [k.value for k in JobKind if k.queue == "train"]
+    kinds = [k.value for k in JobKind if k.queue == TRAIN_QUEUE]
     return (
         session.scalar(
             select(func.count()).where(
@@ -146,7 +147,7 @@ def claim(services: Services, job_id: str) -> Job | None:
     waiting: tuple[JobKind, Waiting] | None = None
     with services.db.transaction() as s:
         job = s.get(Job, job_id, with_for_update=True)
-        if job is not None and job.state == JobState.QUEUED.value and JobKind(job.kind).queue == "train":
+        if job is not None and job.state == JobState.QUEUED.value and JobKind(job.kind).queue == TRAIN_QUEUE:
             slot = _training_slot(services, s, job)  # locks the tenant's row until the end of this transaction
             if slot is not None:
                 job.message = slot.message

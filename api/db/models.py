@@ -14,6 +14,8 @@ from typing import Any
 from sqlalchemy import JSON, BigInteger, Boolean, DateTime, Float, ForeignKey, Integer, String, Text, UniqueConstraint
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from api.queue import ANIMATE_QUEUE, TRAIN_QUEUE
+
 
 def utcnow() -> datetime:
     return datetime.now(UTC)
@@ -51,7 +53,7 @@ class JobKind(enum.StrEnum):
 
     @property
     def queue(self) -> str:
-        return "animate" if self in (JobKind.ANIMATION, JobKind.EXPORT) else "train"
+        return ANIMATE_QUEUE if self in (JobKind.ANIMATION, JobKind.EXPORT) else TRAIN_QUEUE
 
     @property
     def task_name(self) -> str:

@@ -17,6 +17,7 @@ from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 
 from api.db.models import Job, utcnow
+from api.queue import ANIMATE_QUEUE, TRAIN_QUEUE
 from api.serve import api_args, wait_until_ok
 from api.services import Services
 from tests.api.test_routes_support import (  # noqa: F401
@@ -91,8 +92,8 @@ def test_a_queued_job_shows_in_queue_depth_and_jobs_by_state(
 ) -> None:
     before = scrape(client)
     assert (
-        value(before, "fite_queue_depth", queue="train") == 0
-        and value(before, "fite_queue_depth", queue="animate") == 0
+        value(before, "fite_queue_depth", queue=TRAIN_QUEUE) == 0
+        and value(before, "fite_queue_depth", queue=ANIMATE_QUEUE) == 0
     )
     assert value(before, "fite_jobs", kind="template", state="queued") == 0
     assert ("fite_jobs", frozenset({("kind", "avatar"), ("state", "running")})) in before, "zeros are listed"
@@ -101,8 +102,8 @@ def test_a_queued_job_shows_in_queue_depth_and_jobs_by_state(
     r = client.post(f"/v1/outfits/{outfit['id']}/template-jobs", json={"preset": "tiny", "steps": 10})
     assert r.status_code == 202, r.text
     after = scrape(client)
-    assert value(after, "fite_queue_depth", queue="train") == 1
-    assert value(after, "fite_queue_depth", queue="animate") == 0
+    assert value(after, "fite_queue_depth", queue=TRAIN_QUEUE) == 1
+    assert value(after, "fite_queue_depth", queue=ANIMATE_QUEUE) == 0
     assert value(after, "fite_jobs", kind="template", state="queued") == 1
     assert value(after, "fite_dependency_up", dependency="broker") == 1
     assert value(after, "fite_dependency_up", dependency="database") == 1

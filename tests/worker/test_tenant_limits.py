@@ -16,6 +16,7 @@ from fastapi.testclient import TestClient
 from api.auth import create_key, create_tenant
 from api.db.models import Job, Tenant, utcnow
 from api.main import create_app
+from api.queue import TRAIN_QUEUE
 from tests.api.test_routes_support import add_scan_rows
 from worker import runner
 from worker.runner import WAIT_RETRY_S, claim, run_job
@@ -53,7 +54,7 @@ def read(services, job_id: str) -> Job:
         return s.get(Job, job_id)
 
 
-def queued_messages(redis_url: str, queue: str = "train") -> list[dict]:
+def queued_messages(redis_url: str, queue: str = TRAIN_QUEUE) -> list[dict]:
     r = redis.Redis.from_url(redis_url)
     try:
         return [json.loads(m)["headers"] for m in r.lrange(queue, 0, -1)]
