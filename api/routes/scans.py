@@ -47,16 +47,16 @@ UPLOAD_DOC = {
 }
 
 
-def scan_out(s: Scan) -> ScanOut:
+def scan_out(scan: Scan) -> ScanOut:
     return ScanOut(
-        id=s.id,
-        outfit_id=s.outfit_id,
-        split=s.split,
-        filename=s.filename,
-        sha256=s.sha256,
-        size=s.size,
-        summary=s.summary or {},
-        created_at=s.created_at,
+        id=scan.id,
+        outfit_id=scan.outfit_id,
+        split=scan.split,
+        filename=scan.filename,
+        sha256=scan.sha256,
+        size=scan.size,
+        summary=scan.summary or {},
+        created_at=scan.created_at,
     )
 
 
