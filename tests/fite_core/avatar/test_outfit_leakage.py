@@ -23,8 +23,8 @@ from fite_core.avatar.train import AvatarTrainTask, entries_from_templates, trai
 from fite_core.body.canonical import canonical_pose
 from fite_core.eval.baselines import train_pop_baseline
 from fite_core.eval.run import OutfitTestSet, evaluate_avatar, load_test_set
+from testkit.stage2 import Stage2Data, make_stage2_data, standin_template
 from tests.fite_core.avatar.avatar_fixtures import single_thread
-from tests.fite_core.avatar.avatar_stage2_fixtures import Stage2Data, make_stage2_data, standin_template
 
 OUTFITS = ("tight", "skirt", "dress")
 FRAMES = 8  # 4 training and 4 held-out scans per outfit
