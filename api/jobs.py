@@ -23,6 +23,7 @@ from api.db.models import Job, JobKind, JobState, Tenant, utcnow
 from api.errors import ApiError
 from api.schemas.jobs import JobCommon, JobError, JobOut, Progress
 from api.services import Services
+from api.webhooks import require_webhook_url
 
 log = logging.getLogger(__name__)
 
@@ -164,6 +165,7 @@ def submit_job(
     """A job-creating route's work: the job an earlier request with this Idempotency-Key made (the request
     is hashed with ``kind`` and ``scope_id``, the resource it names), else a new one, which ``new_job``
     checks the request for (raising what is wrong) and describes; ``Location`` names the job."""
+    webhook_url = require_webhook_url(str(body.webhook_url) if body.webhook_url else None, services.settings)
     digest = request_hash(kind, scope_id, body.model_dump(mode="json"))
     job = find_idempotent(session, tenant, idempotency_key, digest)
     if job is None:
@@ -173,7 +175,7 @@ def submit_job(
             tenant,
             kind,
             new_job(),
-            webhook_url=str(body.webhook_url) if body.webhook_url else None,
+            webhook_url=webhook_url,
             idempotency_key=idempotency_key,
             digest=digest,
         )

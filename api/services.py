@@ -15,6 +15,7 @@ from api.errors import ApiError
 from api.queue import make_celery
 from api.settings import Settings
 from api.storage import ArtefactStore, open_store
+from api.webhooks import WebhookSender, mark_dropped, notify_job
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +71,15 @@ class Services:
         from api.queue import QUEUES
 
         return {q: int(self._redis.llen(q)) for q in QUEUES}
+
+    @cached_property
+    def webhooks(self) -> WebhookSender:
+        """This process's background webhook sender (a bounded queue, one thread: api/webhooks.py)."""
+        return WebhookSender(
+            lambda job_id: notify_job(self, job_id),
+            self.settings.webhook_queue_size,
+            on_drop=lambda job_id: mark_dropped(self, job_id),
+        )
 
     def send(self, task: str, args: list[Any], queue: str, task_id: str | None = None) -> None:
         self.celery.send_task(task, args=args, queue=queue, task_id=task_id)

@@ -46,7 +46,17 @@ class Settings(BaseSettings):
         lease_timeout_s: a running job whose worker has not written for this long is presumed dead.
         webhook_secret: HMAC-SHA256 key of the webhook signature header of the ``local`` tenant (open mode);
             other tenants sign with their own secret (``fite tenants create`` / ``rotate-webhook-secret``).
-        webhook_timeout_s: per-attempt timeout of a webhook call (3 attempts).
+        webhook_timeout_s: wall-clock deadline of one webhook attempt, connection to last byte (3 attempts).
+        webhook_allow_hosts: host names webhooks may call even when they resolve to internal addresses
+            (comma-separated or JSON list); every other host must resolve to public addresses only (api/egress.py).
+        webhook_allow_private: local development only: webhooks may call loopback, private, link-local and
+            CGNAT addresses (never multicast, unspecified or reserved ones).
+        webhook_max_response_kb: most of a webhook receiver's answer read (a longer one is cut, the call
+            counts as failed).
+        webhook_queue_size: webhooks waiting for each process's background sender; one more is dropped (logged).
+        trusted_hosts: Host header values the API answers (comma-separated or JSON list; ``host`` or
+            ``host:port``, ``*`` for any); others answer 400. Empty: the loopback names (localhost,
+            127.0.0.1, ::1) in open mode, any host in keys mode.
         body_models: extra body models by name (JSON object name -> .npz/.pkl path), e.g. SMPL files.
         skinning_resolution: grid resolution of the subjects' diffused skinning fields.
         pose_cache_size: avatars an animation worker keeps loaded for posing on demand.
@@ -91,6 +101,11 @@ class Settings(BaseSettings):
     lease_timeout_s: float = Field(default=60.0, gt=0)
     webhook_secret: str = "change-me"
     webhook_timeout_s: float = Field(default=5.0, gt=0)
+    webhook_allow_hosts: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    webhook_allow_private: bool = False
+    webhook_max_response_kb: float = Field(default=64.0, gt=0)
+    webhook_queue_size: int = Field(default=100, ge=1)
+    trusted_hosts: Annotated[list[str], NoDecode] = Field(default_factory=list)
     body_models: Annotated[dict[str, Path], NoDecode] = Field(default_factory=dict)
     skinning_resolution: int = Field(default=64, ge=16)
     pose_cache_size: int = Field(default=4, ge=1)
@@ -114,7 +129,7 @@ class Settings(BaseSettings):
     time_limit_animation_s: float = Field(default=1800.0, gt=0)
     time_limit_export_s: float = Field(default=1800.0, gt=0)
 
-    @field_validator("cors_origins", mode="before")
+    @field_validator("cors_origins", "webhook_allow_hosts", "trusted_hosts", mode="before")
     @classmethod
     def _origins(cls, value: Any) -> Any:
         if isinstance(value, str):
@@ -123,6 +138,11 @@ class Settings(BaseSettings):
                 return json.loads(text)
             return [o.strip() for o in text.split(",") if o.strip()]
         return value
+
+    @field_validator("webhook_allow_hosts", "trusted_hosts")
+    @classmethod
+    def _hosts(cls, value: list[str]) -> list[str]:
+        return [h.strip().lower().rstrip(".") for h in value if h.strip()]
 
     @field_validator("body_models", mode="before")
     @classmethod

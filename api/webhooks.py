@@ -4,6 +4,14 @@ The header ``X-Fite-Signature: t=<unix seconds>,v1=<hex HMAC-SHA256 of "<t>.<bod
 receiver check that the call comes from this service and is fresh. The key is the job's tenant's
 own webhook secret (shown by ``fite tenants create`` and ``fite tenants rotate-webhook-secret``);
 the tenant ``local`` of open mode, which has none, signs with FITE_WEBHOOK_SECRET.
+
+Egress rules (api/egress.py): the URL is checked when the job is made (:func:`require_webhook_url`,
+422) and again when it is sent, against the address then resolved, which the connection is pinned
+to. Each attempt is cut at FITE_WEBHOOK_TIMEOUT_S of wall-clock time and FITE_WEBHOOK_MAX_RESPONSE_KB
+of answer. Calls leave the job's path: :class:`WebhookSender` is a bounded queue served by one
+background thread per process (the worker's, and the API's for a cancelled queued job). The job row's
+``webhook_status`` says ``delivered`` or ``failed``, never the network's error (which stays in the
+operator's log): a tenant cannot use it to probe ports.
 """
 
 from __future__ import annotations
@@ -12,19 +20,29 @@ import hashlib
 import hmac
 import json
 import logging
+import queue
+import threading
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import httpx
 from sqlalchemy.orm import Session
 
-from api.db.models import Tenant
+from api.db.models import Job, Tenant
+from api.egress import EgressPolicy, EgressRefused, Resolver, check_url, pinned_client, system_resolver
+from api.errors import ApiError
 from api.settings import Settings
+
+if TYPE_CHECKING:
+    from api.services import Services
 
 log = logging.getLogger(__name__)
 
 SIGNATURE_HEADER = "X-Fite-Signature"
 ATTEMPTS = 3
+DELIVERED = "delivered"
+FAILED = "failed"
 
 
 def tenant_secret(session: Session, tenant_id: str, settings: Settings) -> str:
@@ -50,20 +68,148 @@ def verify(secret: str, body: bytes, header: str, tolerance_s: float = 300.0) ->
     return hmac.compare_digest(sign(secret, body, ts), header)
 
 
-def deliver(url: str, payload: dict[str, Any], secret: str, timeout_s: float) -> str:
-    """POST ``payload``; up to 3 attempts. Returns a short status for the job row (never raises)."""
+def policy(settings: Settings) -> EgressPolicy:
+    return EgressPolicy(frozenset(settings.webhook_allow_hosts), settings.webhook_allow_private)
+
+
+def require_webhook_url(url: str | None, settings: Settings, resolver: Resolver = system_resolver) -> str | None:
+    """``url`` when webhooks may call it (``None`` stays ``None``), else a 422 naming the address class."""
+    if url is None:
+        return None
+    try:
+        check_url(url, policy(settings), resolver)
+    except EgressRefused as err:
+        raise ApiError(422, err.problem, err.accepted, extra={"field": "webhook_url"}) from None
+    return url
+
+
+def _attempt(url: str, body: bytes, secret: str, settings: Settings, resolver: Resolver) -> str:
+    """One POST; ``""`` when delivered, else why not (for the operator's log)."""
+    try:
+        target = check_url(url, policy(settings), resolver)
+    except EgressRefused as err:
+        raise _Refused(err.problem) from None
+    deadline = time.monotonic() + settings.webhook_timeout_s
+    cap = int(settings.webhook_max_response_kb * 1024)
+    headers = {
+        "Content-Type": "application/json",
+        "Accept-Encoding": "identity",
+        SIGNATURE_HEADER: sign(secret, body, int(time.time())),
+    }
+    try:
+        with (
+            pinned_client(target, deadline) as client,
+            client.stream("POST", target.url, content=body, headers=headers) as r,
+        ):
+            got = 0
+            for chunk in r.iter_raw():
+                got += len(chunk)
+                if got > cap:
+                    return f"HTTP {r.status_code}, answer over {cap} bytes (cut)"
+                if time.monotonic() > deadline:
+                    return f"HTTP {r.status_code}, answer still coming at the deadline"
+            return "" if 200 <= r.status_code < 300 else f"HTTP {r.status_code}"
+    except httpx.HTTPError as err:
+        return f"{type(err).__name__}: {err}"
+
+
+class _Refused(Exception):
+    """The URL was refused at send time (no retry)."""
+
+
+def deliver(
+    url: str, payload: dict[str, Any], secret: str, settings: Settings, resolver: Resolver = system_resolver
+) -> str:
+    """POST ``payload`` (up to 3 attempts, each checked and pinned again, each cut at its deadline).
+    Returns :data:`DELIVERED` or :data:`FAILED` for the job row (the reason goes to the log); never raises."""
     body = json.dumps(payload, separators=(",", ":"), default=str).encode()
     last = ""
     for attempt in range(ATTEMPTS):
-        headers = {"Content-Type": "application/json", SIGNATURE_HEADER: sign(secret, body, int(time.time()))}
         try:
-            r = httpx.post(url, content=body, headers=headers, timeout=timeout_s)
-            if r.status_code < 300:
-                return f"delivered ({r.status_code})"
-            last = f"HTTP {r.status_code}"
-        except httpx.HTTPError as err:
-            last = f"{type(err).__name__}: {err}"
+            last = _attempt(url, body, secret, settings, resolver)
+        except _Refused as err:
+            log.warning("webhook %s refused at send time: %s", url, err)
+            return FAILED
+        if not last:
+            return DELIVERED
         if attempt + 1 < ATTEMPTS:
             time.sleep(0.5 * 2**attempt)
     log.warning("webhook %s failed after %d attempts: %s", url, ATTEMPTS, last)
-    return f"failed after {ATTEMPTS} attempts ({last})"[:200]
+    return FAILED
+
+
+def notify_job(services: Services, job_id: str, resolver: Resolver = system_resolver) -> None:
+    """Send the job's webhook (when it has one) and record the outcome on its row."""
+    from api.jobs import job_out
+
+    with services.db.transaction() as s:
+        job = s.get(Job, job_id)
+        if job is None or not job.webhook_url:
+            return
+        payload = job_out(job).model_dump(mode="json")
+        url = job.webhook_url
+        secret = tenant_secret(s, job.tenant_id, services.settings)
+    status = deliver(url, payload, secret, services.settings, resolver)
+    with services.db.transaction() as s:
+        job = s.get(Job, job_id)
+        if job is not None:
+            job.webhook_status = status
+
+
+class WebhookSender:
+    """A bounded queue of job ids whose webhooks one background thread sends (started on first use).
+
+    A full queue drops the new call (logged, and the row says ``failed``): a flood of slow receivers
+    costs at most ``size`` waiting calls, never a job's or a request's time."""
+
+    def __init__(self, send: Callable[[str], None], size: int, on_drop: Callable[[str], None] | None = None) -> None:
+        self._send = send
+        self._on_drop = on_drop
+        self._queue: queue.Queue[str] = queue.Queue(maxsize=size)
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+
+    def submit(self, job_id: str) -> bool:
+        """Queue the job's webhook; ``False`` (logged) when the queue is full."""
+        with self._lock:
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name="fite-webhooks", daemon=True)
+                self._thread.start()
+        try:
+            self._queue.put_nowait(job_id)
+        except queue.Full:
+            log.warning("webhook of job %s dropped: %d webhooks are waiting", job_id, self._queue.maxsize)
+            if self._on_drop is not None:
+                try:
+                    self._on_drop(job_id)
+                except Exception as err:  # the drop is logged either way
+                    log.warning("could not mark the dropped webhook of job %s: %s", job_id, err)
+            return False
+        return True
+
+    def join(self, timeout_s: float) -> bool:
+        """Wait until every queued webhook was sent (at most ``timeout_s``); whether they all were."""
+        deadline = time.monotonic() + timeout_s
+        with self._queue.all_tasks_done:
+            while self._queue.unfinished_tasks:
+                left = deadline - time.monotonic()
+                if left <= 0 or not self._queue.all_tasks_done.wait(left):
+                    return not self._queue.unfinished_tasks
+        return True
+
+    def _run(self) -> None:
+        while True:
+            job_id = self._queue.get()
+            try:
+                self._send(job_id)
+            except Exception:  # a bug or a database error: logged, the thread goes on
+                log.exception("webhook of job %s not sent", job_id)
+            finally:
+                self._queue.task_done()
+
+
+def mark_dropped(services: Services, job_id: str) -> None:
+    with services.db.transaction() as s:
+        job = s.get(Job, job_id)
+        if job is not None:
+            job.webhook_status = FAILED

@@ -29,11 +29,9 @@ from sqlalchemy.orm import Session
 
 from api.auth import effective_limit, touch_tenant
 from api.db.models import Job, JobKind, JobState, Tenant, utcnow
-from api.jobs import job_out
 from api.logcontext import job_context
 from api.services import Services
 from api.settings import Settings
-from api.webhooks import deliver, tenant_secret
 from fite_core.progress import Progress
 from worker.progress import JobReporter, TimeLimit
 
@@ -204,21 +202,6 @@ def _finish(services: Services, job_id: str, state: JobState, **fields: Any) -> 
             setattr(job, k, v)
 
 
-def _notify(services: Services, job_id: str) -> None:
-    with services.db.transaction() as s:
-        job = s.get(Job, job_id)
-        if job is None or not job.webhook_url:
-            return
-        payload = job_out(job).model_dump(mode="json")
-        url = job.webhook_url
-        secret = tenant_secret(s, job.tenant_id, services.settings)
-    status = deliver(url, payload, secret, services.settings.webhook_timeout_s)
-    with services.db.transaction() as s:
-        job = s.get(Job, job_id)
-        if job is not None:
-            job.webhook_status = status
-
-
 def run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[str, Any]]) -> None:
     """Run ``body`` for the job, recording its outcome on the row. Never raises for the job's own errors.
 
@@ -277,4 +260,4 @@ def _run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[
             outcome = (JobState.FAILED, {"error_what": "internal error", "error_why": f"{type(err).__name__}: {err}"})
     _finish(services, job_id, outcome[0], log_tail=reporter.tail, **outcome[1])
     shutil.rmtree(scratch, ignore_errors=True)
-    _notify(services, job_id)
+    services.webhooks.submit(job_id)  # sent by a background thread: a slow receiver never holds the worker

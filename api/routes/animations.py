@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import tempfile
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 from fastapi import Header, Query, Request, Response
 from sqlalchemy import select
@@ -25,6 +25,10 @@ from api.schemas.common import Page, problems
 from api.schemas.jobs import AnimationCreate, JobOut
 from api.storage import file_sha256
 from api.uploads import receive_form
+from api.webhooks import require_webhook_url
+
+if TYPE_CHECKING:
+    from fite_core.data.pose_sequence import PoseSequence
 
 router = tenant_router(tags=["animations"])
 
@@ -129,15 +133,15 @@ def create_animation(
     return submit_job(services, session, tenant, response, JobKind.ANIMATION, avatar.id, body, idempotency_key, new_job)
 
 
-def _validate_poses(path: Path, filename: str) -> dict:
+def _validate_poses(path: Path, filename: str) -> PoseSequence:
+    """The uploaded pose sequence, read and checked once (the job gets it re-saved in the canonical npz)."""
     from fite_core.data import load_pose_sequence
     from fite_core.errors import InvalidInputError
 
     try:
-        seq = load_pose_sequence(path)
+        return load_pose_sequence(path)
     except InvalidInputError as err:
         raise ApiError(422, f"{filename}: {err.problem}", err.accepted or POSES_ACCEPTED) from None
-    return {"frames": seq.num_frames, "fps": seq.fps}
 
 
 @router.post(
@@ -177,9 +181,9 @@ async def create_animation_upload(
         method = form.fields.get("method", "fite")
         if method not in ("fite", "lbs"):
             raise ApiError(422, f"method {method!r}", "fite | lbs")
-        webhook = form.fields.get("webhook_url") or None
-        if webhook is not None and not webhook.startswith(("http://", "https://")):
-            raise ApiError(422, f"webhook_url {webhook!r}", "an http(s) URL")
+        webhook = await run_in_threadpool(
+            require_webhook_url, form.fields.get("webhook_url") or None, services.settings
+        )
         upload = form.files["poses"]
         suffix = Path(upload.filename).suffix.lower()
         if suffix not in POSE_SUFFIXES:
@@ -192,13 +196,13 @@ async def create_animation_upload(
         existing = find_idempotent(session, tenant, idempotency_key, digest)
         if existing is not None:
             return located(response, existing)
-        await run_in_threadpool(_validate_poses, named, upload.filename)
+        sequence = await run_in_threadpool(_validate_poses, named, upload.filename)
 
         def normalise() -> str:
-            from fite_core.data import load_pose_sequence, save_pose_sequence
+            from fite_core.data import save_pose_sequence
 
             with tempfile.TemporaryDirectory(dir=form.directory) as work:
-                path = save_pose_sequence(Path(work) / "poses.npz", load_pose_sequence(named))
+                path = save_pose_sequence(Path(work) / "poses.npz", sequence)
                 sha = file_sha256(path)
                 return services.store.put_file(f"poses/{sha[:2]}/{sha}.npz", path, move=True).key
 

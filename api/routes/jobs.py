@@ -6,7 +6,7 @@ import asyncio
 import json
 from collections.abc import AsyncIterator
 
-from fastapi import BackgroundTasks, Request
+from fastapi import Request
 from fastapi.responses import StreamingResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -20,7 +20,6 @@ from api.pagination import LimitQuery, OffsetQuery, paginate
 from api.schemas.common import Page, problems
 from api.schemas.jobs import JobOut
 from api.services import Services
-from api.webhooks import deliver, tenant_secret
 
 router = tenant_router(prefix="/v1/jobs", tags=["jobs"])
 
@@ -71,28 +70,15 @@ async def read_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> Job
     return await run_in_threadpool(_read_job, services, tenant, job_id)
 
 
-def _notify(services: Services, job_id: str) -> None:
-    with services.db.session() as session:
-        job = session.get(Job, job_id)
-        if job is None or not job.webhook_url:
-            return
-        payload = job_out(job).model_dump(mode="json")
-        secret = tenant_secret(session, job.tenant_id, services.settings)
-        job.webhook_status = deliver(job.webhook_url, payload, secret, services.settings.webhook_timeout_s)
-        session.commit()
-
-
 @router.post("/{job_id}/cancel", operation_id="cancelJob", response_model=JobOut, responses=problems(404))
-def cancel(
-    job_id: str, services: ServicesDep, session: SessionDep, tenant: TenantDep, background: BackgroundTasks
-) -> JobOut:
-    """A queued job is cancelled at once; a running one stops at its next safe point (within seconds)
-    and is then ``cancelled``. Cancelling a finished job changes nothing."""
+def cancel(job_id: str, services: ServicesDep, session: SessionDep, tenant: TenantDep) -> JobOut:
+    """A queued job is cancelled at once (its webhook is called in the background); a running one stops at
+    its next safe point (within seconds) and is then ``cancelled``. Cancelling a finished job changes nothing."""
     job = require_job(session, tenant, job_id)
     was_queued = job.state == JobState.QUEUED.value
     job = cancel_job(services, session, job)
     if was_queued and job.webhook_url:
-        background.add_task(_notify, services, job.id)
+        services.webhooks.submit(job.id)
     return job_out(job)
 
 

@@ -244,6 +244,12 @@ def test_animation_from_an_uploaded_pose_sequence(
         ({"poses": ("p.json", poses_json(2))}, {"outfit": "dress"}, ("no outfit 'dress'",)),
         ({"poses": ("p.json", poses_json(2))}, {"outfit": "skirt", "method": "magic"}, ("method 'magic'",)),
         ({"poses": ("p.json", poses_json(2))}, {"outfit": "skirt", "webhook_url": "ftp://x"}, ("webhook_url",)),
+        ({"poses": ("p.json", poses_json(2))}, {"outfit": "skirt", "webhook_url": "http://[::1"}, ("not a valid URL",)),
+        (
+            {"poses": ("p.json", poses_json(2))},
+            {"outfit": "skirt", "webhook_url": "http://127.0.0.1:6379/"},
+            ("a loopback address",),
+        ),
         ({"motion": ("p.json", poses_json(2))}, {"outfit": "skirt"}, ("unknown form field 'motion'",)),
         ({}, {"outfit": "skirt"}, ("missing file field 'poses'",)),
     ],

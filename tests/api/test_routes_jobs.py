@@ -281,7 +281,11 @@ class _Hook(BaseHTTPRequestHandler):
         pass
 
 
-def test_cancelling_a_queued_job_calls_its_webhook(client: TestClient, services: Services, outfit: dict) -> None:
+def test_cancelling_a_queued_job_calls_its_webhook(
+    client: TestClient, services: Services, outfit: dict, monkeypatch
+) -> None:
+    """The API's background sender calls it (the cancel answers without waiting for the receiver)."""
+    monkeypatch.setattr(services.settings, "webhook_allow_private", True)  # the receiver is on loopback
     server = HTTPServer(("127.0.0.1", 0), _Hook)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
@@ -291,14 +295,15 @@ def test_cancelling_a_queued_job_calls_its_webhook(client: TestClient, services:
         url = f"http://127.0.0.1:{server.server_port}/hook"
         job = template_job(client, outfit["id"], webhook_url=url).json()
         assert job["webhook_url"] == url
-        client.post(f"/v1/jobs/{job['id']}/cancel")  # the call runs after the answer, before the client returns
+        client.post(f"/v1/jobs/{job['id']}/cancel")
+        assert services.webhooks.join(10)
     finally:
         server.shutdown()
         thread.join()
     ((headers, body),) = _Hook.received
     assert verify(services.settings.webhook_secret, body, headers[SIGNATURE_HEADER])
     assert json.loads(body)["state"] == "cancelled" and json.loads(body)["id"] == job["id"]
-    assert client.get(f"/v1/jobs/{job['id']}").json()["webhook_status"] == "delivered (204)"
+    assert client.get(f"/v1/jobs/{job['id']}").json()["webhook_status"] == "delivered"
 
 
 # ---- avatars (stage two) and fit-scan jobs -----------------------------------------------------

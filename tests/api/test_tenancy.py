@@ -301,8 +301,9 @@ class _Hook(BaseHTTPRequestHandler):
         pass
 
 
-def test_webhooks_are_signed_with_the_tenants_own_secret(tenants: Tenants) -> None:
+def test_webhooks_are_signed_with_the_tenants_own_secret(tenants: Tenants, monkeypatch) -> None:
     t = tenants
+    monkeypatch.setattr(t.services.settings, "webhook_allow_private", True)  # the receiver is on loopback
     server = HTTPServer(("127.0.0.1", 0), _Hook)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
@@ -311,6 +312,7 @@ def test_webhooks_are_signed_with_the_tenants_own_secret(tenants: Tenants) -> No
         url = f"http://127.0.0.1:{server.server_port}/hook"
         job = t.b.post(f"/v1/outfits/{t.b_ids['outfit_id']}/template-jobs", json={"webhook_url": url}).json()
         t.b.post(f"/v1/jobs/{job['id']}/cancel")
+        assert t.services.webhooks.join(10)
     finally:
         server.shutdown()
         thread.join()

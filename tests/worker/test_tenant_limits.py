@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import threading
 from datetime import timedelta
+from http.server import BaseHTTPRequestHandler, HTTPServer
 
 import pytest
 import redis
@@ -193,23 +194,42 @@ def test_the_api_shows_a_waiting_job_as_queued_with_the_reason(make_services, re
 
 
 def test_the_worker_signs_a_tenants_webhook_with_the_tenants_secret(services, monkeypatch) -> None:
-    """The webhook a worker sends on the terminal state: the job's tenant's secret, not FITE_WEBHOOK_SECRET."""
+    """The webhook a worker sends on the terminal state: the job's tenant's secret, not FITE_WEBHOOK_SECRET;
+    sent by the background sender, so the job's run does not wait for the receiver."""
     from api.webhooks import SIGNATURE_HEADER, verify
 
     acme = tenant(services, "acme")
     with services.db.session() as s:
         secret = s.get(Tenant, acme).webhook_secret
+    monkeypatch.setattr(services.settings, "webhook_allow_private", True)  # the receiver is on loopback
     sent: list[tuple[bytes, dict]] = []
+    answer = threading.Event()
 
-    class Answer:
-        status_code = 204
+    class Hook(BaseHTTPRequestHandler):
+        def do_POST(self) -> None:  # noqa: N802 (http.server's name)
+            sent.append((self.rfile.read(int(self.headers["Content-Length"])), dict(self.headers)))
+            answer.wait(10)  # a slow receiver: the job ends before it answers
+            self.send_response(204)
+            self.end_headers()
 
-    monkeypatch.setattr(
-        "api.webhooks.httpx.post", lambda url, content, headers, timeout: sent.append((content, headers)) or Answer()
-    )
-    job_id = add_job(services, acme, kind="animation", webhook_url="http://127.0.0.1:9/hook")
-    run_job(services, job_id, lambda ctx: {"ok": True})
+        def log_message(self, *args: object) -> None:
+            pass
+
+    server = HTTPServer(("127.0.0.1", 0), Hook)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        job_id = add_job(services, acme, kind="animation", webhook_url=f"http://127.0.0.1:{server.server_port}/hook")
+        run_job(services, job_id, lambda ctx: {"ok": True})
+        assert read(services, job_id).state == "succeeded" and read(services, job_id).webhook_status is None
+        answer.set()
+        assert services.webhooks.join(10)
+    finally:
+        answer.set()
+        server.shutdown()
+        thread.join(timeout=10)
+        server.server_close()
     ((body, headers),) = sent
     assert verify(secret, body, headers[SIGNATURE_HEADER])
     assert not verify(services.settings.webhook_secret, body, headers[SIGNATURE_HEADER])
-    assert read(services, job_id).webhook_status == "delivered (204)"
+    assert read(services, job_id).webhook_status == "delivered"
