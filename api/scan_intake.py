@@ -1,7 +1,12 @@
 """From an upload to validated FITE scans: a scan npz, a zip of scan npz frames, or a PLY/OBJ mesh
 plus its fit (JSON or npz). Everything is read by fite_core.data (never unpickling) and checked
 against the subject's body (closed mesh, the fit matches the body, betas agree) before anything
-is kept."""
+is kept.
+
+Decompression is bounded: a scan npz holding keys other than a scan's is refused before anything is
+inflated; every zip member (of the upload's zip, and of each npz in it) is held to
+fite_core.data.npz's ratio cap; and the arrays of all the upload's scans share one
+:class:`~fite_core.data.npz.DecompressionBudget` of :data:`BUDGET_FACTOR` times the upload limit."""
 
 from __future__ import annotations
 
@@ -16,10 +21,12 @@ from api.errors import ApiError
 
 if TYPE_CHECKING:
     from fite_core.body.model import BodyModel
+    from fite_core.data.npz import DecompressionBudget
     from fite_core.data.scan import Scan
 
 MESH_POINTS = 20_000  # surface samples drawn from an uploaded mesh (as many as `fite synth` scans have)
 MAX_ZIP_MEMBERS = 1000
+BUDGET_FACTOR = 4  # an upload's scans may unpack to this many times the upload limit, in all
 ACCEPTED = (
     "multipart/form-data with 'file': a FITE scan .npz (pose, transl, scan_v, scan_f, scan_pc, scan_n) or a .zip "
     "of such .npz frames; or 'mesh' (.ply/.obj) with 'fit' (.json {\"pose\": [72], \"transl\": [3]} or .npz)"
@@ -46,12 +53,15 @@ def _zip_members(path: Path, limit_bytes: int) -> list[zipfile.ZipInfo]:
         archive = zipfile.ZipFile(path)
     except (OSError, zipfile.BadZipFile) as err:
         raise ApiError(422, f"cannot be read as a zip archive ({err})", ACCEPTED) from None
+    from fite_core.data.npz import check_ratio
     from fite_core.data.zips import check_member_names
     from fite_core.errors import InvalidInputError
 
     with archive:
         try:
             check_member_names(archive, ACCEPTED, None)
+            for info in archive.infolist():
+                check_ratio(info, ACCEPTED, None)
         except InvalidInputError as err:
             raise ApiError(422, err.problem, err.accepted) from None
         members = [
@@ -67,12 +77,16 @@ def _zip_members(path: Path, limit_bytes: int) -> list[zipfile.ZipInfo]:
     if len(members) > MAX_ZIP_MEMBERS:
         raise ApiError(413, f"the zip holds {len(members)} files", f"at most {MAX_ZIP_MEMBERS} scans per zip")
     total = sum(m.file_size for m in members)
-    if total > 4 * limit_bytes:
-        raise ApiError(413, f"the zip unpacks to {total} bytes", f"at most {4 * limit_bytes} bytes unpacked")
+    if total > BUDGET_FACTOR * limit_bytes:
+        raise ApiError(
+            413, f"the zip unpacks to {total} bytes", f"at most {BUDGET_FACTOR * limit_bytes} bytes unpacked"
+        )
     return members
 
 
-def _zip_scans(path: Path, workdir: Path, limit_bytes: int, subject_betas: list[float] | None) -> list[IntakeScan]:
+def _zip_scans(
+    path: Path, workdir: Path, limit_bytes: int, subject_betas: list[float] | None, budget: DecompressionBudget
+) -> list[IntakeScan]:
     from fite_core.data import load_scan
     from fite_core.data.fit import read_fit_betas
     from fite_core.errors import InvalidInputError
@@ -89,7 +103,7 @@ def _zip_scans(path: Path, workdir: Path, limit_bytes: int, subject_betas: list[
             except (OSError, zipfile.BadZipFile, RuntimeError) as err:
                 raise ApiError(422, f"{m.filename}: cannot be extracted ({err})", ACCEPTED) from None
             try:
-                scan = load_scan(tmp)
+                scan = load_scan(tmp, budget=budget)
                 betas = read_fit_betas(tmp)
             except InvalidInputError as err:
                 raise ApiError(422, f"{m.filename}: {err.problem}", err.accepted) from None
@@ -119,6 +133,9 @@ def _read_scans(
 ) -> list[IntakeScan]:
     from fite_core.data import load_scan, load_scan_from_mesh
     from fite_core.data.fit import read_fit_betas
+    from fite_core.data.npz import DecompressionBudget
+
+    budget = DecompressionBudget(BUDGET_FACTOR * limit_bytes)  # every scan of this upload together
 
     if "file" in files and ("mesh" in files or "fit" in files):
         raise ApiError(422, "both 'file' and 'mesh'/'fit' were sent", ACCEPTED)
@@ -126,8 +143,8 @@ def _read_scans(
         path, name = files["file"]
         path = _with_suffix(path, name, (".npz", ".zip"), "file")
         if path.suffix == ".zip":
-            return _zip_scans(path, workdir, limit_bytes, subject_betas)
-        scan = load_scan(path)
+            return _zip_scans(path, workdir, limit_bytes, subject_betas, budget)
+        scan = load_scan(path, budget=budget)
         check_fit_betas(subject_betas, read_fit_betas(path), name)
         return [IntakeScan(name, scan)]
     if "mesh" in files and "fit" in files:

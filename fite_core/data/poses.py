@@ -41,7 +41,7 @@ from fite_core.atomic import atomic_open, save_npz_atomic
 from fite_core.data.axes import z_up_to_y_up
 from fite_core.data.fit import TRANSL_KEYS, Fit, fit_from_arrays
 from fite_core.data.json_text import nesting_guard, read_json
-from fite_core.data.npz import read_npz
+from fite_core.data.npz import check_ratio, read_npz
 from fite_core.data.pose_sequence import (
     AMASS_METADATA_KEYS,
     DEFAULT_FPS,
@@ -188,6 +188,7 @@ def read_frame_zip(
             name = f"{source}:{m.filename}"
             if m.file_size > MAX_FRAME_MEMBER_BYTES:
                 raise ResourceLimitError(f"{m.file_size} bytes", f"frames of at most {MAX_FRAME_MEMBER_BYTES}", name)
+            check_ratio(m, SEQUENCE_ACCEPTED, name)  # before it is inflated into memory
             try:
                 data = archive.read(m)
             except (OSError, zipfile.BadZipFile, RuntimeError) as err:

@@ -17,9 +17,9 @@ import numpy as np
 from jaxtyping import Float, Int
 
 from fite_core.atomic import save_npz_atomic
-from fite_core.data.fit import SCAN_ARRAY_KEYS, Fit, load_fit
+from fite_core.data.fit import BETAS_KEY, SCAN_ARRAY_KEYS, Fit, load_fit
 from fite_core.data.mesh_io import load_mesh
-from fite_core.data.npz import read_npz
+from fite_core.data.npz import DecompressionBudget, read_npz
 from fite_core.data.sampling import NormalMode, sample_surface
 from fite_core.data.validate import (
     MeshCheckConfig,
@@ -34,6 +34,8 @@ from fite_core.data.validate import (
 from fite_core.errors import InvalidInputError, ShapeError
 
 SCAN_KEYS = ("pose", "transl", *SCAN_ARRAY_KEYS)
+# every key a scan npz may hold: an unknown one refuses the file before anything is inflated
+SCAN_ALLOWED_KEYS = (*SCAN_KEYS, BETAS_KEY)
 _ACCEPTED = "an npz with keys pose (72), transl (3), scan_v (V x 3), scan_f (F x 3), scan_pc (N x 3), scan_n (N x 3)"
 
 
@@ -77,7 +79,9 @@ def save_scan(path: str | Path, scan: Scan) -> Path:
     return save_npz_atomic(path, **scan.to_npz_dict())
 
 
-def load_scan(path: str | Path, config: MeshCheckConfig | None = None) -> Scan:
+def load_scan(
+    path: str | Path, config: MeshCheckConfig | None = None, budget: DecompressionBudget | None = None
+) -> Scan:
     """Read a scan npz (never unpickling) and validate it; raises one :class:`InvalidInputError`.
 
     Checks: every key present, numbers finite, pose 72 values (radians), transl 3 (metres), the mesh
@@ -90,10 +94,12 @@ def load_scan(path: str | Path, config: MeshCheckConfig | None = None) -> Scan:
     :class:`MeshCheckConfig`).
 
     The points and normals of a float32 file stay float32 and are checked in blocks, so a file costs
-    about its own size in memory (plus the mesh in float64).
+    about its own size in memory (plus the mesh in float64). A file holding another key than
+    :data:`SCAN_ALLOWED_KEYS` is refused before anything is inflated; ``budget`` bounds what the arrays
+    may unpack to (shared by the files of one upload, see :class:`~fite_core.data.npz.DecompressionBudget`).
     """
     src = str(path)
-    arrays = read_npz(path, _ACCEPTED, src).arrays
+    arrays = read_npz(path, _ACCEPTED, src, keys=SCAN_KEYS, allowed=SCAN_ALLOWED_KEYS, budget=budget).arrays
     missing = [k for k in SCAN_KEYS if k not in arrays]
     if missing:
         raise InvalidInputError(f"missing keys {missing} (keys: {sorted(arrays)[:12]})", _ACCEPTED, source=src)

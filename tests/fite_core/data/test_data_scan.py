@@ -120,8 +120,8 @@ def test_open_scan_repaired_or_refused(tmp_path):
 
 def test_object_array_refused(tmp_path):
     path = tmp_path / "s.npz"
-    np.savez(path, **_arrays(), extra=np.array([None], dtype=object))
-    with pytest.raises(InvalidInputError, match="key 'extra' holds an object array"):
+    np.savez(path, **_arrays(), betas=np.array([None], dtype=object))
+    with pytest.raises(InvalidInputError, match="key 'betas' holds an object array"):
         load_scan(path)
 
 
