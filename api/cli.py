@@ -18,6 +18,7 @@ from fite_core.cli.main import app
 if TYPE_CHECKING:
     from sqlalchemy.orm import Session
 
+log = logging.getLogger(__name__)
 tenants_app = typer.Typer(help="Tenants of the service: who owns resources and API keys.", no_args_is_help=True)
 keys_app = typer.Typer(help="API keys of tenants (shown once when made, stored hashed).", no_args_is_help=True)
 app.add_typer(tenants_app, name="tenants")
@@ -45,10 +46,19 @@ def serve(
             "keys: every /v1 request needs a tenant's key (`fite keys create`)",
         ),
     ] = "open",
+    allow_open_network: Annotated[
+        bool,
+        typer.Option(
+            "--allow-open-network",
+            help="serve open mode (no keys) on an address other machines reach; set FITE_TRUSTED_HOSTS to "
+            "the host names they use",
+        ),
+    ] = False,
 ) -> None:
     """Run the API, a worker per queue and (without REDIS_URL) an embedded Redis; Ctrl-C stops them all."""
     from api.serve import ServeConfig, serve_forever, start
     from api.settings import SettingsError, load_settings
+    from api.webhooks import warn_default_secret
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
@@ -56,6 +66,21 @@ def serve(
     except SettingsError as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from None
+    if settings.auth_mode == "open" and not is_loopback_bind(host) and not allow_open_network:
+        typer.echo(
+            f"error: open mode (no API keys) on --host {host}, which other machines can reach, would let anyone "
+            "there act as the tenant 'local'; accepted: --auth keys (with `fite keys create`), a loopback --host "
+            "(127.0.0.1, ::1, localhost), or --allow-open-network to do it anyway",
+            err=True,
+        )
+        raise typer.Exit(2)
+    if settings.auth_mode == "open" and not is_loopback_bind(host) and not settings.trusted_hosts:
+        log.warning(
+            "open mode on %s: the API answers only Host headers of the loopback names unless FITE_TRUSTED_HOSTS "
+            "names the host names other machines use",
+            host,
+        )
+    warn_default_secret(settings)
     config = ServeConfig(
         host=host, port=port, api_workers=api_workers, train_workers=train_workers, animate_workers=animate_workers
     )
@@ -67,6 +92,18 @@ def serve(
     typer.echo(f"FITE service at {stack.url} (docs: {stack.url}/docs); data in {settings.data_dir}; Ctrl-C stops it")
     typer.echo(AUTH_BANNER[settings.auth_mode])
     raise typer.Exit(serve_forever(stack))
+
+
+def is_loopback_bind(host: str) -> bool:
+    """Whether an address to listen on is reachable from this machine only (127.0.0.0/8, ::1, localhost)."""
+    import ipaddress
+
+    if host.strip().lower() in ("localhost", "localhost."):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False  # a host name: whatever it resolves to may be reachable
 
 
 AUTH_BANNER = {

@@ -11,12 +11,14 @@ from fastapi.middleware.cors import CORSMiddleware
 
 from api import metrics, pointbin
 from api.errors import install_error_handlers
+from api.hosts import install_host_check
 from api.limits import install_limits
 from api.routes import animations, artefacts, avatars, bodies, exports, health, jobs, outfits, scans, subjects
 from api.routes import metrics as metrics_routes
 from api.routes import viewer as viewer_routes
 from api.services import Services
 from api.settings import Settings, get_settings
+from api.webhooks import warn_default_secret
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +77,7 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
             allow_headers=["*"],
             expose_headers=["ETag", "Content-Range", "Accept-Ranges", "Location", "Content-Length"],
         )
+    install_host_check(app, settings)  # outside the limits and CORS: a rebinding page's request goes no further
     metrics.install(app)  # outermost: times every answer (401, 413, 429 included), gives each request an id
     for module in (health, bodies, subjects, outfits, scans, jobs, avatars, animations, exports, artefacts):
         app.include_router(module.router)
@@ -91,6 +94,8 @@ def app_from_env() -> FastAPI:
 
     configure_api_logging()  # the api loggers' lines name the request id
     try:
-        return create_app()
+        app = create_app()
     except SettingsError as err:
         raise SystemExit(f"fite api: {err}") from None
+    warn_default_secret(get_settings())
+    return app

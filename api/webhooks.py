@@ -45,6 +45,22 @@ DELIVERED = "delivered"
 FAILED = "failed"
 
 
+DEFAULT_SECRET = "change-me"
+
+
+def warn_default_secret(settings: Settings) -> bool:
+    """Log a warning (at start-up) when the local tenant's webhooks would be signed with the default
+    secret, which every receiver can know; whether it did."""
+    if settings.webhook_secret != DEFAULT_SECRET:
+        return False
+    log.warning(
+        "FITE_WEBHOOK_SECRET is the default %r: the webhooks of the tenant 'local' are signed with a key "
+        "anyone can know; set FITE_WEBHOOK_SECRET to a secret of your own",
+        DEFAULT_SECRET,
+    )
+    return True
+
+
 def tenant_secret(session: Session, tenant_id: str, settings: Settings) -> str:
     """The key that signs the webhooks of the tenant's jobs."""
     tenant = session.get(Tenant, tenant_id)

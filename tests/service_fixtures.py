@@ -98,6 +98,7 @@ def redis_url() -> Iterator[str]:
 
 def test_settings(data_dir: Path, db_url: str, redis_url: str | None, **overrides: object) -> Settings:
     overrides.setdefault("auth_mode", "open")
+    overrides.setdefault("trusted_hosts", ["testserver", "localhost", "127.0.0.1"])  # TestClient's host, loopback
     return Settings(data_dir=data_dir, database_url=db_url, redis_url=redis_url, **overrides)
 
 

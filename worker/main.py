@@ -18,6 +18,7 @@ from api.logcontext import WORKER_FORMAT  # noqa: E402
 from api.queue import POSE_TASK, make_celery  # noqa: E402
 from api.services import Services  # noqa: E402
 from api.settings import SettingsError, get_settings  # noqa: E402
+from api.webhooks import warn_default_secret  # noqa: E402
 from worker.runner import run_job  # noqa: E402
 from worker.tasks.animation import AvatarCache, pose_points, run_animation  # noqa: E402
 from worker.tasks.avatar import run_avatar, run_fit_scan  # noqa: E402
@@ -65,6 +66,7 @@ worker_process_init.connect(lambda **_: _set_threads(), weak=False)
 def _ready(**_: object) -> None:
     _set_threads()
     log.info("worker ready (data dir %s)", settings.data_dir)
+    warn_default_secret(settings)  # the worker signs the webhooks
 
 
 def _register(kind: JobKind) -> None:

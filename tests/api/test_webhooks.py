@@ -319,3 +319,14 @@ def test_the_sender_queue_is_bounded_and_drops_with_a_log(caplog) -> None:
     assert not sender.join(0.1)
     release.set()
     assert sender.join(10) and sent == ["a", "b"]
+
+
+def test_the_default_secret_is_warned_about_at_start_up(caplog) -> None:
+    from api.settings import Settings
+    from api.webhooks import warn_default_secret
+
+    assert warn_default_secret(Settings(webhook_secret="change-me"))
+    assert "FITE_WEBHOOK_SECRET is the default 'change-me'" in caplog.text
+    caplog.clear()
+    assert not warn_default_secret(Settings(webhook_secret="s3cr3t-of-mine"))
+    assert caplog.text == ""

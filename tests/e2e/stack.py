@@ -42,6 +42,7 @@ class ServiceStack:
             FITE_SKINNING_RESOLUTION="32",
             FITE_PROGRESS_INTERVAL_S="0.2",
             FITE_AUTH_MODE="open",  # tests of keys pass FITE_AUTH_MODE="keys" (env_extra) and a key to FiteClient
+            FITE_WEBHOOK_ALLOW_PRIVATE="true",  # the tests' webhook receivers listen on 127.0.0.1
             PYTHONPATH=str(ROOT),
         )
         env.update(self.env_extra)
