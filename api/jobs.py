@@ -17,6 +17,7 @@ from typing import Any
 
 from fastapi import Response
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from api.db.models import Job, JobKind, JobState, Tenant, utcnow
@@ -121,10 +122,20 @@ def create_job(
         request_hash=digest,
     )
     session.add(job)
-    session.flush()
-    if new.add_rows is not None:
-        new.add_rows(session, job)
-    session.commit()
+    try:
+        session.flush()
+        if new.add_rows is not None:
+            new.add_rows(session, job)
+        session.commit()
+    except IntegrityError:
+        # a concurrent request with the same Idempotency-Key committed its job between our look-up and
+        # this insert (the unique key refused ours): answer that first job, as a later retry would get it
+        session.rollback()
+        earlier = find_idempotent(session, tenant, idempotency_key, digest) if idempotency_key else None
+        if earlier is None:
+            raise
+        log.info("Idempotency-Key race: answering job %s", earlier.id)
+        return earlier
     try:
         services.send(kind.task_name, [job.id], kind.queue, task_id=job.id)
     except Exception as err:  # kombu/redis raise many kinds

@@ -62,12 +62,23 @@ class OverTime:
         )
 
 
+class _TailFormatter(logging.Formatter):
+    """A record's line without its traceback or stack: those stay in the operator's log, the tenant's
+    ``log_tail`` says what failed and why."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        record.message = record.getMessage()
+        if self.usesTime():
+            record.asctime = self.formatTime(record, self.datefmt)
+        return self.formatMessage(record)
+
+
 class _TailHandler(logging.Handler):
     def __init__(self, sink: JobReporter) -> None:
         super().__init__(logging.INFO)
         self.sink = sink
         self.setFormatter(
-            logging.Formatter("%(asctime)s %(levelname)s [job %(job_id)s] %(name)s: %(message)s", "%H:%M:%S")
+            _TailFormatter("%(asctime)s %(levelname)s [job %(job_id)s] %(name)s: %(message)s", "%H:%M:%S")
         )
         self.addFilter(ContextFilter())  # job_id on records made before api.logcontext was installed
 

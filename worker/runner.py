@@ -17,7 +17,6 @@ import logging
 import os
 import shutil
 import socket
-import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import timedelta
@@ -256,7 +255,7 @@ def _run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[
         except MemoryError:
             outcome = (JobState.FAILED, {"error_what": "out of memory", "error_why": "the worker ran out of memory"})
         except Exception as err:  # anything else is a bug: keep the trace in the log, not in the API
-            log.error("job %s crashed:\n%s", job_id, traceback.format_exc())
+            log.error("job %s crashed: %s: %s", job_id, type(err).__name__, err, exc_info=True)
             outcome = (JobState.FAILED, {"error_what": "internal error", "error_why": f"{type(err).__name__}: {err}"})
     _finish(services, job_id, outcome[0], log_tail=reporter.tail, **outcome[1])
     shutil.rmtree(scratch, ignore_errors=True)

@@ -1,7 +1,11 @@
-"""Liveness (``/healthz``: the process answers) and readiness (``/readyz``: broker, DB, storage)."""
+"""Liveness (``/healthz``: the process answers) and readiness (``/readyz``: broker, DB, storage).
+
+``/readyz`` needs no key, so it names the part that failed in fixed words; the exception (addresses,
+paths, driver messages) goes to the operator's log only."""
 
 from __future__ import annotations
 
+import logging
 import time
 
 from fastapi import APIRouter
@@ -11,6 +15,12 @@ from pydantic import BaseModel
 from api.deps import ServicesDep
 
 router = APIRouter(tags=["health"])
+log = logging.getLogger(__name__)
+FAILED_DETAIL = {
+    "broker": "the job queue (Redis broker) does not answer",
+    "database": "the database does not answer",
+    "storage": "the artefact store is not usable",
+}
 
 
 class Health(BaseModel):
@@ -51,8 +61,8 @@ def readyz(services: ServicesDep) -> JSONResponse:
             probe()
             checks[name] = Check(ok=True, detail="ok", ms=round((time.perf_counter() - t0) * 1000, 1))
         except Exception as err:  # each dependency fails in its own way; name it and go on
-            detail = f"{type(err).__name__}: {err}"[:300]
-            checks[name] = Check(ok=False, detail=detail, ms=round((time.perf_counter() - t0) * 1000, 1))
+            log.warning("readiness: %s failed: %s: %s", name, type(err).__name__, err)
+            checks[name] = Check(ok=False, detail=FAILED_DETAIL[name], ms=round((time.perf_counter() - t0) * 1000, 1))
     ok = all(c.ok for c in checks.values())
     body = Ready(
         status="ready" if ok else "unavailable: " + ", ".join(n for n, c in checks.items() if not c.ok), checks=checks

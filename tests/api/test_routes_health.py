@@ -48,7 +48,9 @@ def test_readyz_with_the_broker_down(make_services) -> None:
     assert r.status_code == 503
     body = r.json()
     assert "broker" in body["status"]
-    assert not body["checks"]["broker"]["ok"] and "Connection" in body["checks"]["broker"]["detail"]
+    assert not body["checks"]["broker"]["ok"]
+    # named in fixed words: no exception text (addresses, driver messages) to a caller without a key
+    assert body["checks"]["broker"]["detail"] == "the job queue (Redis broker) does not answer"
     assert body["checks"]["database"]["ok"] and body["checks"]["storage"]["ok"]
 
 
@@ -63,6 +65,8 @@ def test_readyz_with_the_database_down(services: Services, tmp_path) -> None:
     body = r.json()
     assert body["status"] == "unavailable: database"
     assert body["checks"]["broker"]["ok"] and not body["checks"]["database"]["ok"]
+    assert body["checks"]["database"]["detail"] == "the database does not answer"
+    assert "127.0.0.1" not in r.text and "psycopg" not in r.text.lower()
 
 
 def test_readyz_with_storage_unusable(services: Services, tmp_path) -> None:

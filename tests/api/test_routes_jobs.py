@@ -121,6 +121,33 @@ def test_idempotency_key(client: TestClient, services: Services, redis_url: str,
     assert_problem(template_job(client, outfit["id"], "k" * 201), 422, "Idempotency-Key")
 
 
+@BOTH_DATABASES
+def test_concurrent_requests_with_one_idempotency_key_answer_the_first_job(
+    client: TestClient, services: Services, redis_url: str, outfit: dict, monkeypatch
+) -> None:
+    """The race: the second request looks the key up before the first commits, then its insert meets the
+    unique key. It answers the first job (not 500), and queues nothing more."""
+    import api.jobs
+
+    add_scan_rows(services, outfit["id"], 2)
+    first = template_job(client, outfit["id"], "race", preset="tiny")
+    real = api.jobs.find_idempotent
+    calls: list[int] = []
+
+    def missed_once(*args, **kwargs):  # the look-up that ran before the first request's commit
+        calls.append(1)
+        return None if len(calls) == 1 else real(*args, **kwargs)
+
+    monkeypatch.setattr(api.jobs, "find_idempotent", missed_once)
+    second = template_job(client, outfit["id"], "race", preset="tiny")
+    assert second.status_code == 202, second.text
+    assert second.json()["id"] == first.json()["id"] and len(calls) == 2
+    assert count(services, Job) == 1 and len(queued(redis_url, "train")) == 1
+    calls.clear()  # the same race with another request under the key: 409, as without the race
+    assert_problem(template_job(client, outfit["id"], "race", preset="cpu"), 409, "another request")
+    assert len(calls) == 2 and count(services, Job) == 1
+
+
 def test_idempotency_key_is_refused_across_kinds(
     client: TestClient, services: Services, subject: dict, outfit: dict
 ) -> None:

@@ -156,7 +156,8 @@ Files = Callable[[dict, list[Path]], dict]
 
 def _pickled(scan: dict, paths: list[Path]) -> dict:
     buf = io.BytesIO()
-    np.savez(buf, **scan, extra=np.array([{"run": "rm -rf /"}], dtype=object))
+    # under a key a scan may hold (an unknown key is refused before its header is read)
+    np.savez(buf, **{**scan, "betas": np.array([{"run": "rm -rf /"}], dtype=object)})
     return {"file": ("pickled.npz", buf.getvalue())}
 
 

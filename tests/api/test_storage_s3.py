@@ -261,7 +261,7 @@ def test_api_with_the_store_down_answers_503(s3_services: Services, tmp_path: Pa
     with client_for(broken) as c:
         r = c.get("/readyz")
         assert r.status_code == 503 and r.json()["status"] == "unavailable: storage"
-        assert "S3 bucket s3://fite-down/" in r.json()["checks"]["storage"]["detail"]
+        assert r.json()["checks"]["storage"]["detail"] == "the artefact store is not usable"  # details: the log
         r = c.get(f"/v1/artefacts/{art_id}/content")
         assert_problem(r, 503, "artefact store", "unreachable")
         assert r.headers["retry-after"] == "5"

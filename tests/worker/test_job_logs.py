@@ -72,3 +72,21 @@ def test_a_failing_job_logs_its_id(services, caplog: pytest.LogCaptureFixture) -
         run_job(services, job_id, body)
     (crash,) = [r for r in caplog.records if "crashed" in r.getMessage()]
     assert crash.job_id == job_id and crash.levelno == logging.ERROR
+
+
+def test_a_crash_keeps_its_traceback_in_the_operators_log_only(services, caplog: pytest.LogCaptureFixture) -> None:
+    """The tenant's log_tail and error say what failed and why; the traceback is the operator's."""
+    job_id = add_job(services)
+
+    def body(ctx):
+        raise RuntimeError("boom in a helper")
+
+    with caplog.at_level(logging.INFO):
+        run_job(services, job_id, body)
+    (crash,) = [r for r in caplog.records if "crashed" in r.getMessage()]
+    assert crash.exc_info is not None and "Traceback" in caplog.text  # the operator's log
+    with services.db.session() as s:
+        row = s.get(Job, job_id)
+    assert row.error_what == "internal error" and row.error_why == "RuntimeError: boom in a helper"
+    assert "crashed: RuntimeError: boom in a helper" in row.log_tail
+    assert "Traceback" not in row.log_tail and 'File "' not in row.log_tail
