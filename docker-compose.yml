@@ -22,6 +22,10 @@ x-fite-env: &fite-env
   AWS_SECRET_ACCESS_KEY: ${S3_SECRET_KEY:?set S3_SECRET_KEY in .env}
   FITE_AUTH_MODE: keys
   FITE_WEBHOOK_SECRET: ${FITE_WEBHOOK_SECRET:?set FITE_WEBHOOK_SECRET in .env}
+  # webhooks call public addresses only; these hosts too, whatever they resolve to (comma-separated)
+  FITE_WEBHOOK_ALLOW_HOSTS: ${FITE_WEBHOOK_ALLOW_HOSTS:-}
+  # Host header names the API answers (empty: any, as keys mode needs a key anyway)
+  FITE_TRUSTED_HOSTS: ${FITE_TRUSTED_HOSTS:-}
   # longer than the longest job's time limit (FITE_TIME_LIMIT_AVATAR_S, 8 h): Redis must not hand a
   # task that is still running to a second worker
   FITE_VISIBILITY_TIMEOUT_S: "30600"
