@@ -17,12 +17,14 @@ from typing import Any
 
 from fastapi import Response
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from api.db.models import Job, JobKind, JobState, Tenant, utcnow
 from api.errors import ApiError
 from api.schemas.jobs import JobCommon, JobError, JobOut, Progress
 from api.services import Services
+from api.webhooks import require_webhook_url
 
 log = logging.getLogger(__name__)
 
@@ -120,10 +122,20 @@ def create_job(
         request_hash=digest,
     )
     session.add(job)
-    session.flush()
-    if new.add_rows is not None:
-        new.add_rows(session, job)
-    session.commit()
+    try:
+        session.flush()
+        if new.add_rows is not None:
+            new.add_rows(session, job)
+        session.commit()
+    except IntegrityError:
+        # a concurrent request with the same Idempotency-Key committed its job between our look-up and
+        # this insert (the unique key refused ours): answer that first job, as a later retry would get it
+        session.rollback()
+        earlier = find_idempotent(session, tenant, idempotency_key, digest) if idempotency_key else None
+        if earlier is None:
+            raise
+        log.info("Idempotency-Key race: answering job %s", earlier.id)
+        return earlier
     try:
         services.send(kind.task_name, [job.id], kind.queue, task_id=job.id)
     except Exception as err:  # kombu/redis raise many kinds
@@ -164,6 +176,7 @@ def submit_job(
     """A job-creating route's work: the job an earlier request with this Idempotency-Key made (the request
     is hashed with ``kind`` and ``scope_id``, the resource it names), else a new one, which ``new_job``
     checks the request for (raising what is wrong) and describes; ``Location`` names the job."""
+    webhook_url = require_webhook_url(str(body.webhook_url) if body.webhook_url else None, services.settings)
     digest = request_hash(kind, scope_id, body.model_dump(mode="json"))
     job = find_idempotent(session, tenant, idempotency_key, digest)
     if job is None:
@@ -173,7 +186,7 @@ def submit_job(
             tenant,
             kind,
             new_job(),
-            webhook_url=str(body.webhook_url) if body.webhook_url else None,
+            webhook_url=webhook_url,
             idempotency_key=idempotency_key,
             digest=digest,
         )

@@ -17,7 +17,6 @@ import logging
 import os
 import shutil
 import socket
-import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import timedelta
@@ -29,12 +28,10 @@ from sqlalchemy.orm import Session
 
 from api.auth import effective_limit, touch_tenant
 from api.db.models import Job, JobKind, JobState, Tenant, utcnow
-from api.jobs import job_out
 from api.logcontext import job_context
 from api.queue import TRAIN_QUEUE
 from api.services import Services
 from api.settings import Settings
-from api.webhooks import deliver, tenant_secret
 from fite_core.progress import Progress
 from worker.progress import JobReporter, TimeLimit
 
@@ -205,21 +202,6 @@ def _finish(services: Services, job_id: str, state: JobState, **fields: Any) -> 
             setattr(job, k, v)
 
 
-def _notify(services: Services, job_id: str) -> None:
-    with services.db.transaction() as s:
-        job = s.get(Job, job_id)
-        if job is None or not job.webhook_url:
-            return
-        payload = job_out(job).model_dump(mode="json")
-        url = job.webhook_url
-        secret = tenant_secret(s, job.tenant_id, services.settings)
-    status = deliver(url, payload, secret, services.settings.webhook_timeout_s)
-    with services.db.transaction() as s:
-        job = s.get(Job, job_id)
-        if job is not None:
-            job.webhook_status = status
-
-
 def run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[str, Any]]) -> None:
     """Run ``body`` for the job, recording its outcome on the row. Never raises for the job's own errors.
 
@@ -274,8 +256,8 @@ def _run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[
         except MemoryError:
             outcome = (JobState.FAILED, {"error_what": "out of memory", "error_why": "the worker ran out of memory"})
         except Exception as err:  # anything else is a bug: keep the trace in the log, not in the API
-            log.error("job %s crashed:\n%s", job_id, traceback.format_exc())
+            log.error("job %s crashed: %s: %s", job_id, type(err).__name__, err, exc_info=True)
             outcome = (JobState.FAILED, {"error_what": "internal error", "error_why": f"{type(err).__name__}: {err}"})
     _finish(services, job_id, outcome[0], log_tail=reporter.tail, **outcome[1])
     shutil.rmtree(scratch, ignore_errors=True)
-    _notify(services, job_id)
+    services.webhooks.submit(job_id)  # sent by a background thread: a slow receiver never holds the worker

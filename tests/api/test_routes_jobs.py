@@ -121,6 +121,33 @@ def test_idempotency_key(client: TestClient, services: Services, redis_url: str,
     assert_problem(template_job(client, outfit["id"], "k" * 201), 422, "Idempotency-Key")
 
 
+@BOTH_DATABASES
+def test_concurrent_requests_with_one_idempotency_key_answer_the_first_job(
+    client: TestClient, services: Services, redis_url: str, outfit: dict, monkeypatch
+) -> None:
+    """The race: the second request looks the key up before the first commits, then its insert meets the
+    unique key. It answers the first job (not 500), and queues nothing more."""
+    import api.jobs
+
+    add_scan_rows(services, outfit["id"], 2)
+    first = template_job(client, outfit["id"], "race", preset="tiny")
+    real = api.jobs.find_idempotent
+    calls: list[int] = []
+
+    def missed_once(*args, **kwargs):  # the look-up that ran before the first request's commit
+        calls.append(1)
+        return None if len(calls) == 1 else real(*args, **kwargs)
+
+    monkeypatch.setattr(api.jobs, "find_idempotent", missed_once)
+    second = template_job(client, outfit["id"], "race", preset="tiny")
+    assert second.status_code == 202, second.text
+    assert second.json()["id"] == first.json()["id"] and len(calls) == 2
+    assert count(services, Job) == 1 and len(queued(redis_url, "train")) == 1
+    calls.clear()  # the same race with another request under the key: 409, as without the race
+    assert_problem(template_job(client, outfit["id"], "race", preset="cpu"), 409, "another request")
+    assert len(calls) == 2 and count(services, Job) == 1
+
+
 def test_idempotency_key_is_refused_across_kinds(
     client: TestClient, services: Services, subject: dict, outfit: dict
 ) -> None:
@@ -281,7 +308,11 @@ class _Hook(BaseHTTPRequestHandler):
         pass
 
 
-def test_cancelling_a_queued_job_calls_its_webhook(client: TestClient, services: Services, outfit: dict) -> None:
+def test_cancelling_a_queued_job_calls_its_webhook(
+    client: TestClient, services: Services, outfit: dict, monkeypatch
+) -> None:
+    """The API's background sender calls it (the cancel answers without waiting for the receiver)."""
+    monkeypatch.setattr(services.settings, "webhook_allow_private", True)  # the receiver is on loopback
     server = HTTPServer(("127.0.0.1", 0), _Hook)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
@@ -291,14 +322,15 @@ def test_cancelling_a_queued_job_calls_its_webhook(client: TestClient, services:
         url = f"http://127.0.0.1:{server.server_port}/hook"
         job = template_job(client, outfit["id"], webhook_url=url).json()
         assert job["webhook_url"] == url
-        client.post(f"/v1/jobs/{job['id']}/cancel")  # the call runs after the answer, before the client returns
+        client.post(f"/v1/jobs/{job['id']}/cancel")
+        assert services.webhooks.join(10)
     finally:
         server.shutdown()
         thread.join()
     ((headers, body),) = _Hook.received
     assert verify(services.settings.webhook_secret, body, headers[SIGNATURE_HEADER])
     assert json.loads(body)["state"] == "cancelled" and json.loads(body)["id"] == job["id"]
-    assert client.get(f"/v1/jobs/{job['id']}").json()["webhook_status"] == "delivered (204)"
+    assert client.get(f"/v1/jobs/{job['id']}").json()["webhook_status"] == "delivered"
 
 
 # ---- avatars (stage two) and fit-scan jobs -----------------------------------------------------
