@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session
 
 from api.db.models import Job, JobKind, JobState, Tenant, utcnow
 from api.errors import ApiError
-from api.schemas.jobs import JobCommon, JobError, JobOut, Progress
+from api.schemas.jobs import JobCommon, JobOut, job_out
 from api.services import Services
 from api.webhooks import require_webhook_url
 
@@ -34,39 +34,6 @@ IDEMPOTENCY_HEADER = "Idempotency-Key"
 def request_hash(kind: JobKind, target: str, body: dict[str, Any]) -> str:
     text = json.dumps([kind.value, target, body], sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
-
-
-def job_out(job: Job) -> JobOut:
-    error = JobError(what=job.error_what, why=job.error_why or "") if job.error_what else None
-    return JobOut(
-        id=job.id,
-        kind=JobKind(job.kind),
-        state=JobState(job.state),
-        target_id=job.target_id,
-        subject_id=job.subject_id,
-        params=job.params or {},
-        progress=Progress(
-            stage=job.stage,
-            step=job.step,
-            total=job.total,
-            fraction=job.fraction,
-            loss=job.loss,
-            eta_s=job.eta_s,
-            message=job.message,
-        ),
-        created_at=job.created_at,
-        started_at=job.started_at,
-        finished_at=job.finished_at,
-        updated_at=job.heartbeat_at,
-        error=error,
-        log_tail=[line for line in (job.log_tail or "").splitlines() if line],
-        cancel_requested=job.cancel_requested,
-        attempts=job.attempts,
-        resumed_from_step=job.resumed_from_step,
-        webhook_url=job.webhook_url,
-        webhook_status=job.webhook_status,
-        result=job.result or {},
-    )
 
 
 def find_idempotent(session: Session, tenant: Tenant, key: str | None, digest: str) -> Job | None:

@@ -24,18 +24,26 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import httpx
 from sqlalchemy.orm import Session
 
 from api.db.models import Job, Tenant
+from api.db.session import Database
 from api.egress import EgressPolicy, EgressRefused, Resolver, check_url, pinned_client, system_resolver
 from api.errors import ApiError
+from api.schemas.jobs import job_out
 from api.settings import Settings
 
-if TYPE_CHECKING:
-    from api.services import Services
+
+class Services(Protocol):
+    """What sending a job's webhook needs of :class:`api.services.Services` (named here, not imported:
+    the services hold the process's sender)."""
+
+    settings: Settings
+    db: Database
+
 
 log = logging.getLogger(__name__)
 
@@ -156,8 +164,6 @@ def deliver(
 
 def notify_job(services: Services, job_id: str, resolver: Resolver = system_resolver) -> None:
     """Send the job's webhook (when it has one) and record the outcome on its row."""
-    from api.jobs import job_out
-
     with services.db.transaction() as s:
         job = s.get(Job, job_id)
         if job is None or not job.webhook_url:

@@ -6,7 +6,7 @@ from typing import Any, Literal
 
 from pydantic import AnyHttpUrl, BaseModel, Field
 
-from api.db.models import JobKind, JobState
+from api.db.models import Job, JobKind, JobState
 from api.schemas.common import UtcDateTime
 
 
@@ -95,3 +95,37 @@ class JobList(BaseModel):
 
 
 JobKindLiteral = Literal["template", "avatar", "fit_scan", "animation"]
+
+
+def job_out(job: Job) -> JobOut:
+    """The job row as the API answers it."""
+    error = JobError(what=job.error_what, why=job.error_why or "") if job.error_what else None
+    return JobOut(
+        id=job.id,
+        kind=JobKind(job.kind),
+        state=JobState(job.state),
+        target_id=job.target_id,
+        subject_id=job.subject_id,
+        params=job.params or {},
+        progress=Progress(
+            stage=job.stage,
+            step=job.step,
+            total=job.total,
+            fraction=job.fraction,
+            loss=job.loss,
+            eta_s=job.eta_s,
+            message=job.message,
+        ),
+        created_at=job.created_at,
+        started_at=job.started_at,
+        finished_at=job.finished_at,
+        updated_at=job.heartbeat_at,
+        error=error,
+        log_tail=[line for line in (job.log_tail or "").splitlines() if line],
+        cancel_requested=job.cancel_requested,
+        attempts=job.attempts,
+        resumed_from_step=job.resumed_from_step,
+        webhook_url=job.webhook_url,
+        webhook_status=job.webhook_status,
+        result=job.result or {},
+    )

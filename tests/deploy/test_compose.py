@@ -17,6 +17,7 @@ import pytest
 from pydantic import AliasChoices, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from testkit.netguard import subprocess_pythonpath
 from tests.deploy.compose_checks import (
     ROOT,
     SERVICES,
@@ -202,7 +203,7 @@ def _process_env(service: str, **overrides: str) -> dict[str, str]:
     """The environment a FITE container of ``service`` gets (from .env.example), plus ``overrides``."""
     env = {k: interpolate(v, ENV) for k, v in service_env(DOC["services"][service]).items()}
     keep = {k: os.environ[k] for k in ("PATH", "HOME", "LANG") if k in os.environ}
-    return {**keep, **env, "PYTHONPATH": str(ROOT), **overrides}
+    return {**keep, **env, "PYTHONPATH": subprocess_pythonpath(ROOT), **overrides}
 
 
 def _run(service: str, env: dict[str, str]) -> subprocess.CompletedProcess:

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from api.serve import api_args, wait_until_ok, worker_args
+from testkit.netguard import subprocess_pythonpath
 from testkit.ports import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -43,7 +44,7 @@ class ServiceStack:
             FITE_PROGRESS_INTERVAL_S="0.2",
             FITE_AUTH_MODE="open",  # tests of keys pass FITE_AUTH_MODE="keys" (env_extra) and a key to FiteClient
             FITE_WEBHOOK_ALLOW_PRIVATE="true",  # the tests' webhook receivers listen on 127.0.0.1
-            PYTHONPATH=str(ROOT),
+            PYTHONPATH=subprocess_pythonpath(ROOT),  # with the suite's lookup guard (testkit/netguard.py)
         )
         env.update(self.env_extra)
         return env
