@@ -79,12 +79,11 @@ def train(
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
 ) -> None:
     """Train stage two on several outfits of one subject at once and write one avatar file."""
-    from fite_core.avatar.config import AvatarTrainConfig
-    from fite_core.avatar.train import train_avatar
     from fite_core.body.loaders import load_body
-    from fite_core.eval.baselines import TRAINED_BASELINES, pop_points_for_preset, train_pop_baseline
+    from fite_core.eval.baselines import TRAINED_BASELINES
     from fite_core.eval.convergence import ConvergenceMonitor
     from fite_core.eval.run import load_test_set
+    from fite_core.jobs import avatar_config, avatar_job
     from fite_core.template.artefact import load_template
     from fite_core.template.inputs import STAGE_TWO_MIN_SCANS, folder_body_path, load_outfit_scans
 
@@ -97,13 +96,8 @@ def train(
         fail(f"{len(outfit_dirs)} outfit folders but {len(templates)} templates; accepted: one --templates per folder")
     if points is not None and points < 1:
         fail(f"--points {points}; accepted: a positive number of points")
-    overrides: dict[str, object] = {}
-    if steps is not None:
-        overrides["steps"] = steps
-    if threads is not None:
-        overrides["num_threads"] = threads
     with library_errors():
-        config = AvatarTrainConfig.preset(preset, **overrides)
+        config = avatar_config(preset, steps, threads)
         tpls = [load_template(t) for t in templates]
         folder_body = folder_body_path(outfit_dirs[0]) if outfit_dirs else None
         model = load_body(body if body is not None else folder_body if folder_body is not None else "default")
@@ -114,22 +108,19 @@ def train(
             tests = [load_test_set(d) for d in outfit_dirs]
             monitors.append(ConvergenceMonitor(tests, baseline or "fite", curve_every, curve_frames))
         with progress_bar(show_progress and not as_json) as progress:
-            if baseline is not None:
-                counts = [t.points.shape[0] for t in tpls] if tpls else points or pop_points_for_preset(preset)
-                result = train_pop_baseline(
-                    scans,
-                    config,
-                    model,
-                    counts,
-                    progress=progress,
-                    checkpoint_path=ckpt,
-                    resume_from=resume,
-                    monitors=monitors,
-                )
-            else:
-                result = train_avatar(
-                    scans, tpls, config, model, progress, checkpoint_path=ckpt, resume_from=resume, monitors=monitors
-                )
+            result = avatar_job(
+                scans,
+                tpls,
+                model,
+                config,
+                baseline,
+                points,
+                preset,
+                progress=progress,
+                checkpoint_path=ckpt,
+                resume_from=resume,
+                monitors=monitors,
+            )
         result.avatar.save(out)
         if curve is not None:
             monitors[0].curve.write_json(curve)
@@ -205,17 +196,15 @@ def fit_scan(
 ) -> None:
     """Fit a new scan on an outfit's template, networks frozen (paper 4.4); writes a new avatar file."""
     from fite_core.avatar.artefact import load_avatar
-    from fite_core.avatar.fit_scan import FitScanConfig
-    from fite_core.avatar.fit_scan import fit_scan as run_fit
     from fite_core.data import load_scan
+    from fite_core.jobs import fit_scan_job
 
     with library_errors():
         model = load_avatar(avatar)
         model.outfit(outfit)
         data = load_scan(scan)
-        config = FitScanConfig() if steps is None else FitScanConfig(steps=steps)
         with progress_bar(show_progress and not as_json) as progress:
-            result = run_fit(model, data, outfit, name or scan.stem, config, progress)
+            result = fit_scan_job(model, data, outfit, name or scan.stem, steps, progress)
         result.avatar.save(out)
     summary = {
         "out": str(out),

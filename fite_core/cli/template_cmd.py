@@ -31,30 +31,19 @@ def template(
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
 ) -> None:
     """Learn the outfit's implicit template (stage one) and extract it as a mesh plus points."""
-    from dataclasses import replace
-
     from fite_core.body import load_body
+    from fite_core.jobs import template_config, template_job
     from fite_core.skinning import load_skinning_field
-    from fite_core.template.config import StageOneConfig
     from fite_core.template.inputs import load_outfit_scans
-    from fite_core.template.train import train_template
 
     with library_errors():
-        config = StageOneConfig.preset(preset)
-        if steps is not None:
-            config = config.with_steps(steps)
-        if threads is not None:
-            config = replace(config, train=replace(config.train, num_threads=threads))
-        if mode is not None:
-            corr = replace(config.model.correspondence, mode=mode)
-            config = replace(config, model=replace(config.model, correspondence=corr))
+        config = template_config(preset, steps, threads, mode)
         model = load_body(body)
         field = load_skinning_field(skinning)
-        field.check_body(model)
         scans = load_outfit_scans(outfit_dir, model)
         ckpt = checkpoint or out.with_suffix(".ckpt.pt")
         with progress_bar(show_progress and not as_json) as progress:
-            result = train_template(scans, model, field, config, progress, checkpoint_path=ckpt, resume_from=resume)
+            result = template_job(scans, model, field, config, progress, checkpoint_path=ckpt, resume_from=resume)
         result.template.save(out)
     summary = {
         "out": str(out),

@@ -25,6 +25,7 @@ FITE_CORE_LAYERS: tuple[tuple[str, ...], ...] = (
     ("avatar",),
     ("eval",),
     ("export",),
+    ("jobs",),
     ("cli",),
 )
 """fite_core's subpackages and top-level modules, bottom first (../shared/DESIGN.md's layers, as the code has them).

@@ -35,22 +35,16 @@ def publish_avatar(ctx: JobContext, avatar: Avatar, model: Any, meta: dict[str, 
 
 
 def run_avatar(ctx: JobContext) -> dict[str, Any]:
-    from fite_core.avatar.config import AvatarTrainConfig
-    from fite_core.avatar.train import train_avatar
-    from fite_core.eval.baselines import check_trained_baseline, pop_points_for_preset, train_pop_baseline
+    from fite_core.jobs import avatar_config, avatar_job
     from fite_core.template.artefact import load_template
     from fite_core.template.inputs import STAGE_TWO_MIN_SCANS, load_outfit_scans
 
     avatar = row(ctx, Avatar, ctx.target_id, "avatar")
     subject = row(ctx, Subject, avatar.subject_id, "subject")
     body = subject_model(ctx, subject)
-    overrides: dict[str, Any] = {}
-    if ctx.params.get("steps"):
-        overrides["steps"] = int(ctx.params["steps"])
-    if ctx.services.settings.torch_threads:
-        overrides["num_threads"] = ctx.services.settings.torch_threads
+    steps = int(ctx.params["steps"]) if ctx.params.get("steps") else None
     preset = ctx.params.get("preset", "cpu")
-    config = AvatarTrainConfig.preset(preset, **overrides)
+    config = avatar_config(preset, steps, ctx.services.settings.torch_threads or None)
     outfits = [row(ctx, Outfit, oid, "outfit") for oid in avatar.outfit_ids]
     scans = [
         load_outfit_scans(outfit_folder(ctx, o), body, name=o.name, min_scans=STAGE_TWO_MIN_SCANS) for o in outfits
@@ -64,21 +58,9 @@ def run_avatar(ctx: JobContext) -> dict[str, Any]:
             continue
         art = row(ctx, Artefact, o.template_id, f"template of outfit {o.name}")
         templates.append(load_template(local_file(ctx, art.key, f"template of outfit {o.name}")))
-    if avatar.baseline is not None:
-        check_trained_baseline(avatar.baseline)
-        # as many points as the outfits' FITE templates (all of them have one), else the preset's template size
-        counts = [t.points.shape[0] for t in templates] if len(templates) == len(outfits) else None
-        result = train_pop_baseline(
-            scans,
-            config,
-            body,
-            counts or pop_points_for_preset(preset),
-            progress=ctx.progress,
-            checkpoint_path=ckpt,
-            resume_from=resume,
-        )
-    else:
-        result = train_avatar(scans, templates, config, body, ctx.progress, checkpoint_path=ckpt, resume_from=resume)
+    result = avatar_job(
+        scans, templates, body, config, avatar.baseline, None, preset, ctx.progress, ckpt, resume_from=resume
+    )
     ctx.progress.check_cancelled()
     art = publish_avatar(ctx, avatar, result.avatar, {"steps": result.train.steps_done})
     preview = avatar_preview(ctx, avatar.id, result.avatar)
@@ -95,8 +77,8 @@ def run_avatar(ctx: JobContext) -> dict[str, Any]:
 
 def run_fit_scan(ctx: JobContext) -> dict[str, Any]:
     from fite_core.avatar.artefact import load_avatar
-    from fite_core.avatar.fit_scan import FitScanConfig, fit_scan
     from fite_core.data import load_scan
+    from fite_core.jobs import fit_scan_job
 
     avatar = row(ctx, Avatar, ctx.target_id, "avatar")
     if avatar.artefact_id is None:
@@ -105,10 +87,9 @@ def run_fit_scan(ctx: JobContext) -> dict[str, Any]:
     scan = row(ctx, Scan, ctx.params["scan_id"], "scan")
     model = load_avatar(local_file(ctx, base_art.key, "the avatar file"))
     data = load_scan(local_file(ctx, scan.key, f"scan {scan.id}"))
-    steps = ctx.params.get("steps")
-    config = FitScanConfig() if not steps else FitScanConfig(steps=int(steps))
+    steps = int(ctx.params["steps"]) if ctx.params.get("steps") else None
     name = ctx.params["name"]
-    result = fit_scan(model, data, ctx.params["outfit"], name, config, ctx.progress)
+    result = fit_scan_job(model, data, ctx.params["outfit"], name, steps, ctx.progress)
     ctx.progress.check_cancelled()
     fitted = result.avatar
     latest = row(ctx, Avatar, avatar.id, "avatar")

@@ -10,23 +10,19 @@ from worker.runner import JobContext
 
 
 def run_template(ctx: JobContext) -> dict[str, Any]:
-    from fite_core.template.config import StageOneConfig
+    from fite_core.jobs import template_config, template_job
     from fite_core.template.inputs import load_outfit_scans
-    from fite_core.template.train import train_template
 
     outfit = row(ctx, Outfit, ctx.target_id, "outfit")
     subject = row(ctx, Subject, outfit.subject_id, "subject")
     body = subject_model(ctx, subject)
-    config = StageOneConfig.preset(ctx.params.get("preset", "cpu"))
-    if ctx.params.get("steps"):
-        config = config.with_steps(int(ctx.params["steps"]))
+    steps = int(ctx.params["steps"]) if ctx.params.get("steps") else None
+    config = template_config(ctx.params.get("preset", "cpu"), steps)
     resolution = int(ctx.params.get("resolution") or ctx.services.settings.skinning_resolution)
     field = skinning_field(ctx, subject, body, resolution)
-    field.check_body(body)
     scans = load_outfit_scans(outfit_folder(ctx, outfit), body, name=outfit.name)
     ckpt, resume = ctx.checkpoint()
-    ctx.progress.check_cancelled()
-    result = train_template(scans, body, field, config, ctx.progress, checkpoint_path=ckpt, resume_from=resume)
+    result = template_job(scans, body, field, config, ctx.progress, checkpoint_path=ckpt, resume_from=resume)
     ctx.progress.check_cancelled()
     path = result.template.save(ctx.scratch / "template.npz")
     art = store_artefact(
