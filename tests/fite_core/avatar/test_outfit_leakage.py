@@ -6,9 +6,10 @@ came last, and a tight outfit trained beside a skirt and a dress scored up to 3x
 scans than the same outfit trained alone (120 tiny steps: pop 5.37 alone vs 16.5 beside x1e-5, +208%;
 fite 5.13 vs 5.76, +12%). With batches across outfits: fite +8% (5.17 vs 5.60), within the 10% asked;
 pop +24% (5.39 vs 6.66 with its body-surface features; +33% with per-point features), and still +16%
-when trained beside them for 3x the steps (the same number of tight scans seen): pop's outfits share
-identical points and position maps, so only their learned codes tell them apart, which a tiny budget
-has not yet done. The pop bound below (35%) is the measured figure's, not the 10% goal: it catches
+when trained beside them for 3x the steps (the same number of tight scans seen); beside two copies of
+itself under other names pop's tight is +8% (5.83): that much is each outfit's codes getting a third of
+the updates, the rest is the outfits' difference. pop's outfits share identical points and position
+maps, so only their learned codes tell them apart, which a tiny budget has not yet done. The pop bound below (35%) is the measured figure's, not the 10% goal: it catches
 the round-robin leak (+208%), not the rest.
 """
 
