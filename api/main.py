@@ -43,13 +43,19 @@ show only the caller's rows. A server in open mode (`FITE_AUTH_MODE=open`, the d
 """
 
 
-def create_app(settings: Settings | None = None, services: Services | None = None) -> FastAPI:
-    """The app; ``services`` (or ``settings``) default to the environment's."""
+def create_app(settings: Settings | None = None, services: Services | None = None, reaper: bool = False) -> FastAPI:
+    """The app; ``services`` (or ``settings``) default to the environment's. With ``reaper`` the app runs
+    the job reaper's thread while it serves (api/reaper.py; FITE_REAPER=false turns it off)."""
     settings = settings or (services.settings if services else get_settings())
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        from api.reaper import start_reaper
+
+        running = start_reaper(app.state.services, "api") if reaper else None
         yield
+        if running is not None:
+            running.stop()
         if own_services:
             app.state.services.close()
 
@@ -91,6 +97,6 @@ def app_from_env() -> FastAPI:
 
     configure_api_logging()  # the api loggers' lines name the request id
     try:
-        return create_app()
+        return create_app(reaper=True)
     except SettingsError as err:
         raise SystemExit(f"fite api: {err}") from None

@@ -13,7 +13,11 @@ Two sources:
   queue: tasks waiting, not those a worker holds), ``fite_jobs{kind,state}`` (job rows by state,
   zeros included), ``fite_job_duration_seconds{kind,state}`` (start to finish of terminal jobs) and
   ``fite_job_queue_wait_seconds{kind}`` (creation to start), both histograms built from the job
-  rows, and ``fite_dependency_up{dependency}`` (0 when the broker or database could not be read).
+  rows, ``fite_dependency_up{dependency}`` (0 when the broker or database could not be read), and the job
+  reaper's figures, counted in Redis by whichever process reaped (api/reaper.py):
+  ``fite_jobs_reaped_total{kind,reason}`` (``lease``: sent again after its worker went silent, ``lost``:
+  a queued job's task was gone, ``abandoned``: failed after its worker died the last allowed time) and
+  ``fite_reaper_last_scan_timestamp_seconds`` (alert when it stops moving).
 
 Several API processes (``fite serve`` runs two uvicorn workers): prometheus-client's multiprocess
 mode. When ``PROMETHEUS_MULTIPROC_DIR`` is set (``fite serve`` sets it to ``DATA_DIR/metrics``,
@@ -38,7 +42,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from prometheus_client import CONTENT_TYPE_PLAIN_0_0_4, CollectorRegistry, Histogram, generate_latest
-from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily, Metric
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
 from prometheus_client.registry import Collector
 from sqlalchemy import case, func, select
 from sqlalchemy.orm import Session
@@ -262,6 +266,26 @@ class ServiceCollector(Collector):
         for queue, depth in sorted(depths.items()):
             gauge.add_metric([queue], depth)
         yield gauge
+        yield from self._reaper()
+
+    def _reaper(self) -> Iterator[Metric]:
+        from api.reaper import REASONS, reaper_stats
+
+        try:
+            counts, last = reaper_stats(self.services.redis)
+        except Exception as err:  # the broker went away between two reads
+            log.warning("metrics: reaper figures unreadable: %s", err)
+            return
+        reaped = CounterMetricFamily(
+            "fite_jobs_reaped", "Jobs the reaper acted on, by kind and reason.", labels=["kind", "reason"]
+        )
+        for key in sorted({(k.value, r) for k in JobKind for r in REASONS} | set(counts)):
+            reaped.add_metric(list(key), counts.get(key, 0))
+        yield reaped
+        if last is not None:
+            yield GaugeMetricFamily(
+                "fite_reaper_last_scan_timestamp_seconds", "Unix time of the reaper's last finished scan.", value=last
+            )
 
     def _jobs(self, up: GaugeMetricFamily) -> Iterator[Metric]:
         try:

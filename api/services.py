@@ -49,6 +49,11 @@ class Services:
     def _redis(self) -> redis.Redis:
         return redis_client(self.settings.require_redis(), self.settings.broker_timeout_s)
 
+    @property
+    def redis(self) -> redis.Redis:
+        """A plain Redis client of the broker (short timeouts): queue lengths, the reaper's lock and counters."""
+        return self._redis
+
     def ping_broker(self) -> None:
         """Raise when the broker cannot be reached within the broker timeout."""
         self._redis.ping()

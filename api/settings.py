@@ -74,6 +74,12 @@ class Settings(BaseSettings):
         time_limit_fit_scan_s: longest run of a fit-scan job.
         time_limit_animation_s: longest run of an animation job.
         time_limit_export_s: longest run of an export job (a mesh file of an animation).
+        reaper: run the job reaper (api/reaper.py) in this process: every API process and worker starts
+            it, one of them (a Redis lock) scans the job rows every ``reap_interval_s``.
+        reap_interval_s: seconds between two scans of the reaper; a running job whose heartbeat is older
+            than ``lease_timeout_s`` is sent again within about lease + interval (75 s by default).
+        reap_queued_grace_s: a ``queued`` job untouched for this long whose task is not waiting in
+            Redis (lost: never sent, or taken by a worker that died before starting it) is sent again.
     """
 
     model_config = SettingsConfigDict(env_prefix="FITE_", extra="ignore", populate_by_name=True)
@@ -113,6 +119,10 @@ class Settings(BaseSettings):
     time_limit_fit_scan_s: float = Field(default=2 * 3600.0, gt=0)
     time_limit_animation_s: float = Field(default=1800.0, gt=0)
     time_limit_export_s: float = Field(default=1800.0, gt=0)
+    # the job reaper (api/reaper.py): recovery from dead workers and lost tasks
+    reaper: bool = True
+    reap_interval_s: float = Field(default=15.0, gt=0)
+    reap_queued_grace_s: float = Field(default=60.0, gt=0)
 
     @field_validator("cors_origins", mode="before")
     @classmethod

@@ -11,11 +11,12 @@ import os
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
-from celery.signals import worker_process_init, worker_ready  # noqa: E402
+from celery.signals import worker_process_init, worker_ready, worker_shutdown  # noqa: E402
 
 from api.db.models import JobKind  # noqa: E402
 from api.logcontext import WORKER_FORMAT  # noqa: E402
 from api.queue import POSE_TASK, make_celery  # noqa: E402
+from api.reaper import Reaper, start_reaper  # noqa: E402
 from api.services import Services  # noqa: E402
 from api.settings import SettingsError, get_settings  # noqa: E402
 from worker.runner import run_job  # noqa: E402
@@ -33,6 +34,7 @@ try:
 except SettingsError as _err:
     raise SystemExit(f"fite worker: {_err}") from None
 _services: Services | None = None
+_reaper: Reaper | None = None
 _pose_cache = AvatarCache(settings.pose_cache_size)
 
 BODIES = {
@@ -63,8 +65,16 @@ worker_process_init.connect(lambda **_: _set_threads(), weak=False)
 
 @worker_ready.connect
 def _ready(**_: object) -> None:
+    global _reaper
     _set_threads()
     log.info("worker ready (data dir %s)", settings.data_dir)
+    _reaper = start_reaper(services(), "worker")  # recovery runs wherever the service runs (api/reaper.py)
+
+
+@worker_shutdown.connect
+def _shutdown(**_: object) -> None:
+    if _reaper is not None:
+        _reaper.stop()
 
 
 def _register(kind: JobKind) -> None:

@@ -7,6 +7,12 @@ One background thread does every database write of a running job: at most one wr
 its safe points. The worker's solo pool cannot answer Celery's revoke while a task runs, so the
 row is how a cancel reaches it.
 
+With the delivery's ``attempt``, each write is fenced: it changes the row only while the row is
+``running`` under that attempt. When it is not (the reaper re-queued the job, or another worker took
+it over), :attr:`JobReporter.superseded` is set and the token trips: a late zombie stops working
+instead of writing over the newer attempt. The last flush (on exit) is tried again on a database
+error (:data:`LAST_FLUSH_DELAYS_S`).
+
 The job's time limit (``FITE_TIME_LIMIT_<KIND>_S``) is enforced the same cooperative way: at each
 safe point, once the run is over its limit, the token trips and :attr:`JobReporter.over_time`
 says why (the runner then fails the job naming the limit). The solo pool has no signal-based
@@ -23,7 +29,10 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from api.db.models import Job, utcnow
+from sqlalchemy import select, update
+from sqlalchemy.exc import SQLAlchemyError
+
+from api.db.models import Job, JobState, utcnow
 from api.db.session import Database
 from api.logcontext import ContextFilter
 from fite_core.progress import CancelToken, Progress, ProgressEvent
@@ -31,6 +40,7 @@ from fite_core.progress import CancelToken, Progress, ProgressEvent
 log = logging.getLogger(__name__)
 
 HEARTBEAT_MIN_S = 5.0
+LAST_FLUSH_DELAYS_S = (0.5, 1.0, 2.0, 4.0)  # waits between tries of the last flush on a database error
 
 
 def clock() -> float:
@@ -89,9 +99,12 @@ class JobReporter:
         tail_lines: int,
         lease_timeout_s: float,
         time_limit: TimeLimit | None = None,
+        attempt: int | None = None,
     ) -> None:
         self.db = db
         self.job_id = job_id
+        self.attempt = attempt  # the delivery's attempt: writes are fenced by it (None: unfenced)
+        self.superseded = False
         self.interval_s = max(interval_s, 0.05)
         self.heartbeat_s = min(HEARTBEAT_MIN_S, lease_timeout_s / 3)
         self.token = CancelToken()
@@ -145,7 +158,16 @@ class JobReporter:
         self._stop.set()
         self._thread.join(timeout=10)
         logging.getLogger().removeHandler(self._handler)
-        self.flush()
+        for wait in (*LAST_FLUSH_DELAYS_S, None):
+            try:
+                self.flush()
+                return
+            except SQLAlchemyError as err:
+                if wait is None:  # the runner's final write carries the tail and is tried again too
+                    log.warning("last progress write of %s failed: %s", self.job_id, err)
+                    return
+                log.warning("last progress write of %s failed (%s); trying again in %g s", self.job_id, err, wait)
+                time.sleep(wait)
 
     def _run(self) -> None:
         waited = 0.0
@@ -163,19 +185,27 @@ class JobReporter:
         with self._lock:
             event, self._dirty = self._event, False
             tail = "\n".join(self._tail)
+        values: dict[str, Any] = {"log_tail": tail, "heartbeat_at": utcnow()}
+        if event is not None:
+            values.update(stage=event.stage, step=event.step, total=event.total, fraction=event.fraction)
+            values.update(loss=event.loss, eta_s=event.eta_s, message=event.message or None)
+        where = Job.id == self.job_id
+        if self.attempt is not None:
+            where = where & (Job.attempts == self.attempt) & (Job.state == JobState.RUNNING.value)
         with self.db.transaction() as s:
-            job = s.get(Job, self.job_id)
-            if job is None:
-                self.token.cancel()  # the job was deleted: stop working on it
-                return
-            if event is not None:
-                job.stage, job.step, job.total = event.stage, event.step, event.total
-                job.fraction, job.loss, job.eta_s = event.fraction, event.loss, event.eta_s
-                job.message = event.message or None
-            job.log_tail = tail
-            job.heartbeat_at = utcnow()
-            if job.cancel_requested:
-                self.token.cancel()
+            written = s.execute(update(Job).where(where).values(**values).execution_options(synchronize_session=False))
+            cancel = s.scalar(select(Job.cancel_requested).where(Job.id == self.job_id))
+        if cancel is None:
+            self.token.cancel()  # the job was deleted: stop working on it
+            return
+        if written.rowcount == 0:  # fenced out: another attempt owns the row now
+            if not self.superseded:
+                log.warning("job %s: attempt %s is no longer the job's; stopping it", self.job_id, self.attempt)
+            self.superseded = True
+            self.token.cancel()
+            return
+        if cancel:
+            self.token.cancel()
         self.writes += 1
 
     @property

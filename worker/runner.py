@@ -1,9 +1,19 @@
 """The life of a job inside a worker: claim the row, run the fite_core work with a reporter, and
 record the outcome (succeeded, failed with what and why, cancelled), then call the webhook.
 
-A task delivered again after its worker died finds its row ``running`` with a stale heartbeat:
-it takes the job over and resumes from the checkpoint in the job's scratch folder. A delivery
-that finds the job terminal, or running under a live worker (a duplicate delivery), does nothing.
+A job whose worker died is re-queued by the reaper (api/reaper.py) once its heartbeat is older than
+the lease; the next delivery claims it with the next attempt number and resumes from the checkpoint
+in the job's scratch folder (a delivery that finds the row ``running`` with a stale heartbeat takes
+it over the same way). A delivery that finds the job terminal, or running under a live worker (a
+duplicate delivery), does nothing.
+
+Every write of a delivery to its job row is fenced by the delivery's attempt number: it changes the
+row only while the row is ``running`` under that attempt, so a late zombie (a worker presumed dead
+that wakes up) changes nothing once the job was re-queued or taken over; its reporter then stops
+the work, and it neither records an outcome nor removes the scratch folder the new attempt uses.
+The final row write and the reporter's last flush are retried on a database error
+(:data:`FINAL_WRITE_DELAYS_S`); a row they could not write stays ``running`` with its heartbeat
+ageing, and the reaper sends it again (the scratch folder, checkpoint included, is kept).
 
 A training (train-queue) job whose tenant already runs as many training jobs as its limit allows
 stays ``queued`` with a message saying so, and its task is sent again with a countdown: it starts
@@ -17,6 +27,7 @@ import logging
 import os
 import shutil
 import socket
+import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -24,13 +35,15 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from api.auth import effective_limit, touch_tenant
 from api.db.models import Job, JobKind, JobState, Tenant, utcnow
 from api.jobs import job_out
 from api.logcontext import job_context
+from api.reaper import MAX_ATTEMPTS
 from api.services import Services
 from api.settings import Settings
 from api.webhooks import deliver, tenant_secret
@@ -39,9 +52,28 @@ from worker.progress import JobReporter, TimeLimit
 
 log = logging.getLogger(__name__)
 
-MAX_ATTEMPTS = 3
 WAIT_RETRY_S = 5.0  # a job waiting for its tenant's training limit is looked at again after this long
 WORKER_NAME = f"{socket.gethostname()}:{os.getpid()}"
+FINAL_WRITE_DELAYS_S = (0.5, 1.0, 2.0, 4.0, 8.0, 15.0)  # waits between tries of a write that must land (~30 s)
+CLAIM_DELAYS_S = (0.5, 1.0, 2.0)
+
+
+def retried(what: str, fn: Callable[[], Any], delays: tuple[float, ...]) -> Any:
+    """``fn()``, tried again after each of ``delays`` seconds while it raises a database error."""
+    for wait in (*delays, None):
+        try:
+            return fn()
+        except SQLAlchemyError as err:
+            if wait is None:
+                raise
+            log.warning("%s failed (%s: %s); trying again in %g s", what, type(err).__name__, err, wait)
+            time.sleep(wait)
+    raise AssertionError("unreachable")
+
+
+def fenced(job_id: str, attempt: int):  # noqa: ANN201 (an SQL condition)
+    """The row of ``job_id`` while it is ``running`` under ``attempt`` (the fence of a delivery's writes)."""
+    return (Job.id == job_id) & (Job.attempts == attempt) & (Job.state == JobState.RUNNING.value)
 
 
 class InputMissingError(Exception):
@@ -60,6 +92,7 @@ class JobContext:
     reporter: JobReporter
     scratch: Path
     tenant_id: str
+    attempt: int = 0
     resumed_from: int | None = field(default=None)
 
     @property
@@ -76,9 +109,12 @@ class JobContext:
         step = checkpoint_step(path)
         self.resumed_from = step
         with self.services.db.transaction() as s:
-            job = s.get(Job, self.job_id)
-            if job is not None:
-                job.resumed_from_step = step
+            s.execute(
+                update(Job)
+                .where(fenced(self.job_id, self.attempt))
+                .values(resumed_from_step=step)
+                .execution_options(synchronize_session=False)
+            )
         log.info("job %s resumes from step %d (checkpoint of an earlier delivery)", self.job_id, step)
         return path, path
 
@@ -135,13 +171,26 @@ def _training_slot(services: Services, s: Session, job: Job) -> Waiting | None:
 
 
 def send_later(services: Services, job_id: str, kind: JobKind, countdown_s: float) -> None:
-    """Send the job's task again, to be run in ``countdown_s`` seconds."""
-    services.celery.send_task(kind.task_name, args=[job_id], queue=kind.queue, task_id=job_id, countdown=countdown_s)
+    """Send the job's task again, to be run in ``countdown_s`` seconds. On a broker error the job stays
+    ``queued`` (its row was touched at this delivery): the reaper sends it again after its grace period."""
+    try:
+        services.celery.send_task(
+            kind.task_name, args=[job_id], queue=kind.queue, task_id=job_id, countdown=countdown_s
+        )
+    except Exception as err:  # kombu/redis raise many kinds
+        log.warning(
+            "job %s: its task could not be sent again (%s: %s); the reaper will", job_id, type(err).__name__, err
+        )
 
 
 def claim(services: Services, job_id: str) -> Job | None:
     """Mark the job running under this worker; ``None`` when there is nothing to do now (a training job
-    over its tenant's limit stays queued, and its task comes back after :data:`WAIT_RETRY_S`)."""
+    over its tenant's limit stays queued, and its task comes back after :data:`WAIT_RETRY_S`).
+    Tried again on a database error (a claim that never lands leaves the row queued for the reaper)."""
+    return retried(f"claim of job {job_id}", lambda: _claim(services, job_id), CLAIM_DELAYS_S)
+
+
+def _claim(services: Services, job_id: str) -> Job | None:
     settings = services.settings
     waiting: tuple[JobKind, Waiting] | None = None
     with services.db.transaction() as s:
@@ -150,6 +199,7 @@ def claim(services: Services, job_id: str) -> Job | None:
             slot = _training_slot(services, s, job)  # locks the tenant's row until the end of this transaction
             if slot is not None:
                 job.message = slot.message
+                job.heartbeat_at = utcnow()  # this delivery was handled: the reaper leaves the job alone
                 waiting = (JobKind(job.kind), slot)
         if waiting is None:
             return _claim_row(settings, s, job_id, job)
@@ -180,7 +230,9 @@ def _claim_row(settings: Settings, s: Session, job_id: str, job: Job | None) -> 
         return None
     if state is JobState.RUNNING:
         job.log_tail = (job.log_tail or "") + f"\nworker {job.worker} was lost; {WORKER_NAME} takes the job over"
-    elif job.message and job.message.startswith("waiting:"):
+    elif job.attempts:  # re-queued by the reaper after its worker went silent
+        job.log_tail = (job.log_tail or "") + f"\n{WORKER_NAME} takes the job over (attempt {job.attempts + 1})"
+    if job.message and job.message.startswith(("waiting:", "re-queued:")):
         job.message = None
     job.state = JobState.RUNNING.value
     job.attempts += 1
@@ -192,31 +244,36 @@ def _claim_row(settings: Settings, s: Session, job_id: str, job: Job | None) -> 
     return job
 
 
-def _finish(services: Services, job_id: str, state: JobState, **fields: Any) -> None:
-    with services.db.transaction() as s:
-        job = s.get(Job, job_id)
-        if job is None:
-            return
-        job.state = state.value
-        job.finished_at = utcnow()
-        job.heartbeat_at = utcnow()
-        for k, v in fields.items():
-            setattr(job, k, v)
+def _finish(services: Services, job_id: str, attempt: int, state: JobState, **fields: Any) -> bool:
+    """The outcome on the row, fenced by ``attempt`` and tried again on a database error; ``False`` when
+    the row is no longer this attempt's (re-queued or taken over meanwhile: the outcome is dropped)."""
+
+    def write() -> bool:
+        now = utcnow()
+        values = {"state": state.value, "finished_at": now, "heartbeat_at": now, **fields}
+        with services.db.transaction() as s:
+            stmt = update(Job).where(fenced(job_id, attempt)).values(**values)
+            return s.execute(stmt.execution_options(synchronize_session=False)).rowcount == 1
+
+    return retried(f"final write of job {job_id}", write, FINAL_WRITE_DELAYS_S)
 
 
-def _notify(services: Services, job_id: str) -> None:
+def _notify(services: Services, job_id: str, attempt: int) -> None:
     with services.db.transaction() as s:
         job = s.get(Job, job_id)
-        if job is None or not job.webhook_url:
+        if job is None or not job.webhook_url or job.attempts != attempt:
             return
         payload = job_out(job).model_dump(mode="json")
         url = job.webhook_url
         secret = tenant_secret(s, job.tenant_id, services.settings)
     status = deliver(url, payload, secret, services.settings.webhook_timeout_s)
     with services.db.transaction() as s:
-        job = s.get(Job, job_id)
-        if job is not None:
-            job.webhook_status = status
+        s.execute(
+            update(Job)
+            .where(Job.id == job_id, Job.attempts == attempt)
+            .values(webhook_status=status)
+            .execution_options(synchronize_session=False)
+        )
 
 
 def run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[str, Any]]) -> None:
@@ -244,10 +301,19 @@ def _run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[
         settings.log_tail_lines,
         settings.lease_timeout_s,
         time_limit=TimeLimit(limit_s, limit_setting),
+        attempt=job.attempts,
     )
     reporter.load_tail(job.log_tail or "")
     ctx = JobContext(
-        services, job_id, job.kind, job.target_id, dict(job.params or {}), reporter, scratch, job.tenant_id
+        services,
+        job_id,
+        job.kind,
+        job.target_id,
+        dict(job.params or {}),
+        reporter,
+        scratch,
+        job.tenant_id,
+        attempt=job.attempts,
     )
     outcome: tuple[JobState, dict[str, Any]]
     with reporter:
@@ -275,6 +341,18 @@ def _run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[
         except Exception as err:  # anything else is a bug: keep the trace in the log, not in the API
             log.error("job %s crashed:\n%s", job_id, traceback.format_exc())
             outcome = (JobState.FAILED, {"error_what": "internal error", "error_why": f"{type(err).__name__}: {err}"})
-    _finish(services, job_id, outcome[0], log_tail=reporter.tail, **outcome[1])
+    if reporter.superseded:
+        log.warning(
+            "job %s: attempt %d was superseded (re-queued or taken over); its outcome is dropped", job_id, job.attempts
+        )
+        return
+    try:
+        recorded = _finish(services, job_id, job.attempts, outcome[0], log_tail=reporter.tail, **outcome[1])
+    except SQLAlchemyError as err:  # still running on the row: the reaper sends it again, the checkpoint is kept
+        log.error("job %s: its outcome (%s) could not be written: %s", job_id, outcome[0].value, err)
+        return
+    if not recorded:
+        log.warning("job %s: attempt %d was superseded before its outcome was written; dropped", job_id, job.attempts)
+        return
     shutil.rmtree(scratch, ignore_errors=True)
-    _notify(services, job_id)
+    _notify(services, job_id, job.attempts)
