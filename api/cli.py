@@ -4,7 +4,6 @@ that DATABASE_URL (or FITE_DATA_DIR's SQLite file) names, migrating it first whe
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -47,15 +46,16 @@ def serve(
     ] = "open",
 ) -> None:
     """Run the API, a worker per queue and (without REDIS_URL) an embedded Redis; Ctrl-C stops them all."""
-    from api.serve import ServeConfig, serve_forever, start
+    from api.serve import ServeConfig, configure_logging, log_dir, serve_forever, start
     from api.settings import SettingsError, load_settings
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         settings = load_settings(auth_mode=auth, **({"data_dir": data_dir} if data_dir else {}))
     except SettingsError as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from None
+    logs = log_dir(settings)
+    configure_logging(logs)  # its own lines to logs/serve.log; warnings and errors on the console
     config = ServeConfig(
         host=host, port=port, api_workers=api_workers, train_workers=train_workers, animate_workers=animate_workers
     )
@@ -66,7 +66,10 @@ def serve(
         raise typer.Exit(1) from None
     typer.echo(f"FITE service at {stack.url} (docs: {stack.url}/docs); data in {settings.data_dir}; Ctrl-C stops it")
     typer.echo(AUTH_BANNER[settings.auth_mode])
-    raise typer.Exit(serve_forever(stack))
+    typer.echo(f"logs: {logs}/ (serve.log, api.log, worker-*.log; rotated); only warnings and errors are shown here")
+    code = serve_forever(stack)
+    typer.echo("stopped")
+    raise typer.Exit(code)
 
 
 AUTH_BANNER = {
