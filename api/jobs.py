@@ -199,11 +199,16 @@ def cancel_job(services: Services, session: Session, job: Job) -> Job:
 
 
 def requeue_orphans(services: Services) -> int:
-    """Send again the task of every job still ``queued`` or ``running`` (after a restart of the whole
-    service, say, when an embedded broker lost its queue). Safe: a delivery of a job that is already
-    running on a live worker, or finished, is ignored by the worker."""
+    """Send again the task of every job still ``queued`` or ``running`` whose task is not waiting in Redis
+    (after a restart of the whole service, say, when an embedded broker lost its queue). Safe: a
+    delivery of a job that is already running on a live worker, or finished, is ignored by the worker.
+    The job reaper (api/reaper.py) does the same while the service runs, after a lease or grace period."""
+    from api.reaper import pending_task_ids
+
+    pending = pending_task_ids(services.redis)
     with services.db.session() as session:
         jobs = session.scalars(select(Job).where(Job.state.in_([JobState.QUEUED.value, JobState.RUNNING.value]))).all()
+        jobs = [job for job in jobs if job.id not in pending]
         for job in jobs:
             kind = JobKind(job.kind)
             services.send(kind.task_name, [job.id], kind.queue, task_id=job.id)

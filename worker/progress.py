@@ -170,11 +170,12 @@ class JobReporter:
                 time.sleep(wait)
 
     def _run(self) -> None:
-        waited = 0.0
+        last = clock()
         while not self._stop.wait(self.interval_s):
-            waited += self.interval_s
-            if self._dirty or waited >= self.heartbeat_s:
-                waited = 0.0
+            # wall time, not counted waits: a thread that was starved (the GIL held by a long native call)
+            # beats as soon as it runs again
+            if self._dirty or clock() - last >= self.heartbeat_s:
+                last = clock()
                 try:
                     self.flush()
                 except Exception as err:  # the DB may blip; the next tick tries again

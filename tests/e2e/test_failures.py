@@ -1,10 +1,11 @@
 """Failure paths against the real service: cancellation of a running job, kill -9 of a worker in
-the middle of training (the job resumes from its checkpoint), inputs deleted before a job runs,
-and the broker down."""
+the middle of training with the default visibility timeout (the reaper sends the job again, the
+next worker resumes it from its checkpoint), inputs deleted before a job runs, and the broker down."""
 
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 
@@ -66,28 +67,101 @@ def test_cancel_running_job_ends_cancelled_within_10s(stack_factory, synth_root,
     assert any((e["progress"]["stage"] or "").startswith("template.train") for e in events)
 
 
-def test_kill9_mid_training_resumes_from_checkpoint(stack_factory, synth_root, dump_logs):
-    # a short visibility timeout and lease, so that the redelivery happens within the test
-    stack = stack_factory(FITE_VISIBILITY_TIMEOUT_S="3", FITE_LEASE_TIMEOUT_S="3")
+# The reaper's lease and interval of the kill -9 tests: short, so that each test stays well under two
+# minutes; the visibility timeout keeps its default (8.5 h), so only the reaper can bring the job back.
+# The lease stays well above the longest heartbeat gap of a live worker on a loaded machine (~5 s while
+# the skinning solve holds the GIL; a 3 s lease re-queued live workers). FITE_E2E_LEASE_S=60
+# FITE_E2E_REAP_INTERVAL_S=15 runs them with the service's defaults (the README's figure).
+LEASE_S = os.environ.get("FITE_E2E_LEASE_S", "15")
+REAP_INTERVAL_S = os.environ.get("FITE_E2E_REAP_INTERVAL_S", "1")
+RECOVERY_GOAL_S = 120.0
+KILL_STEPS = 60  # the template job's steps: killed after its third checkpoint, it has 45 steps left to resume
+
+
+def reaper_stack(stack_factory, dump_logs):
+    stack = stack_factory(
+        FITE_LEASE_TIMEOUT_S=LEASE_S, FITE_REAP_INTERVAL_S=REAP_INTERVAL_S, FITE_SKINNING_RESOLUTION="16"
+    )
+    assert "FITE_VISIBILITY_TIMEOUT_S" not in stack.env  # the default: Redis gives the task back after 8.5 h
     dump_logs.append(stack)
+    return stack
+
+
+def running_again(c: FiteClient, job_id: str, attempt: int):
+    job = c.job(job_id)
+    return job if job["state"] == "running" and job["attempts"] >= attempt else None
+
+
+def check_resumed(done: dict, seen: dict, step_at_kill: int) -> None:
+    assert done["state"] == "succeeded" and done["attempts"] == 2
+    resumed = done["resumed_from_step"]
+    assert resumed is not None and resumed >= seen["progress"]["step"] - TINY_CHECKPOINT_EVERY
+    assert resumed % TINY_CHECKPOINT_EVERY == 0 and 0 < resumed <= max(step_at_kill, seen["progress"]["step"]) + 1
+    assert done["result"]["steps"] == KILL_STEPS and done["result"]["resumed_from_step"] == resumed
+    assert any("went silent" in line and "re-queued" in line for line in done["log_tail"])
+    assert any("takes the job over" in line for line in done["log_tail"])
+
+
+def test_kill9_with_another_worker_idle_runs_again_within_two_minutes(stack_factory, synth_root, dump_logs):
+    """kill -9 of the worker running a template job, a second worker idle on the same queue: the reaper
+    re-queues the job once its heartbeat is older than the lease, the idle worker resumes it from its
+    checkpoint, and it succeeds."""
+    stack = reaper_stack(stack_factory, dump_logs)
+    stack.start_api()
+    workers = {name: stack.start_worker("train", name=name) for name in ("first", "second")}
+    with FiteClient(stack.url) as c:
+        _, outfit = upload_outfit(c, synth_root)
+        job = c.start_template(outfit["id"], preset="tiny", steps=KILL_STEPS)
+        seen = wait_for(lambda: training(c, job["id"], 3 * TINY_CHECKPOINT_EVERY), 240, poll_s=0.05)
+        pid = _worker_pid(stack, job["id"])
+        victim = next(name for name, proc in workers.items() if proc.pid == pid)
+        stack.kill_worker(victim)
+        t_kill = time.monotonic()
+        step_at_kill = c.job(job["id"])["progress"]["step"]
+        assert c.job(job["id"])["state"] == "running"  # nobody has noticed yet
+        wait_for(lambda: running_again(c, job["id"], 2), RECOVERY_GOAL_S, poll_s=0.1, what="running again")
+        recovery_s = time.monotonic() - t_kill
+        print(f"kill -9 -> running again on the idle worker: {recovery_s:.1f} s (lease {LEASE_S} s)")
+        done = c.wait(job["id"], timeout_s=300, poll_s=0.5)
+    assert recovery_s < RECOVERY_GOAL_S
+    check_resumed(done, seen, step_at_kill)
+
+
+def test_kill9_of_the_only_worker_runs_again_once_a_worker_comes_back(stack_factory, synth_root, dump_logs):
+    """kill -9 of the only worker: the reaper (in the API process) re-queues the job, which waits
+    ``queued`` saying why; a worker that starts later resumes it from its checkpoint."""
+    stack = reaper_stack(stack_factory, dump_logs)
     stack.start_api()
     stack.start_worker("train", name="first")
     with FiteClient(stack.url) as c:
         _, outfit = upload_outfit(c, synth_root)
-        job = c.start_template(outfit["id"], preset="tiny", steps=150)
+        job = c.start_template(outfit["id"], preset="tiny", steps=KILL_STEPS)
         seen = wait_for(lambda: training(c, job["id"], 3 * TINY_CHECKPOINT_EVERY), 240, poll_s=0.05)
         stack.kill_worker("first")
+        t_kill = time.monotonic()
         step_at_kill = c.job(job["id"])["progress"]["step"]
-        assert c.job(job["id"])["state"] == "running"  # nobody has noticed yet
-        time.sleep(3.5)  # the dead worker's lease and the message's visibility run out
+        waiting = wait_for(
+            lambda: (j := c.job(job["id"]))["state"] == "queued" and j, RECOVERY_GOAL_S, what="re-queued"
+        )
+        assert waiting["progress"]["message"].startswith("re-queued: worker ")
         stack.start_worker("train", name="second")
+        wait_for(lambda: running_again(c, job["id"], 2), RECOVERY_GOAL_S, poll_s=0.1, what="running again")
+        print(f"kill -9 of the only worker -> re-queued and running again: {time.monotonic() - t_kill:.1f} s")
         done = c.wait(job["id"], timeout_s=300, poll_s=0.5)
-    assert done["attempts"] == 2
-    resumed = done["resumed_from_step"]
-    assert resumed is not None and resumed >= seen["progress"]["step"] - TINY_CHECKPOINT_EVERY
-    assert resumed % TINY_CHECKPOINT_EVERY == 0 and 0 < resumed <= max(step_at_kill, seen["progress"]["step"]) + 1
-    assert done["result"]["steps"] == 150 and done["result"]["resumed_from_step"] == resumed
-    assert any("takes the job over" in line for line in done["log_tail"])
+    check_resumed(done, seen, step_at_kill)
+
+
+def _worker_pid(stack, job_id: str) -> int:
+    """The pid of the worker that runs the job (the row's ``worker`` is ``host:pid``), read in the database."""
+    from sqlalchemy import create_engine, text
+
+    engine = create_engine(stack.db_url)
+    try:
+        with engine.connect() as conn:
+            worker = conn.execute(text("SELECT worker FROM jobs WHERE id = :id"), {"id": job_id}).scalar_one()
+    finally:
+        engine.dispose()
+    return int(worker.rsplit(":", 1)[1])
 
 
 def test_job_whose_inputs_were_deleted_fails_with_a_reason(stack_factory, synth_root, dump_logs):

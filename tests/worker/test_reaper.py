@@ -259,3 +259,14 @@ def test_a_claim_is_tried_again_on_a_database_error(services, monkeypatch):
 
     monkeypatch.setattr(runner, "_claim", flaky)
     assert claim(services, job_id).attempts == 1 and calls.n == 2
+
+
+def test_requeue_at_start_up_sends_only_the_tasks_missing_from_redis(services):
+    from api.jobs import requeue_orphans
+
+    waiting, lost, running = add_job(services), add_job(services), silent_job(services)
+    add_job(services, state="succeeded")
+    services.send("fite.template", [waiting], "train", task_id=waiting)
+    assert requeue_orphans(services) == 2
+    assert pending_task_ids(services.redis) == {waiting, lost, running}
+    assert services.redis.llen("train") == 3
