@@ -3,7 +3,9 @@
 Starts `fite serve` (API, a worker per queue, an embedded Redis), makes synthetic skirt scans
 (`fite synth`), uploads them with the Python client, trains the template (stage one) and the
 avatar (stage two) with short cpu-preset runs, animates the built-in dance, downloads its frames
-and stops the service. Progress is printed throughout.
+and stops the service. Only the demo's own steps and progress are printed: the service's logs go to
+files under its data dir (``service/logs/``), its banner to ``serve.out``, and only its warnings and
+errors reach the console.
 """
 
 from __future__ import annotations
@@ -65,8 +67,12 @@ def main() -> int:
         )
     env = {k: v for k, v in os.environ.items() if k not in ("REDIS_URL", "DATABASE_URL")}
     url = f"http://127.0.0.1:{args.port}"
-    print(f"== starting the service (fite serve on {url}, embedded Redis, data in {data_dir})", flush=True)
-    serve = subprocess.Popen(fite("serve", "--port", str(args.port), "--data-dir", str(data_dir)), env=env)
+    print(f"== starting the service (fite serve on {url}, embedded Redis, data and logs in {data_dir})", flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "serve.out", "wb") as banner:  # its banner; its warnings and errors stay on the console
+        serve = subprocess.Popen(
+            fite("serve", "--port", str(args.port), "--data-dir", str(data_dir)), env=env, stdout=banner
+        )
     try:
         try:
             wait_until_ok(url + "/readyz", [("fite serve", serve)], timeout_s=120, poll_s=0.5)
