@@ -69,10 +69,11 @@ def test_cancel_running_job_ends_cancelled_within_10s(stack_factory, synth_root,
 
 # The reaper's lease and interval of the kill -9 tests: short, so that each test stays well under two
 # minutes; the visibility timeout keeps its default (8.5 h), so only the reaper can bring the job back.
-# The lease stays well above the longest heartbeat gap of a live worker on a loaded machine (~5 s while
-# the skinning solve holds the GIL; a 3 s lease re-queued live workers). FITE_E2E_LEASE_S=60
-# FITE_E2E_REAP_INTERVAL_S=15 runs them with the service's defaults (the README's figure).
-LEASE_S = os.environ.get("FITE_E2E_LEASE_S", "15")
+# The lease stays well above the longest heartbeat gap of a live worker on a loaded machine: 5 s while
+# the skinning solve runs on 2 idle cores, 15 s seen with the box oversubscribed (a 3 s lease, and once
+# a 15 s one, re-queued a live worker). FITE_E2E_LEASE_S=60 FITE_E2E_REAP_INTERVAL_S=15 runs them with
+# the service's defaults (the README's figure).
+LEASE_S = os.environ.get("FITE_E2E_LEASE_S", "30")
 REAP_INTERVAL_S = os.environ.get("FITE_E2E_REAP_INTERVAL_S", "1")
 RECOVERY_GOAL_S = 120.0
 KILL_STEPS = 60  # the template job's steps: killed after its third checkpoint, it has 45 steps left to resume
