@@ -205,9 +205,9 @@ def requeue_orphans(services: Services) -> int:
     The job reaper (api/reaper.py) does the same while the service runs, after a lease or grace period."""
     from api.reaper import pending_task_ids
 
-    pending = pending_task_ids(services.redis)
     with services.db.session() as session:
         jobs = session.scalars(select(Job).where(Job.state.in_([JobState.QUEUED.value, JobState.RUNNING.value]))).all()
+        pending = pending_task_ids(services.redis) if jobs else set()  # no job: Redis is not even asked
         jobs = [job for job in jobs if job.id not in pending]
         for job in jobs:
             kind = JobKind(job.kind)
