@@ -56,11 +56,10 @@ def serve(
     ] = False,
 ) -> None:
     """Run the API, a worker per queue and (without REDIS_URL) an embedded Redis; Ctrl-C stops them all."""
-    from api.serve import ServeConfig, serve_forever, start
+    from api.serve import ServeConfig, configure_logging, log_dir, serve_forever, start
     from api.settings import SettingsError, load_settings
     from api.webhooks import warn_default_secret
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         settings = load_settings(auth_mode=auth, **({"data_dir": data_dir} if data_dir else {}))
     except SettingsError as err:
@@ -74,6 +73,8 @@ def serve(
             err=True,
         )
         raise typer.Exit(2)
+    logs = log_dir(settings)
+    configure_logging(logs)  # its own lines to logs/serve.log; warnings and errors on the console
     if settings.auth_mode == "open" and not is_loopback_bind(host) and not settings.trusted_hosts:
         log.warning(
             "open mode on %s: the API answers only Host headers of the loopback names unless FITE_TRUSTED_HOSTS "
@@ -91,7 +92,10 @@ def serve(
         raise typer.Exit(1) from None
     typer.echo(f"FITE service at {stack.url} (docs: {stack.url}/docs); data in {settings.data_dir}; Ctrl-C stops it")
     typer.echo(AUTH_BANNER[settings.auth_mode])
-    raise typer.Exit(serve_forever(stack))
+    typer.echo(f"logs: {logs}/ (serve.log, api.log, worker-*.log; rotated); only warnings and errors are shown here")
+    code = serve_forever(stack)
+    typer.echo("stopped")
+    raise typer.Exit(code)
 
 
 def is_loopback_bind(host: str) -> bool:
