@@ -59,8 +59,12 @@ $(VIEWER_MODULES): $(VIEWER)/package.json $(VIEWER)/package-lock.json | system-d
 $(VIEWER_BUNDLE): $(VIEWER_MODULES) $(VIEWER)/build.mjs $(wildcard $(VIEWER)/src/*)
 	cd $(VIEWER) && npm run --silent build
 
+# Every test, over both cores (pyproject.toml's addopts: -n 2, the 30 slowest listed), with the line
+# coverage of fite_core, api and worker (in-process code: the live stacks' subprocesses are not
+# measured) summed up in one line; `make test-quick` skips the slow tests and coverage.
 test: install
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --cov --cov-report=
+	@echo "line coverage of fite_core, api and worker: $$($(PY) -m coverage report --format=total)%"
 
 test-quick: install
 	$(PY) -m pytest -q -m "not slow"
@@ -107,4 +111,4 @@ format: install
 	$(VENV)/bin/ruff format .
 
 clean:
-	rm -rf $(VENV) out .pytest_cache .ruff_cache
+	rm -rf $(VENV) out .pytest_cache .ruff_cache .coverage
