@@ -1,10 +1,16 @@
 """Fixtures shared by the service's tests (tests/api, tests/worker, tests/e2e).
 
-- ``synth_root``: `fite synth` data (outfit ``skirt``, 6 frames: 3 train + 3 test scans), made once.
-- ``db_url``: a fresh database per test, on SQLite (a file) and on PostgreSQL (the machine's
-  server, database ``test``, one schema per test): the same tests run on both.
+- ``synth_root``: `fite synth` data (outfit ``skirt``, 6 frames: 3 train + 3 test scans), made once
+  per test run and shared by the xdist workers (read it, never write into it).
+- ``db_url``: a migrated empty database per test, SQLite unless the test asks for PostgreSQL
+  (tests/conftest.py: marker ``postgresql``, or ``parametrize("db_url", [...], indirect=True)``).
+  SQLite: a copy of a file migrated once per process; PostgreSQL (the machine's server, database
+  ``test``): a schema migrated once per process and emptied before each test (marker ``fresh_db``:
+  a new schema, for tests that migrate it themselves).
 - ``redis_url``: the machine's Redis (FITE_TEST_REDIS_URL, default db 9), flushed per test; the
-  e2e tests use db 10, so that their workers never answer another suite's messages.
+  e2e tests use db 10 (FITE_TEST_E2E_REDIS_URL), so that their workers never answer another
+  suite's messages. Under pytest-xdist each worker moves both numbers up by 2 per worker index
+  (gw0: 9 and 10, gw1: 11 and 12; FITE_TEST_REDIS_STRIDE changes the 2).
 - ``make_services``: Services for a data dir + database + broker (open mode unless ``auth_mode="keys"``
   is passed: tests about something else than authentication act as the tenant ``local``).
 - ``api_key``: a new API key (for the tenant ``local`` unless another is named) for a keys-mode client.
@@ -12,22 +18,58 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
 import secrets
-from collections.abc import Iterator
+import shutil
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import urlsplit, urlunsplit
 
 import pytest
 import redis
-from sqlalchemy import create_engine, text
+from sqlalchemy import Engine, create_engine, text
 
 from api.db.migrate import upgrade
 from api.services import Services
 from api.settings import Settings
 
-TEST_REDIS_URL = os.environ.get("FITE_TEST_REDIS_URL", "redis://127.0.0.1:6379/9")
-TEST_E2E_REDIS_URL = os.environ.get("FITE_TEST_E2E_REDIS_URL", "redis://127.0.0.1:6379/10")  # its own workers
 TEST_PG_URL = os.environ.get("FITE_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+REDIS_DATABASES = 16  # Redis's default: databases 0-15
+
+
+def xdist_worker() -> tuple[int, int]:
+    """(index, count) of this pytest-xdist worker (``gw0`` -> 0); (0, 1) without xdist."""
+    name = os.environ.get("PYTEST_XDIST_WORKER", "")
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    return (int(name.removeprefix("gw")), count) if name.startswith("gw") else (0, 1)
+
+
+def worker_redis_url(url: str, index: int, count: int, stride: int) -> str:
+    """``url`` with its database number moved up by ``stride`` per xdist worker (gw0: the number itself;
+    gw1: it plus ``stride``, ...), so that parallel workers never flush each other's Redis."""
+    parts = urlsplit(url)
+    base = int(parts.path.lstrip("/") or 0)
+    last = base + stride * (count - 1)
+    if last >= REDIS_DATABASES:
+        raise ValueError(
+            f"{url}: {count} xdist workers at a stride of {stride} need Redis databases {base}..{last}; "
+            f"Redis has 0..{REDIS_DATABASES - 1} (choose a lower FITE_TEST_REDIS_URL / FITE_TEST_E2E_REDIS_URL "
+            "database, fewer workers or FITE_TEST_REDIS_STRIDE)"
+        )
+    return urlunsplit(parts._replace(path=f"/{base + stride * index}"))
+
+
+_WORKER, _WORKERS = xdist_worker()
+# the stride is 2 so that the two urls' default databases (9 and 10) stay apart: gw0 9/10, gw1 11/12, ...
+_STRIDE = int(os.environ.get("FITE_TEST_REDIS_STRIDE", "2"))
+TEST_REDIS_URL = worker_redis_url(
+    os.environ.get("FITE_TEST_REDIS_URL", "redis://127.0.0.1:6379/9"), _WORKER, _WORKERS, _STRIDE
+)
+TEST_E2E_REDIS_URL = worker_redis_url(  # the e2e stacks' workers: never another suite's messages
+    os.environ.get("FITE_TEST_E2E_REDIS_URL", "redis://127.0.0.1:6379/10"), _WORKER, _WORKERS, _STRIDE
+)
 
 
 def make_synth(out: Path, outfits: tuple[str, ...] = ("skirt",), frames: int = 6) -> Path:
@@ -37,9 +79,34 @@ def make_synth(out: Path, outfits: tuple[str, ...] = ("skirt",), frames: int = 6
     return out
 
 
+def run_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The test run's temporary folder, the same for every xdist worker (each worker's own basetemp
+    is a folder in it)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+def shared_dir(tmp_path_factory: pytest.TempPathFactory, name: str, make: Callable[[Path], object]) -> Path:
+    """``run_root/name``, made by ``make`` once per test run: the first xdist worker to ask makes it
+    under a file lock, the others wait and read it (for inputs the tests only read)."""
+    target = run_root(tmp_path_factory) / name
+    done = target / ".complete"
+    with open(f"{target}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not done.exists():
+                shutil.rmtree(target, ignore_errors=True)  # a half-made one (a worker died making it)
+                target.mkdir(parents=True)
+                make(target)
+                done.touch()
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    return target
+
+
 @pytest.fixture(scope="session")
 def synth_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return make_synth(tmp_path_factory.mktemp("synth"))
+    return shared_dir(tmp_path_factory, "synth", make_synth)
 
 
 def pg_available() -> bool:
@@ -55,32 +122,148 @@ def pg_schema_url(schema: str) -> str:
     return f"{TEST_PG_URL}?options=-csearch_path%3D{schema}"
 
 
+def _require_pg() -> None:
+    if not pg_available():
+        pytest.fail(f"PostgreSQL is not reachable at {TEST_PG_URL} (the service tests need it)")
+
+
+def _admin() -> Engine:
+    return create_engine(TEST_PG_URL, isolation_level="AUTOCOMMIT")
+
+
+def _new_pg_schema() -> tuple[str, str]:
+    """A new migrated schema: (name, url)."""
+    schema = f"fite_test_{secrets.token_hex(4)}"
+    admin = _admin()
+    try:
+        with admin.connect() as conn:
+            conn.execute(text(f"CREATE SCHEMA {schema}"))
+    finally:
+        admin.dispose()
+    url = pg_schema_url(schema)
+    upgrade(url)
+    return schema, url
+
+
+def _drop_pg_schema(schema: str) -> None:
+    admin = _admin()
+    try:
+        with admin.connect() as conn:
+            conn.execute(text(f"DROP SCHEMA IF EXISTS {schema} CASCADE"))
+    finally:
+        admin.dispose()
+
+
+_SQLITE_TEMPLATE: dict[str, Path] = {}
+
+
+def migrated_sqlite(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One SQLite file migrated once per test process (each test gets a copy of it)."""
+    if "path" not in _SQLITE_TEMPLATE:
+        path = tmp_path_factory.mktemp("migrated") / "fite.db"
+        upgrade(f"sqlite:///{path}")
+        _SQLITE_TEMPLATE["path"] = path
+    return _SQLITE_TEMPLATE["path"]
+
+
+def _copy_sqlite(tmp_path_factory: pytest.TempPathFactory, tmp_path: Path) -> str:
+    target = tmp_path / "fite.db"
+    shutil.copyfile(migrated_sqlite(tmp_path_factory), target)
+    return f"sqlite:///{target}"
+
+
+@dataclass
+class SharedSchema:
+    """A PostgreSQL schema migrated once per test process and emptied before each test that uses it:
+    every row deleted (children first), then the rows the migrations seed (the tenant ``local``) put
+    back, in milliseconds where a new schema and its migrations take a third of a second."""
+
+    schema: str
+    url: str
+    seed: dict[str, list[dict]]
+
+    @classmethod
+    def create(cls) -> SharedSchema:
+        schema, url = _new_pg_schema()
+        engine = create_engine(url)
+        try:
+            with engine.connect() as conn:
+                seed = {t.name: [dict(r) for r in conn.execute(t.select()).mappings()] for t in _tables()}
+        finally:
+            engine.dispose()
+        return cls(schema, url, {name: rows for name, rows in seed.items() if rows})
+
+    def reset(self) -> bool:
+        """Back to the freshly migrated state; False when that failed (a lock held past the timeout: a
+        connection an earlier test leaked), so that the caller starts a new schema instead."""
+        engine = create_engine(self.url)
+        try:
+            with engine.begin() as conn:
+                conn.execute(text("SET LOCAL lock_timeout = '10s'"))
+                for table in reversed(_tables()):
+                    conn.execute(table.delete())
+                for table in _tables():
+                    if table.name in self.seed:
+                        conn.execute(table.insert(), self.seed[table.name])
+            return True
+        except Exception:
+            return False
+        finally:
+            engine.dispose()
+
+
+def _tables() -> list:
+    from api.db.models import Base
+
+    return list(Base.metadata.sorted_tables)
+
+
+_SHARED_PG: dict[str, SharedSchema] = {}
+
+
+def shared_pg_url(config: pytest.Config) -> str:
+    """The url of this process's shared schema, emptied (dropped when the test run ends)."""
+    shared = _SHARED_PG.get("schema")
+    if shared is not None and shared.reset():
+        return shared.url
+    _require_pg()
+    if shared is not None:
+        _drop_pg_schema(shared.schema)
+    else:
+        config.add_cleanup(lambda: _drop_pg_schema(_SHARED_PG.pop("schema").schema))
+    _SHARED_PG["schema"] = shared = SharedSchema.create()
+    return shared.url
+
+
 def _fresh_db(kind: str, tmp_path: Path) -> Iterator[str]:
+    """A database of its own (a new SQLite file or a new PostgreSQL schema, both migrated), for the
+    live stacks and the tests that change the schema (marker ``fresh_db``)."""
     if kind == "sqlite":
         url = f"sqlite:///{tmp_path / 'fite.db'}"
         upgrade(url)
         yield url
         return
-    if not pg_available():
-        pytest.fail(f"PostgreSQL is not reachable at {TEST_PG_URL} (the service tests need it)")
-    schema = f"fite_test_{secrets.token_hex(4)}"
-    admin = create_engine(TEST_PG_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f"CREATE SCHEMA {schema}"))
-    url = pg_schema_url(schema)
+    _require_pg()
+    schema, url = _new_pg_schema()
     try:
-        upgrade(url)
         yield url
     finally:
-        with admin.connect() as conn:
-            conn.execute(text(f"DROP SCHEMA {schema} CASCADE"))
-        admin.dispose()
+        _drop_pg_schema(schema)
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture
 def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
-    """A migrated empty database: every test that uses it runs on SQLite and on PostgreSQL."""
-    yield from _fresh_db(request.param, tmp_path)
+    """A migrated empty database, SQLite unless the test asks for PostgreSQL (tests/conftest.py: the
+    marker ``postgresql`` runs a test on both, ``parametrize("db_url", [...], indirect=True)`` names
+    them). SQLite: a copy of a file migrated once per run; PostgreSQL: a schema migrated once per run
+    and emptied before each test, or a new schema for the tests marked ``fresh_db`` (migrations)."""
+    kind = getattr(request, "param", "sqlite")
+    if request.node.get_closest_marker("fresh_db") is not None or kind not in ("sqlite", "postgresql"):
+        yield from _fresh_db(kind, tmp_path)
+    elif kind == "sqlite":
+        yield _copy_sqlite(request.getfixturevalue("tmp_path_factory"), tmp_path)
+    else:
+        yield shared_pg_url(request.config)
 
 
 def flushed_redis(url: str) -> Iterator[str]:

@@ -123,6 +123,7 @@ def test_a_queued_job_shows_in_queue_depth_and_jobs_by_state(
     assert value(done, "fite_job_queue_wait_seconds_sum", kind="template") == pytest.approx(5.0, abs=2e-3)
 
 
+@pytest.mark.postgresql  # (the same SQL)
 def test_a_running_job_has_no_duration_yet(client: TestClient, services: Services) -> None:
     with services.db.transaction() as s:
         s.add(Job(tenant_id="local", kind="avatar", state="running", target_id="ava_x", started_at=utcnow()))
@@ -181,6 +182,7 @@ def test_two_api_processes_add_up(tmp_path: Path, db_url: str, redis_url: str) -
         proc.wait(timeout=20)
 
 
+@pytest.mark.postgresql  # the durations are computed in SQL, one expression per dialect
 def test_job_histograms_in_sql_match_the_reference(services: Services) -> None:
     """The database's aggregation (julianday on SQLite, extract(epoch) on PostgreSQL) against the
     Python reference, over jobs of every kind and state with random times (off the bucket bounds)."""

@@ -227,6 +227,7 @@ def test_events_of_a_finished_job_is_one_end_event(client: TestClient, services:
     assert name == "end" and data["id"] == job_id and data["state"] == "cancelled"
 
 
+@pytest.mark.postgresql  # a writer in another thread while the stream reads: isolation differs
 def test_events_follow_a_job_until_it_ends(
     client: TestClient, services: Services, monkeypatch: pytest.MonkeyPatch
 ) -> None:

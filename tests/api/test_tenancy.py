@@ -239,6 +239,7 @@ def test_idempotency_keys_are_per_tenant(tenants: Tenants) -> None:
         }
 
 
+@pytest.mark.postgresql  # the unique constraint per tenant, on both databases
 def test_derived_caches_are_per_tenant(tenants: Tenants) -> None:
     """A twin with the same cache key is the tenant's own row; only a row of the same tenant is shared."""
     from worker.inputs import store_artefact
@@ -331,6 +332,7 @@ def _insert(conn: Any, table: str, **values: Any) -> None:
 
 
 @BOTH_DATABASES
+@pytest.mark.fresh_db  # it downgrades and upgrades its database
 def test_migration_0002_moves_existing_rows_into_the_local_tenant(db_url: str) -> None:
     downgrade(db_url, "base")
     upgrade(db_url, "0001")

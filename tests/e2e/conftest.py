@@ -12,10 +12,10 @@ from tests.e2e.stack import ServiceStack
 from tests.service_fixtures import TEST_E2E_REDIS_URL, _fresh_db, flushed_redis, synth_root  # noqa: F401
 
 
-@pytest.fixture(params=["sqlite"])
+@pytest.fixture
 def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
-    """SQLite here (each e2e test is minutes long); tests run on PostgreSQL too with indirect params."""
-    yield from _fresh_db(request.param, tmp_path)
+    """A database of its own, SQLite unless the test names PostgreSQL (indirect params; tests/conftest.py)."""
+    yield from _fresh_db(getattr(request, "param", "sqlite"), tmp_path)
 
 
 @pytest.fixture

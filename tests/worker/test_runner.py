@@ -14,6 +14,9 @@ from worker import runner
 from worker.progress import JobReporter
 from worker.runner import InputMissingError, claim, run_job
 
+# the claim takes the job's row lock (SELECT ... FOR UPDATE on PostgreSQL, a write lock on SQLite)
+pytestmark = pytest.mark.postgresql
+
 
 @pytest.fixture
 def services(make_services):
