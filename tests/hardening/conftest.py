@@ -1,5 +1,6 @@
-"""Hardening tests: the shared service fixtures (a fresh database per test on SQLite and PostgreSQL,
-this suite's Redis db) and one live service for the whole session (tests/hardening/live.py)."""
+"""Hardening tests: the shared service fixtures (tests/service_fixtures.py: a migrated database per
+test, this suite's Redis db) and one live service for the whole session (tests/hardening/live.py),
+shared by the modules of the xdist group ``live.LIVE_GROUP`` (one worker builds it, once)."""
 
 from __future__ import annotations
 
@@ -8,12 +9,11 @@ from pathlib import Path
 
 import pytest
 
+from api.serve import embedded_redis
 from tests.hardening.live import Live, seed, seed_doomed, start_live, stop_workers
 from tests.service_fixtures import (  # noqa: F401
-    TEST_E2E_REDIS_URL,
     _fresh_db,
     db_url,
-    flushed_redis,
     make_services,
     redis_url,
     synth_root,
@@ -25,12 +25,18 @@ def trained_live(tmp_path_factory: pytest.TempPathFactory, synth_root: Path) -> 
     """The live service on PostgreSQL with resources of every kind (a trained baseline avatar and its
     animation included). Its training worker is stopped once they are made, so the training jobs
     created later stay queued; its animation worker runs under a one-second job time limit, so it
-    answers posing requests and sheds the animation jobs it is sent."""
+    answers posing requests and sheds the animation jobs it is sent. Its Redis is an embedded one of
+    its own (as `fite serve` runs it), so that no other test's flush reaches it while it lives."""
     tmp = tmp_path_factory.mktemp("live")
     dbs = _fresh_db("postgresql", tmp)
-    redis = flushed_redis(TEST_E2E_REDIS_URL)
-    db_url, redis_url = next(dbs), next(redis)  # noqa: F811
-    live = start_live(tmp / "data", db_url, redis_url, workers=("train", "animate"))
+    db_url = next(dbs)  # noqa: F811
+    redis_server, redis_url = embedded_redis(tmp / "redis")  # noqa: F811
+    try:
+        live = start_live(tmp / "data", db_url, redis_url, workers=("train", "animate"))
+    except BaseException:
+        redis_server.shutdown()
+        next(dbs, None)
+        raise
     try:
         seed(live, synth_root, trained=True)
         stop_workers(live)
@@ -40,5 +46,5 @@ def trained_live(tmp_path_factory: pytest.TempPathFactory, synth_root: Path) -> 
         yield live
     finally:
         live.stack.stop()
-        for gen in (dbs, redis):
-            next(gen, None)
+        redis_server.shutdown()
+        next(dbs, None)

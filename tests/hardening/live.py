@@ -12,10 +12,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
+import pytest
 
 from api.settings import Settings
 from tests.e2e.stack import ServiceStack
 
+# the modules that use the session's live service (conftest.trained_live) are one pytest-xdist group,
+# so that one worker starts and seeds it, once
+LIVE_GROUP = pytest.mark.xdist_group("trained_live")
 UPLOAD_LIMIT_MB = 2.0  # small, so the oversized uploads of the corpus stay cheap to send
 JSON_LIMIT_KB = 64.0
 

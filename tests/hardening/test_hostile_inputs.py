@@ -13,9 +13,17 @@ import httpx
 import pytest
 
 from tests.hardening.corpus import Case, build_corpus
-from tests.hardening.live import JSON_LIMIT_KB, UPLOAD_LIMIT_MB, Live, stop_workers, table_counts, tree_listing
+from tests.hardening.live import (
+    JSON_LIMIT_KB,
+    LIVE_GROUP,
+    UPLOAD_LIMIT_MB,
+    Live,
+    stop_workers,
+    table_counts,
+    tree_listing,
+)
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, LIVE_GROUP]
 
 PROBLEM = "application/problem+json"
 

@@ -23,9 +23,9 @@ import httpx
 import pytest
 
 from tests.e2e.stack import ROOT
-from tests.hardening.live import Live
+from tests.hardening.live import LIVE_GROUP, Live
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, LIVE_GROUP]
 
 OPENAPI = ROOT / "openapi" / "openapi.json"
 MAX_EXAMPLES = 25  # per operation and phase
