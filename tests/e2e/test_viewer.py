@@ -1,6 +1,7 @@
 """The web viewer (/viewer): its routes, its JavaScript readers (run by node) against the server's own
 encoders, and the page itself in headless Chromium (Debian's, driven by playwright, software WebGL)
-against a real service with a trained avatar (tiny presets): it selects the avatar, follows the job of
+against a real service with a trained avatar (the ``pop`` baseline, tiny preset: one training job,
+no template job, which tests/e2e/test_pipeline.py runs through the service): it selects the avatar, follows the job of
 an animation being computed, plays the dance (frames advance), shows the avatar (screenshot saved as a
 test artefact), and animates the dance again from its button; the console stays free of errors.
 
@@ -319,8 +320,8 @@ def test_viewer_plays_the_dance_of_a_trained_avatar(stack_factory, synth_root, d
     with FiteClient(stack.url, timeout=30) as c:
         c.http.headers["Authorization"] = f"Bearer {key}"
         subject, outfit = upload_outfit(c, synth_root)
-        c.wait(c.start_template(outfit["id"], preset="tiny")["id"], timeout_s=300)
-        job = c.wait(c.start_avatar(subject["id"], [outfit["id"]], preset="tiny")["id"], timeout_s=300)
+        job = c.start_avatar(subject["id"], [outfit["id"]], preset="tiny", baseline="pop")
+        job = c.wait(job["id"], timeout_s=300)
         avatar = c.avatar(job["target_id"])
         # no animation worker yet: the animation stays queued while the page follows its job
         first_job = c.start_animation(avatar["id"], "skirt")
