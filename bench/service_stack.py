@@ -20,7 +20,9 @@ import redis
 from api.serve import api_args, worker_args
 from tests.ports import free_port
 
-REDIS_DB = 12
+# 15: above the test suite's databases (9 and 10, plus 2 per xdist worker: 11 and 12 under `make test`),
+# so that a benchmark run beside the tests never flushes theirs; FITE_BENCH_REDIS_DB changes it
+REDIS_DB = int(os.environ.get("FITE_BENCH_REDIS_DB", "15"))
 REDIS_URL = f"redis://127.0.0.1:6379/{REDIS_DB}"
 SKINNING_RESOLUTION = 32
 READY_TIMEOUT_S = 120.0
