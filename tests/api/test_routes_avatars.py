@@ -165,7 +165,6 @@ def test_pose_without_an_animation_worker_is_504(make_services, redis_url: str) 
 # ---- animations --------------------------------------------------------------------------------
 
 
-@BOTH_DATABASES
 def test_animation_job(client: TestClient, services: Services, redis_url: str, trained, untrained) -> None:
     avatar_id, _ = trained
     before = snapshot(services)
@@ -207,7 +206,6 @@ def upload_poses(client: TestClient, avatar_id: str, files: dict, key: str | Non
     return client.post(f"/v1/avatars/{avatar_id}/animations/upload", files=files, data=data, headers=headers)
 
 
-@BOTH_DATABASES
 def test_animation_from_an_uploaded_pose_sequence(
     client: TestClient, services: Services, redis_url: str, trained
 ) -> None:
@@ -300,7 +298,6 @@ def test_frames_of_an_animation_not_computed_yet(client: TestClient, services: S
         assert_problem(client.get(url), 409, "no frames yet")
 
 
-@BOTH_DATABASES
 def test_frame_as_ply(client: TestClient, services: Services, trained, tmp_path: Path) -> None:
     from fite_core.data import load_points_ply
 

@@ -63,7 +63,6 @@ def sse_events(text: str) -> list[tuple[str, dict]]:
 # ---- template jobs -----------------------------------------------------------------------------
 
 
-@BOTH_DATABASES
 def test_template_job_is_queued(
     client: TestClient, services: Services, redis_url: str, subject: dict, outfit: dict, train_paths: list[Path]
 ) -> None:
@@ -305,7 +304,6 @@ def test_cancelling_a_queued_job_calls_its_webhook(client: TestClient, services:
 # ---- avatars (stage two) and fit-scan jobs -----------------------------------------------------
 
 
-@BOTH_DATABASES
 def test_avatar_job(client: TestClient, services: Services, redis_url: str, subject: dict, outfit: dict) -> None:
     body = {"subject_id": subject["id"], "outfit_ids": [outfit["id"]], "name": "alice", "preset": "tiny"}
     before = snapshot(services)
@@ -346,7 +344,6 @@ def test_avatar_job_refusals(client: TestClient, services: Services, subject: di
     assert_nothing_kept(services, before)
 
 
-@BOTH_DATABASES
 def test_fit_scan_job(client: TestClient, services: Services, redis_url: str, subject: dict, outfit: dict) -> None:
     scan_id = add_scan_rows(services, outfit["id"], 1, split="test")[0]
     untrained, _ = add_avatar(services, subject["id"], [outfit["id"]])

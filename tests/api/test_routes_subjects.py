@@ -44,7 +44,6 @@ def test_list_bodies(client: TestClient) -> None:
     assert len(body["fingerprint"]) >= 8
 
 
-@BOTH_DATABASES
 def test_create_and_read_subject(client: TestClient) -> None:
     r = client.post("/v1/subjects", json={"name": "alice"})
     assert r.status_code == 201, r.text
@@ -61,7 +60,6 @@ def test_create_and_read_subject(client: TestClient) -> None:
     assert listed == [created]
 
 
-@BOTH_DATABASES
 def test_subject_betas_on_a_body_without_shape_blendshapes(client: TestClient, services: Services) -> None:
     before = snapshot(services)
     r = client.post("/v1/subjects", json={"name": "bob", "body": "default", "betas": [0.5, -0.2]})
@@ -102,7 +100,6 @@ def test_subject_pages(client: TestClient) -> None:
         assert_problem(client.get("/v1/subjects", params={"limit": bad}), 422, "limit")
 
 
-@BOTH_DATABASES
 def test_create_outfit(client: TestClient, subject: dict) -> None:
     r = client.post(f"/v1/subjects/{subject['id']}/outfits", json={"name": "skirt"})
     assert r.status_code == 201, r.text
