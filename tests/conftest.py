@@ -35,8 +35,14 @@ def _names_db_url(metafunc: pytest.Metafunc) -> bool:
     return False
 
 
+def _has_own_params(metafunc: pytest.Metafunc) -> bool:
+    """A ``db_url`` fixture of a conftest with ``params=`` of its own (pytest parametrizes those)."""
+    defs = getattr(metafunc, "_arg2fixturedefs", {}).get("db_url", ())
+    return bool(defs) and defs[-1].params is not None
+
+
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
-    if "db_url" not in metafunc.fixturenames or _names_db_url(metafunc):
+    if "db_url" not in metafunc.fixturenames or _names_db_url(metafunc) or _has_own_params(metafunc):
         return
     both = metafunc.definition.get_closest_marker("postgresql") is not None
     metafunc.parametrize("db_url", DATABASES if both else DATABASES[:1], indirect=True)
