@@ -95,12 +95,14 @@ def test_tiny_presets_end_to_end_with_a_kill_and_resume_in_each_stage(data, tmp_
         train_template(scans, body, field, cfg, kill_at("template.train", 12, threads_during), checkpoint_path=ckpt)
     assert checkpoint_step(ckpt) == 10
     assert set(threads_during) == {1} and torch.get_num_threads() == threads_before  # restored, even on a kill
-    t0 = time.perf_counter()
+    # "fast" in CPU seconds of this process, which a loaded machine (other tests beside it under
+    # pytest-xdist, other users) does not stretch the way it stretches the wall clock
+    t0 = time.process_time()
     one = train_template(scans, body, field, cfg, checkpoint_path=ckpt, resume_from=ckpt)
-    stage_one_s = time.perf_counter() - t0
+    stage_one_s = time.process_time() - t0
     assert one.train.steps_done == cfg.train.steps == checkpoint_step(ckpt)
     assert len(one.train.history) == cfg.train.steps
-    assert stage_one_s < 60, f"tiny stage one took {stage_one_s:.0f} s"
+    assert stage_one_s < 60, f"tiny stage one took {stage_one_s:.0f} CPU s"
     template = one.template
     mesh = trimesh.Trimesh(template.vertices, template.faces)
     assert mesh.is_watertight and len(mesh.split(only_watertight=False)) == 1
@@ -114,11 +116,11 @@ def test_tiny_presets_end_to_end_with_a_kill_and_resume_in_each_stage(data, tmp_
     with pytest.raises(Killed):
         train_avatar(outfits, [template], acfg, body, kill_at("avatar.train", 12), checkpoint_path=ackpt)
     assert checkpoint_step(ackpt) == 10
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     two = train_avatar(outfits, [template], acfg, body, checkpoint_path=ackpt, resume_from=ackpt)
-    stage_two_s = time.perf_counter() - t0
+    stage_two_s = time.process_time() - t0
     assert two.train.steps_done == acfg.steps == checkpoint_step(ackpt)
-    assert stage_two_s < 60, f"tiny stage two took {stage_two_s:.0f} s"
+    assert stage_two_s < 60, f"tiny stage two took {stage_two_s:.0f} CPU s"
     assert np.isfinite(two.train.final_loss)
     frames = animate(two.avatar, "skirt", scans.poses[:2], np.zeros((2, 3)))
     assert frames.points.shape == (2, cfg.extraction.num_points, 3) and np.isfinite(frames.points).all()
