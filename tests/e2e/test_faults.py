@@ -13,9 +13,9 @@ import redis
 from sqlalchemy import create_engine, text
 
 from api.client import FiteClient
+from testkit.ports import free_port
 from tests.e2e.conftest import upload_outfit
 from tests.e2e.test_failures import LEASE_S, REAP_INTERVAL_S, running_again, training, wait_for
-from tests.ports import free_port
 
 pytestmark = pytest.mark.slow
 

@@ -9,8 +9,9 @@ pop +24% (5.39 vs 6.66 with its body-surface features; +33% with per-point featu
 when trained beside them for 3x the steps (the same number of tight scans seen); beside two copies of
 itself under other names pop's tight is +8% (5.83): that much is each outfit's codes getting a third of
 the updates, the rest is the outfits' difference. pop's outfits share identical points and position
-maps, so only their learned codes tell them apart, which a tiny budget has not yet done. The pop bound below (35%) is the measured figure's, not the 10% goal: it catches
-the round-robin leak (+208%), not the rest.
+maps, so only their learned codes tell them apart, which a tiny budget has not yet done. The pop
+bound below (35%) is the measured figure's, not the 10% goal: it catches the round-robin leak
+(+208%), not the rest.
 """
 
 from __future__ import annotations
