@@ -279,7 +279,7 @@ def redis_url() -> Iterator[str]:
     yield from flushed_redis(TEST_REDIS_URL)
 
 
-def test_settings(data_dir: Path, db_url: str, redis_url: str | None, **overrides: object) -> Settings:
+def service_settings(data_dir: Path, db_url: str, redis_url: str | None, **overrides: object) -> Settings:
     overrides.setdefault("auth_mode", "open")
     overrides.setdefault("trusted_hosts", ["testserver", "localhost", "127.0.0.1"])  # TestClient's host, loopback
     return Settings(data_dir=data_dir, database_url=db_url, redis_url=redis_url, **overrides)
@@ -305,7 +305,7 @@ def make_services(tmp_path: Path, db_url: str, redis_url: str) -> Iterator:
     made: list[Services] = []
 
     def make(**overrides: object) -> Services:
-        settings = test_settings(tmp_path / "data", db_url, overrides.pop("redis_url", redis_url), **overrides)
+        settings = service_settings(tmp_path / "data", db_url, overrides.pop("redis_url", redis_url), **overrides)
         services = Services.from_settings(settings)
         made.append(services)
         return services

@@ -20,6 +20,8 @@ from worker import runner
 from worker.progress import JobReporter
 from worker.runner import claim, run_job
 
+pytestmark = pytest.mark.postgresql  # conditional updates and a Redis lock: on both databases
+
 LEASE_S = 3.0
 GRACE_S = 5.0
 
