@@ -70,6 +70,11 @@ def install() -> None:
     socket.getaddrinfo = guarded
 
 
+ROOT = SITE_DIR.parents[1]
+
+
 def subprocess_pythonpath(*paths: str | Path) -> str:
-    """A ``PYTHONPATH`` whose first entry installs the guard in the subprocess, then ``paths``."""
-    return ":".join([str(SITE_DIR), *(str(p) for p in paths)])
+    """A ``PYTHONPATH`` whose first entry installs the guard in the subprocess, then the repository
+    root (where the guard lives), then ``paths``."""
+    entries = [str(SITE_DIR), str(ROOT), *(str(p) for p in paths)]
+    return ":".join(dict.fromkeys(entries))
