@@ -8,13 +8,15 @@ The skeleton is given directly in canonical space (the canonical pose is its res
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from fite_core.body.joints import JOINT_INDEX, SMPL_PARENTS
 from fite_core.body.lbs import kinematic_chain, pose_to_rotations
 
-CANONICAL_JOINTS = torch.tensor(
+# Rough SMPL-like rest joint positions (metres, Y up, left at +X).
+REST_JOINTS = np.array(
     [
         [0.0, 0.0, 0.0],  # pelvis
         [0.08, -0.08, 0.0],  # left_hip
@@ -42,6 +44,7 @@ CANONICAL_JOINTS = torch.tensor(
         [-0.78, 0.42, 0.0],
     ]
 )
+CANONICAL_JOINTS = torch.tensor(REST_JOINTS, dtype=torch.float32)
 NUM_JOINTS = 24
 TEMPERATURE = 0.01  # m²
 _CHILD = {0: 3, 1: 4, 2: 5, 3: 6, 4: 7, 5: 8, 6: 9, 7: 10, 8: 11, 9: 12, 12: 15, 13: 16, 14: 17, 16: 18, 17: 19}

@@ -5,36 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from fite_core.body.joints import SMPL_PARENTS
-
-# Rough SMPL-like rest joint positions (metres, Y up, left at +X).
-REST_JOINTS = np.array(
-    [
-        [0.0, 0.0, 0.0],  # pelvis
-        [0.08, -0.08, 0.0],  # left_hip
-        [-0.08, -0.08, 0.0],
-        [0.0, 0.1, 0.0],  # spine1
-        [0.1, -0.45, 0.0],  # left_knee
-        [-0.1, -0.45, 0.0],
-        [0.0, 0.22, 0.0],  # spine2
-        [0.1, -0.85, 0.0],  # left_ankle
-        [-0.1, -0.85, 0.0],
-        [0.0, 0.28, 0.0],  # spine3
-        [0.1, -0.9, 0.12],  # left_foot
-        [-0.1, -0.9, 0.12],
-        [0.0, 0.5, 0.0],  # neck
-        [0.08, 0.42, 0.0],  # left_collar
-        [-0.08, 0.42, 0.0],
-        [0.0, 0.6, 0.0],  # head
-        [0.18, 0.42, 0.0],  # left_shoulder
-        [-0.18, 0.42, 0.0],
-        [0.45, 0.42, 0.0],  # left_elbow
-        [-0.45, 0.42, 0.0],
-        [0.7, 0.42, 0.0],  # left_wrist
-        [-0.7, 0.42, 0.0],
-        [0.78, 0.42, 0.0],  # left_hand
-        [-0.78, 0.42, 0.0],
-    ]
-)
+from testkit.analytic_body import REST_JOINTS
 
 
 def make_smpl_arrays(num_verts_per_joint: int = 8, num_betas: int = 4, seed: int = 0) -> dict[str, np.ndarray]:
