@@ -170,6 +170,7 @@ def _reap_running(
         }
         if _update(services, as_read, values):
             log.warning("reaper: job %s (%s) failed: %s, attempt %d of %d", job_id, kind, why, attempts, MAX_ATTEMPTS)
+            services.webhooks.submit(job_id)  # its terminal state, as a worker's end would send it
             return [Reaped(job_id, kind.value, "abandoned", why)]
         return []
     values = {

@@ -96,7 +96,10 @@ def test_the_reaps_are_counted_in_the_metrics(services):
 
 def test_a_job_whose_worker_died_the_last_allowed_time_fails_saying_so(services):
     job_id = silent_job(services, attempts=MAX_ATTEMPTS)
+    sent: list[str] = []
+    services.__dict__["webhooks"] = type("Sender", (), {"submit": lambda self, j: sent.append(j) or True})()
     assert [r.reason for r in scan(services)] == ["abandoned"]
+    assert sent == [job_id]  # its webhook (when it has one) goes out as for any terminal state
     row = read(services, job_id)
     assert row.state == "failed" and row.finished_at is not None
     assert row.error_what == "the job was abandoned" and f"died {MAX_ATTEMPTS} times" in row.error_why
