@@ -9,9 +9,12 @@ Two sources:
   also gives each request an id (the ``X-Request-ID`` header when the client sent a sane one, else
   a random one), returned in ``X-Request-ID`` and carried by the request's log lines.
 - **Service state**, read when scraped, so that every API process answers the same whatever
-  worker or machine did the work: ``fite_queue_depth{queue}`` (Redis ``LLEN`` of each Celery
-  queue: tasks waiting, not those a worker holds), ``fite_jobs{kind,state}`` (job rows by state,
-  zeros included), ``fite_job_duration_seconds{kind,state}`` (start to finish of terminal jobs) and
+  worker or machine did the work (the figures from the job rows at most once per
+  ``FITE_METRICS_CACHE_S``, 15 s, per process: :class:`FiguresCache`; a flood of scrapes, which
+  need no key, costs one read of every tenant's rows per interval): ``fite_queue_depth{queue}``
+  (Redis ``LLEN`` of each Celery queue: tasks waiting, not those a worker holds),
+  ``fite_jobs{kind,state}`` (job rows by state, zeros included),
+  ``fite_job_duration_seconds{kind,state}`` (start to finish of terminal jobs) and
   ``fite_job_queue_wait_seconds{kind}`` (creation to start), both histograms built from the job
   rows, ``fite_dependency_up{dependency}`` (0 when the broker or database could not be read), and the job
   reaper's figures, counted in Redis by whichever process reaped (api/reaper.py):
@@ -31,11 +34,13 @@ of one API instance.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import re
 import secrets
+import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -238,11 +243,58 @@ def _histogram(name: str, doc: str, labels: list[str], series: Histograms) -> Me
     return family
 
 
-class ServiceCollector(Collector):
-    """Queue depths from Redis and job figures from the database, read at each scrape."""
+def clock() -> float:
+    """Monotonic seconds: the age of the cached job figures (tests replace it)."""
+    return time.monotonic()
 
-    def __init__(self, services: Services) -> None:
+
+@dataclass(frozen=True)
+class JobFigures:
+    """What the job rows say: jobs by (kind, state), and the two histograms."""
+
+    counts: dict[tuple[str, str], int]
+    durations: Histograms
+    waits: Histograms
+
+
+def read_job_figures(services: Services) -> JobFigures:
+    """The job figures from the database: three grouped queries over every tenant's job rows."""
+    with services.db.session() as s:
+        counts = s.execute(select(Job.kind, Job.state, func.count()).group_by(Job.kind, Job.state)).all()
+        durations, waits = job_histograms(s)
+    return JobFigures({(kind, state): int(n) for kind, state, n in counts}, durations, waits)
+
+
+class FiguresCache:
+    """The last :class:`JobFigures` of this process, read again once they are ``ttl_s`` old.
+
+    A scrape that finds them older reads them while holding the cache's lock, so concurrent scrapes
+    wait for that one read instead of each running the queries (a flood of scrapes costs one read per
+    ``ttl_s``). A failed read is not kept (the next scrape tries again). ``ttl_s`` 0: read every time.
+    """
+
+    def __init__(self, ttl_s: float) -> None:
+        self.ttl_s = ttl_s
+        self._lock = threading.Lock()
+        self._value: JobFigures | None = None
+        self._expires = -math.inf
+
+    def get(self, read: Callable[[], JobFigures]) -> JobFigures:
+        with self._lock:
+            if self._value is not None and clock() < self._expires:
+                return self._value
+            value = read()
+            self._value, self._expires = value, clock() + self.ttl_s
+            return value
+
+
+class ServiceCollector(Collector):
+    """Queue depths from Redis, read at each scrape, and job figures from the database, read at most
+    once per ``FITE_METRICS_CACHE_S`` (``figures``; none given: at each scrape)."""
+
+    def __init__(self, services: Services, figures: FiguresCache | None = None) -> None:
         self.services = services
+        self.figures = figures if figures is not None else FiguresCache(0.0)
 
     def collect(self) -> Iterable[Metric]:
         up = GaugeMetricFamily(
@@ -289,17 +341,15 @@ class ServiceCollector(Collector):
 
     def _jobs(self, up: GaugeMetricFamily) -> Iterator[Metric]:
         try:
-            with self.services.db.session() as s:
-                counts = s.execute(select(Job.kind, Job.state, func.count()).group_by(Job.kind, Job.state)).all()
-                durations, waits = job_histograms(s)
+            figures = self.figures.get(lambda: read_job_figures(self.services))
         except Exception as err:  # the database is down or unreachable
             log.warning("metrics: job rows unreadable: %s", err)
             up.add_metric(["database"], 0)
             return
         up.add_metric(["database"], 1)
         by_state: dict[tuple[str, str], int] = {(k.value, st.value): 0 for k in JobKind for st in JobState}
-        for kind, state, n in counts:
-            by_state[(kind, state)] = by_state.get((kind, state), 0) + int(n)
+        for (kind, state), n in figures.counts.items():
+            by_state[(kind, state)] = by_state.get((kind, state), 0) + n
         gauge = GaugeMetricFamily("fite_jobs", "Jobs by kind and state (job rows).", labels=["kind", "state"])
         for (kind, state), n in sorted(by_state.items()):
             gauge.add_metric([kind, state], n)
@@ -308,15 +358,16 @@ class ServiceCollector(Collector):
             "fite_job_duration_seconds",
             "Run time (start to finish) of terminal jobs, by kind and final state.",
             ["kind", "state"],
-            durations,
+            figures.durations,
         )
         yield _histogram(
-            "fite_job_queue_wait_seconds", "Time from a job's creation to its start, by kind.", ["kind"], waits
+            "fite_job_queue_wait_seconds", "Time from a job's creation to its start, by kind.", ["kind"], figures.waits
         )
 
 
-def render(services: Services) -> tuple[bytes, str]:
-    """The exposition of one scrape: request histograms (of every API process) and the service state."""
+def render(services: Services, figures: FiguresCache | None = None) -> tuple[bytes, str]:
+    """The exposition of one scrape: request histograms (of every API process) and the service state
+    (the job figures from ``figures``, this process's cache, when given)."""
     registry = CollectorRegistry(auto_describe=False)
     if _mp_dir is not None:
         from prometheus_client import multiprocess
@@ -324,7 +375,7 @@ def render(services: Services) -> tuple[bytes, str]:
         multiprocess.MultiProcessCollector(registry, path=str(_mp_dir))
     else:
         registry.register(REQUEST_SECONDS)
-    registry.register(ServiceCollector(services))
+    registry.register(ServiceCollector(services, figures))
     return generate_latest(registry), CONTENT_TYPE_PLAIN_0_0_4
 
 

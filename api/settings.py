@@ -68,6 +68,14 @@ class Settings(BaseSettings):
             (no keys, every request acts as the tenant ``local``: for local use only; ``fite serve``'s default).
         tenant_max_training_jobs: default limit of a tenant's concurrently running train-queue jobs (a
             tenant's own limit overrides it); jobs over the limit wait ``queued``.
+        tenant_max_streams: most job event streams (``GET /v1/jobs/{id}/events``) one tenant holds open at
+            once, counted in Redis across the API processes (api/streams.py); one more answers 429.
+        stream_max_s: longest life of one event stream; then it ends with a ``closed`` event and the
+            client reconnects.
+        stream_recheck_s: an open event stream checks its caller's API key again (and renews its place)
+            every this many seconds; a revoked key ends it with a ``closed`` event.
+        metrics_cache_s: ``/metrics`` reads the job rows' figures (jobs by state, durations, queue waits)
+            at most once per this many seconds per process; 0 reads them at every scrape.
         store: where artefacts live: ``local`` (``data_dir/artefacts``) or ``s3`` (an S3-compatible bucket
             shared by several machines; credentials from the usual AWS_* variables).
         s3_bucket: the bucket (required with ``store=s3``).
@@ -121,6 +129,10 @@ class Settings(BaseSettings):
     page_size_max: int = Field(default=200, ge=1)
     auth_mode: Literal["keys", "open"] = "keys"
     tenant_max_training_jobs: int = Field(default=2, ge=1)
+    tenant_max_streams: int = Field(default=8, ge=1)
+    stream_max_s: float = Field(default=3600.0, gt=0)
+    stream_recheck_s: float = Field(default=5.0, gt=0)
+    metrics_cache_s: float = Field(default=15.0, ge=0)
     store: Literal["local", "s3"] = "local"
     s3_bucket: str | None = Field(default=None, min_length=3, max_length=63)
     s3_prefix: str = ""

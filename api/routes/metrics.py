@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 
 from api import metrics
 from api.deps import ServicesDep
@@ -22,8 +22,11 @@ router = APIRouter(tags=["health"])
         }
     },
 )
-def get_metrics(services: ServicesDep) -> Response:
+def get_metrics(services: ServicesDep, request: Request) -> Response:
     """The service's metrics in the Prometheus text format (request latency of every API process,
-    queue depths from Redis, job figures from the database)."""
-    body, content_type = metrics.render(services)
+    queue depths from Redis, job figures from the database, read at most once per FITE_METRICS_CACHE_S)."""
+    figures = getattr(request.app.state, "metrics_figures", None)
+    if figures is None:  # one cache per app (per process)
+        figures = request.app.state.metrics_figures = metrics.FiguresCache(services.settings.metrics_cache_s)
+    body, content_type = metrics.render(services, figures)
     return Response(body, media_type=content_type)

@@ -1,6 +1,7 @@
 """``GET /metrics``: the Prometheus exposition parses, request latency counts by route template (not
 raw path), a queued job shows in the queue depth and in jobs by state, finished jobs in the
-duration histogram, a broker outage is reported not raised, and two uvicorn processes add up."""
+duration histogram, a broker outage is reported not raised, two uvicorn processes add up, and the
+job figures are read once per ``FITE_METRICS_CACHE_S`` however many scrapes come."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import logging
 import os
 import subprocess
 import sys
+import threading
 from datetime import timedelta
 from pathlib import Path
 
@@ -15,7 +17,9 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
+from sqlalchemy import event
 
+from api import metrics
 from api.db.models import Job, utcnow
 from api.queue import ANIMATE_QUEUE, TRAIN_QUEUE
 from api.serve import api_args, wait_until_ok
@@ -29,6 +33,13 @@ from tests.api.test_routes_support import (  # noqa: F401
 )
 
 Samples = dict[tuple[str, frozenset], float]
+
+
+@pytest.fixture
+def services(make_services):
+    """The job figures read at every scrape (FITE_METRICS_CACHE_S=0): these tests change rows between
+    scrapes. The cache has its own tests (the end of this file)."""
+    return make_services(auth_mode="keys", metrics_cache_s=0)
 
 
 def parse(text: str) -> Samples:
@@ -223,3 +234,97 @@ def test_fite_serve_empties_the_multiprocess_folder(tmp_path: Path) -> None:
     (folder / "histogram_123.db").write_bytes(b"an earlier run's counts")
     assert metrics_dir(folder) == folder and not any(folder.iterdir())
     assert metrics_dir(tmp_path / "new" / "metrics").is_dir()
+
+
+# ---- the job figures' cache --------------------------------------------------------------------
+
+
+class StatementCounter:
+    """Counts the SQL statements an engine runs (a SQLAlchemy ``before_cursor_execute`` listener)."""
+
+    def __init__(self, engine) -> None:
+        self.engine, self.n = engine, 0
+        event.listen(engine, "before_cursor_execute", self._count)
+
+    def _count(self, *args) -> None:
+        self.n += 1
+
+    def take(self) -> int:
+        n, self.n = self.n, 0
+        return n
+
+    def close(self) -> None:
+        event.remove(self.engine, "before_cursor_execute", self._count)
+
+
+def test_job_figures_are_read_once_per_interval(make_services, monkeypatch: pytest.MonkeyPatch) -> None:
+    """FITE_METRICS_CACHE_S=15 on an injected clock: a flood of scrapes runs the job queries once; a
+    new job shows only once the figures are 15 s old, then at the next scrape."""
+    now = [1000.0]
+    monkeypatch.setattr(metrics, "clock", lambda: now[0])
+    services = make_services(auth_mode="keys", metrics_cache_s=15)
+    counter = StatementCounter(services.db.engine)
+    try:
+        with client_for(services) as c:
+            counter.take()  # the key made for the client
+            first = scrape(c)
+            per_read = counter.take()
+            assert per_read == 3, "jobs by state and the two histograms: one grouped query each"
+            assert value(first, "fite_jobs", kind="template", state="queued") == 0
+            with services.db.transaction() as s:
+                s.add(Job(tenant_id="local", kind="template", state="queued", target_id="out_x"))
+            counter.take()
+            now[0] += 14.9
+            for _ in range(20):
+                got = scrape(c)
+                assert value(got, "fite_jobs", kind="template", state="queued") == 0, "read before 15 s"
+                assert value(got, "fite_dependency_up", dependency="database") == 1
+            assert counter.take() == 0, "20 scrapes within the interval ran queries"
+            now[0] += 0.2  # 15.1 s after the read
+            assert value(scrape(c), "fite_jobs", kind="template", state="queued") == 1
+            assert counter.take() == per_read
+            for _ in range(5):
+                assert value(scrape(c), "fite_jobs", kind="template", state="queued") == 1
+            assert counter.take() == 0
+    finally:
+        counter.close()
+
+
+def test_the_cache_reads_once_for_concurrent_scrapes_and_keeps_no_failure(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A scrape that comes while another reads the figures waits for that read and gets its figures
+    (it does not run the queries again); a failed read is not kept."""
+    monkeypatch.setattr(metrics, "clock", lambda: 50.0)
+    cache = metrics.FiguresCache(15.0)
+    figures = metrics.JobFigures({("template", "queued"): 1}, {}, {})
+    reads: list[str] = []
+    entered, release = threading.Event(), threading.Event()
+    second: list[metrics.JobFigures] = []
+
+    def slow_read() -> metrics.JobFigures:
+        reads.append("slow")
+        entered.set()
+        assert release.wait(10)
+        return figures
+
+    def other_scrape() -> None:
+        second.append(cache.get(lambda: reads.append("other") or figures))
+
+    first = threading.Thread(target=lambda: cache.get(slow_read))
+    first.start()
+    assert entered.wait(10)
+    waiter = threading.Thread(target=other_scrape)
+    waiter.start()
+    waiter.join(0.3)
+    assert waiter.is_alive() and reads == ["slow"], "a second scrape read while the first was reading"
+    release.set()
+    first.join(10)
+    waiter.join(10)
+    assert reads == ["slow"] and second == [figures]
+
+    def broken() -> metrics.JobFigures:
+        raise RuntimeError("database down")
+
+    cold = metrics.FiguresCache(15.0)
+    with pytest.raises(RuntimeError):
+        cold.get(broken)
+    assert cold.get(lambda: figures) is figures, "the failure was kept"
