@@ -15,6 +15,7 @@ from api.errors import ApiError
 from api.queue import make_celery
 from api.settings import Settings
 from api.storage import ArtefactStore, open_store
+from api.streams import StreamPlaces
 from api.webhooks import WebhookSender, mark_dropped, notify_job
 
 log = logging.getLogger(__name__)
@@ -85,6 +86,12 @@ class Services:
             self.settings.webhook_queue_size,
             on_drop=lambda job_id: mark_dropped(self, job_id),
         )
+
+    @cached_property
+    def streams(self) -> StreamPlaces:
+        """The per-tenant places of job event streams (counted in Redis across the API processes: api/streams.py)."""
+        client = (lambda: self._redis) if self.settings.redis_url else None
+        return StreamPlaces(client, self.settings.tenant_max_streams, self.settings.stream_recheck_s)
 
     def send(self, task: str, args: list[Any], queue: str, task_id: str | None = None) -> None:
         self.celery.send_task(task, args=args, queue=queue, task_id=task_id)

@@ -4,22 +4,28 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
+import time
 from collections.abc import AsyncIterator
+from typing import Any
 
+import anyio
 from fastapi import Request
 from fastapi.responses import StreamingResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
+from starlette.types import Receive, Scope, Send
 
 from api.db.models import Job, JobKind, JobState, Tenant
-from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
-from api.errors import not_found
+from api.deps import ServicesDep, SessionDep, TenantDep, current_tenant, tenant_router
+from api.errors import ApiError, not_found
 from api.jobs import cancel_job, job_out
 from api.pagination import LimitQuery, OffsetQuery, paginate
-from api.schemas.common import Page, problems
+from api.schemas.common import PROBLEM_SCHEMA, Page, Problem, problems
 from api.schemas.jobs import JobOut
 from api.services import Services
+from api.streams import StreamPlace, StreamPlaces, StreamsFull
 
 router = tenant_router(prefix="/v1/jobs", tags=["jobs"])
 
@@ -88,46 +94,124 @@ def _snapshot(services: Services, tenant_id: str, job_id: str) -> dict | None:
         return None if job is None else job_out(job).model_dump(mode="json")
 
 
-async def _events(services: Services, tenant_id: str, job_id: str, request: Request) -> AsyncIterator[str]:
+def _closed(reason: str, detail: str) -> str:
+    return f"event: closed\ndata: {json.dumps({'reason': reason, 'detail': detail})}\n\n"
+
+
+async def _events(
+    services: Services, tenant_id: str, job_id: str, request: Request, place: StreamPlace
+) -> AsyncIterator[str]:
+    settings = services.settings
+    start = checked = sent = time.monotonic()
     last = None
-    idle = 0.0
     yield "retry: 2000\n\n"
     while True:
+        now = time.monotonic()
+        if now - start >= settings.stream_max_s:
+            yield _closed(
+                "max_duration",
+                f"the stream reached its longest life of {settings.stream_max_s:g} s (FITE_STREAM_MAX_S); reconnect",
+            )
+            return
+        if now - checked >= settings.stream_recheck_s:  # the request's own key check, again
+            checked = now
+            try:
+                await current_tenant(request, services, None)
+            except ApiError as err:
+                yield _closed("unauthorized", err.detail)
+                return
+            await run_in_threadpool(services.streams.renew, place)
         snap = await run_in_threadpool(_snapshot, services, tenant_id, job_id)
         if snap is None:
             yield "event: gone\ndata: {}\n\n"
             return
         key = json.dumps({k: snap[k] for k in ("state", "progress", "error", "resumed_from_step")}, sort_keys=True)
         if key != last:
-            last, idle = key, 0.0
+            last, sent = key, time.monotonic()
             yield f"event: {'progress' if snap['state'] in ('queued', 'running') else 'end'}\n"
             yield f"id: {snap['updated_at'] or snap['created_at']}\ndata: {json.dumps(snap)}\n\n"
         if JobState(snap["state"]).is_terminal():
             return
         if await request.is_disconnected():
             return
-        await asyncio.sleep(EVENT_POLL_S)
-        idle += EVENT_POLL_S
-        if idle >= EVENT_KEEPALIVE_S:
-            idle = 0.0
+        await asyncio.sleep(max(0.0, min(EVENT_POLL_S, start + settings.stream_max_s - time.monotonic())))
+        if time.monotonic() - sent >= EVENT_KEEPALIVE_S:
+            sent = time.monotonic()
             yield ": keep-alive\n\n"
+
+
+class _EventStream(StreamingResponse):
+    """A stream that gives its place back when the response ends, however it ends: the body finished,
+    the client went away, or the body never started."""
+
+    def __init__(self, body: AsyncIterator[str], places: StreamPlaces, place: StreamPlace, **kwargs: Any) -> None:
+        super().__init__(body, **kwargs)
+        self._places, self._place = places, place
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        try:
+            await super().__call__(scope, receive, send)
+        finally:
+            with anyio.CancelScope(shield=True):
+                await run_in_threadpool(self._places.give_back, self._place)
+
+
+def streams_full(full: StreamsFull, recheck_s: float) -> ApiError:
+    retry = max(1, math.ceil(recheck_s))
+    where = "across the API processes" if full.shared else "in this API process (Redis is unreachable)"
+    return ApiError(
+        429,
+        f"this tenant has {full.open} job event streams open {where}; the most it may hold at once is {full.limit}",
+        f"at most {full.limit} open event streams per tenant (FITE_TENANT_MAX_STREAMS): close one, or retry after "
+        f"{retry} s",
+        extra={"open_streams": full.open, "max_streams": full.limit},
+        headers={"Retry-After": str(retry)},
+    )
+
+
+_TOO_MANY = {
+    "model": Problem,
+    "description": "Too many requests: the tenant holds FITE_TENANT_MAX_STREAMS event streams open already "
+    "(`open_streams`, `max_streams`), or the client's rate is over FITE_RATE_LIMIT_PER_MIN",
+    "content": {"application/problem+json": {"schema": PROBLEM_SCHEMA}},
+    "headers": {"Retry-After": {"description": "seconds to wait before trying again", "schema": {"type": "integer"}}},
+}
 
 
 @router.get(
     "/{job_id}/events",
     operation_id="jobEvents",
     responses={
-        200: {"content": {"text/event-stream": {}}, "description": "events 'progress' (the job) until one 'end'"},
+        200: {
+            "content": {"text/event-stream": {}},
+            "description": "events 'progress' (the job) until one 'end'; or a 'closed' event (reason "
+            "'max_duration' or 'unauthorized') that ends the stream early",
+        },
         **problems(404),
+        429: _TOO_MANY,
     },
 )
 def job_events(
     job_id: str, services: ServicesDep, session: SessionDep, tenant: TenantDep, request: Request
 ) -> StreamingResponse:
     """Server-sent events: one ``progress`` event (data: the job as JSON) per change, and an ``end``
-    event on the terminal state, after which the stream closes."""
+    event on the terminal state, after which the stream closes.
+
+    A tenant holds at most ``FITE_TENANT_MAX_STREAMS`` streams open at once (across the API processes;
+    one more answers 429 with ``Retry-After``). A stream lives at most ``FITE_STREAM_MAX_S`` and checks
+    its API key again every ``FITE_STREAM_RECHECK_S``: it then ends with a ``closed`` event (data:
+    ``reason`` ``max_duration``, reconnect to go on, or ``unauthorized``, the key was revoked, and
+    ``detail``)."""
     require_job(session, tenant, job_id)
+    try:
+        place = services.streams.take(tenant.id)
+    except StreamsFull as full:
+        raise streams_full(full, services.settings.stream_recheck_s) from None
     headers = {"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
-    return StreamingResponse(
-        _events(services, tenant.id, job_id, request), media_type="text/event-stream", headers=headers
+    return _EventStream(
+        _events(services, tenant.id, job_id, request, place),
+        services.streams,
+        place,
+        media_type="text/event-stream",
+        headers=headers,
     )
