@@ -26,7 +26,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     import redis
@@ -95,9 +95,10 @@ class StreamPlaces:
         self._local: dict[str, set[str]] = {}
         self._down_until = 0.0
         self._last_log = -math.inf
-        self._take = self._renew = None
+        self._take: Any = None  # the Lua scripts, registered on first use
+        self._renew: Any = None
 
-    def _scripts(self) -> tuple[object, object]:
+    def _scripts(self) -> tuple[Any, Any]:
         if self._take is None:
             client = self._redis()
             self._take, self._renew = client.register_script(_TAKE), client.register_script(_RENEW)
