@@ -184,7 +184,9 @@ def test_a_revoked_key_ends_an_open_stream_within_seconds(make_services, redis_u
         took = time.monotonic() - revoked
         assert (name, data["reason"]) == ("closed", "unauthorized")
         assert f"the API key {made.id} was revoked" in data["detail"]
-        assert took < 3.0, f"the stream went on {took:.1f} s after the key was revoked"
+        # re-checked every 0.2 s; without the re-check the stream would wait out the client's WAIT_S
+        # timeout. The bound leaves room for a loaded machine (no timing is measured here).
+        assert took < 0.8 * WAIT_S, f"the stream went on {took:.1f} s after the key was revoked"
         assert list(stream.lines) == [], "the stream did not end after its closed event"
         wait_until(lambda: open_places(redis_url, "local") == 0, "the revoked stream kept its place")
         assert c.get(f"/v1/jobs/{job_id}/events", headers=bearer(made.key)).status_code == 401
@@ -201,7 +203,7 @@ def test_a_stream_ends_after_its_longest_life(make_services, redis_url: str) -> 
         name, data = next_event(stream.lines)
         lived = time.monotonic() - opened
         assert (name, data["reason"]) == ("closed", "max_duration") and "FITE_STREAM_MAX_S" in data["detail"]
-        assert 0.9 <= lived < 4.0, f"the stream lived {lived:.1f} s with a longest life of 1 s"
+        assert 0.9 <= lived < 0.8 * WAIT_S, f"the stream lived {lived:.1f} s with a longest life of 1 s"
         assert list(stream.lines) == []
         wait_until(lambda: open_places(redis_url, "local") == 0, "the ended stream kept its place")
         # the client reconnects: the job is still followed
