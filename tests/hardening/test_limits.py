@@ -26,7 +26,14 @@ def frozen_clock(monkeypatch) -> list[float]:
     return now
 
 
+# The rate counter fails open when Redis is slower than the broker timeout (0.8 s by default); on a
+# loaded test machine a read took longer once and let requests through. These tests count requests,
+# so they give Redis time (the fail-open path has its own test).
+COUNTING_BROKER_TIMEOUT_S = 10.0
+
+
 def make_client(make_services, **overrides) -> TestClient:
+    overrides.setdefault("broker_timeout_s", COUNTING_BROKER_TIMEOUT_S)
     services = make_services(auth_mode="open", **overrides)
     return TestClient(create_app(services=services), raise_server_exceptions=False)
 
