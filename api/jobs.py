@@ -20,6 +20,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from api.caps import check_job_caps
 from api.db.models import Job, JobKind, JobState, Tenant, utcnow
 from api.errors import ApiError
 from api.schemas.jobs import JobCommon, JobOut, job_out
@@ -74,9 +75,14 @@ def create_job(
     webhook_url: str | None,
     idempotency_key: str | None,
     digest: str,
+    check_caps: bool = True,
 ) -> Job:
-    """Commit the tenant's job (and whatever ``new.add_rows`` adds), then enqueue its task."""
-    services.require_broker()
+    """Commit the tenant's job (and whatever ``new.add_rows`` adds), then enqueue its task. With
+    ``check_caps`` (else the caller did both, in this transaction): 503 when the broker is down, 429 when
+    the tenant is at a job cap (api/caps.py: counted with the tenant's row locked until this commit)."""
+    if check_caps:  # else the caller checked the broker and the caps just before (submit_job)
+        services.require_broker()
+        checked_caps(session, tenant, kind, services)
     job = Job(
         tenant_id=tenant.id,
         kind=kind.value,
@@ -147,17 +153,35 @@ def submit_job(
     digest = request_hash(kind, scope_id, body.model_dump(mode="json"))
     job = find_idempotent(session, tenant, idempotency_key, digest)
     if job is None:
+        services.require_broker()
+        checked_caps(session, tenant, kind, services)  # before new_job adds rows: a refusal does no work
+        try:
+            new = new_job()
+        except Exception:
+            session.rollback()  # the tenant's row lock ends with the transaction
+            raise
         job = create_job(
             services,
             session,
             tenant,
             kind,
-            new_job(),
+            new,
             webhook_url=webhook_url,
             idempotency_key=idempotency_key,
             digest=digest,
+            check_caps=False,
         )
     return located(response, job)
+
+
+def checked_caps(session: Session, tenant: Tenant, kind: JobKind, services: Services) -> None:
+    """The tenant's job caps (api/caps.py) with its row write-locked until the transaction ends; on a
+    refusal (429) the transaction is rolled back (nothing stored, the lock released)."""
+    try:
+        check_job_caps(session, tenant, kind, services.settings)
+    except ApiError:
+        session.rollback()
+        raise
 
 
 def cancel_job(services: Services, session: Session, job: Job) -> Job:

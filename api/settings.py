@@ -68,6 +68,12 @@ class Settings(BaseSettings):
             (no keys, every request acts as the tenant ``local``: for local use only; ``fite serve``'s default).
         tenant_max_training_jobs: default limit of a tenant's concurrently running train-queue jobs (a
             tenant's own limit overrides it); jobs over the limit wait ``queued``.
+        tenant_max_queued_jobs: most jobs of one tenant ``queued`` at once (every kind); one more answers 429
+            (api/caps.py).
+        tenant_max_animate_jobs: most animate-queue jobs (animations, exports) of one tenant queued or running
+            at once; one more answers 429.
+        tenant_max_storage_mb: most MiB the rows of one tenant reference (scans, artefacts); an upload that
+            would pass it answers 413. 0 (the default): no cap (the disk or bucket is the limit).
         store: where artefacts live: ``local`` (``data_dir/artefacts``) or ``s3`` (an S3-compatible bucket
             shared by several machines; credentials from the usual AWS_* variables).
         s3_bucket: the bucket (required with ``store=s3``).
@@ -121,6 +127,9 @@ class Settings(BaseSettings):
     page_size_max: int = Field(default=200, ge=1)
     auth_mode: Literal["keys", "open"] = "keys"
     tenant_max_training_jobs: int = Field(default=2, ge=1)
+    tenant_max_queued_jobs: int = Field(default=20, ge=1)
+    tenant_max_animate_jobs: int = Field(default=4, ge=1)
+    tenant_max_storage_mb: float = Field(default=0.0, ge=0)
     store: Literal["local", "s3"] = "local"
     s3_bucket: str | None = Field(default=None, min_length=3, max_length=63)
     s3_prefix: str = ""

@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from api import pointbin
+from api.caps import check_job_caps, check_storage
 from api.db.models import Animation, Avatar, JobKind, Subject, Tenant
 from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
@@ -111,7 +112,7 @@ def _new_animation(
     operation_id="createAnimation",
     status_code=202,
     response_model=JobOut,
-    responses=problems(404, 409, 422, 503),
+    responses=problems(404, 409, 422, 429, 503),
 )
 def create_animation(
     avatar_id: str,
@@ -149,7 +150,7 @@ def _validate_poses(path: Path, filename: str) -> PoseSequence:
     operation_id="createAnimationFromUpload",
     status_code=202,
     response_model=JobOut,
-    responses=problems(400, 404, 409, 413, 415, 422, 503),
+    responses=problems(400, 404, 409, 413, 415, 422, 429, 503),
     openapi_extra=UPLOAD_DOC,
 )
 async def create_animation_upload(
@@ -198,16 +199,21 @@ async def create_animation_upload(
             return located(response, existing)
         sequence = await run_in_threadpool(_validate_poses, named, upload.filename)
 
-        def normalise() -> str:
+        def normalise(work: Path) -> Path:
             from fite_core.data import save_pose_sequence
 
-            with tempfile.TemporaryDirectory(dir=form.directory) as work:
-                path = save_pose_sequence(Path(work) / "poses.npz", sequence)
-                sha = file_sha256(path)
-                return services.store.put_file(f"poses/{sha[:2]}/{sha}.npz", path, move=True).key
+            return save_pose_sequence(work / "poses.npz", sequence)
+
+        def store(path: Path) -> str:
+            sha = file_sha256(path)
+            return services.store.put_file(f"poses/{sha[:2]}/{sha}.npz", path, move=True).key
 
         services.require_broker()
-        key = await run_in_threadpool(normalise)
+        check_job_caps(session, tenant, JobKind.ANIMATION, services.settings, lock=False)  # before storing
+        with tempfile.TemporaryDirectory(dir=form.directory) as work:
+            path = await run_in_threadpool(normalise, Path(work))
+            check_storage(session, tenant, path.stat().st_size, services.settings)
+            key = await run_in_threadpool(store, path)
     finally:
         form.cleanup()
     new = _new_animation(session, avatar, outfit, method, upload.filename, key)

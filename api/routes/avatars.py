@@ -68,7 +68,7 @@ def trained_artefact(session: Session, avatar: Avatar) -> Artefact:
     operation_id="createAvatar",
     status_code=202,
     response_model=JobOut,
-    responses=problems(404, 409, 422, 503),
+    responses=problems(404, 409, 422, 429, 503),
 )
 def create_avatar(
     body: AvatarCreate,
@@ -140,7 +140,7 @@ def delete_avatar(avatar_id: str, services: ServicesDep, session: SessionDep, te
     operation_id="createFitScanJob",
     status_code=202,
     response_model=JobOut,
-    responses=problems(404, 409, 422, 503),
+    responses=problems(404, 409, 422, 429, 503),
 )
 def create_fit_scan_job(
     avatar_id: str,

@@ -96,7 +96,7 @@ def _file(services: ServicesDep, art: Artefact, what: str):
     operation_id="createExport",
     status_code=202,
     response_model=JobOut,
-    responses=problems(404, 409, 422, 503),
+    responses=problems(404, 409, 422, 429, 503),
 )
 def create_export(
     animation_id: str,

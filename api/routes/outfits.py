@@ -102,7 +102,7 @@ def delete_outfit(outfit_id: str, services: ServicesDep, session: SessionDep, te
     operation_id="createTemplateJob",
     status_code=202,
     response_model=JobOut,
-    responses=problems(404, 409, 422, 503),
+    responses=problems(404, 409, 422, 429, 503),
 )
 def create_template_job(
     outfit_id: str,

@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from api.bodies import subject_body
+from api.caps import check_storage
 from api.db.models import Outfit, Scan, Subject, Tenant
 from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
@@ -69,16 +70,20 @@ def _summary(item: IntakeScan) -> dict:
     }
 
 
-def _validate_and_store(services: Services, outfit: Outfit, form_files: dict, workdir: Path) -> list[tuple]:
-    """Validate everything first, then store the normalised npz files; returns (item, stored) pairs."""
+def _validate(services: Services, outfit: Outfit, form_files: dict, workdir: Path) -> list[tuple[IntakeScan, Path]]:
+    """Validate everything first and write the normalised npz files (nothing is stored yet)."""
     from fite_core.data import save_scan
 
     subject = outfit.subject
     items = read_scans(form_files, workdir, services.settings.upload_limit_bytes, subject.betas)
     check_against_body(subject_body(services.settings, subject.body, subject.betas), items)
+    return [(item, save_scan(workdir / f"normalised_{i}.npz", item.scan)) for i, item in enumerate(items)]
+
+
+def _store(services: Services, normalised: list[tuple[IntakeScan, Path]]) -> list[tuple]:
+    """Put the normalised npz files in the store (content-addressed); returns (item, stored) pairs."""
     stored = []
-    for i, item in enumerate(items):
-        path = save_scan(workdir / f"normalised_{i}.npz", item.scan)
+    for item, path in normalised:
         digest = file_sha256(path)
         stored.append((item, services.store.put_file(f"scans/{digest[:2]}/{digest}.npz", path, move=True)))
     return stored
@@ -92,7 +97,8 @@ def _validate_and_store(services: Services, outfit: Outfit, form_files: dict, wo
     responses=problems(400, 404, 413, 415, 422),
     openapi_extra=UPLOAD_DOC,
     description=f"Upload one scan, or a zip of scan frames. Accepted: {ACCEPTED}. Nothing is kept when any part "
-    "is refused.",
+    "is refused, nor when the normalised scans would take the tenant over its storage cap (413, "
+    "FITE_TENANT_MAX_STORAGE_MB).",
 )
 async def upload_scans(
     outfit_id: str, request: Request, services: ServicesDep, session: SessionDep, tenant: TenantDep
@@ -112,7 +118,9 @@ async def upload_scans(
             raise ApiError(422, f"split {split!r}", "train or test")
         files = {name: (f.path, f.filename) for name, f in form.files.items()}
         with tempfile.TemporaryDirectory(dir=form.directory) as work:
-            stored = await run_in_threadpool(_validate_and_store, services, outfit, files, Path(work))
+            normalised = await run_in_threadpool(_validate, services, outfit, files, Path(work))
+            check_storage(session, tenant, sum(p.stat().st_size for _, p in normalised), services.settings)
+            stored = await run_in_threadpool(_store, services, normalised)
     finally:
         form.cleanup()
     rows = []

@@ -55,14 +55,17 @@ def problems(*codes: int) -> dict[int | str, dict]:
         401: "Missing, invalid or revoked API key (the WWW-Authenticate header says Bearer)",
         404: "Not found",
         409: "Conflict with the resource's state",
-        413: "Upload larger than the limit",
+        413: "Upload larger than the limit (FITE_UPLOAD_LIMIT_MB), or one that would take the tenant over its "
+        "storage cap (FITE_TENANT_MAX_STORAGE_MB)",
         415: "Unsupported media type",
         416: "Range not satisfiable",
         422: "Invalid input (the body says what was wrong and what is accepted)",
+        429: "Too many requests from this client (FITE_RATE_LIMIT_PER_MIN), or the tenant is at a job cap "
+        "(FITE_TENANT_MAX_QUEUED_JOBS, FITE_TENANT_MAX_ANIMATE_JOBS): nothing was stored",
         503: "Queue (broker) unavailable",
         504: "The worker did not answer in time",
     }
-    return {
+    out: dict[int | str, dict] = {
         c: {
             "model": Problem,
             "description": descriptions.get(c, "Error"),
@@ -70,3 +73,6 @@ def problems(*codes: int) -> dict[int | str, dict]:
         }
         for c in sorted({*codes, 422})
     }
+    if 429 in out:
+        out[429]["headers"] = {"Retry-After": {"description": "seconds to wait", "schema": {"type": "integer"}}}
+    return out
