@@ -67,6 +67,9 @@ def start_live(data_dir: Path, db_url: str, redis_url: str, workers: tuple[str, 
         "FITE_UPLOAD_LIMIT_MB": str(UPLOAD_LIMIT_MB),
         "FITE_JSON_LIMIT_KB": str(JSON_LIMIT_KB),
         "FITE_RATE_LIMIT_PER_MIN": "1000000",  # on (its code runs on every request), never reached here
+        # the tenant's job caps: checked on every job creation, never reached by schemathesis's many jobs
+        "FITE_TENANT_MAX_QUEUED_JOBS": "1000000",
+        "FITE_TENANT_MAX_ANIMATE_JOBS": "1000000",
         "FITE_POSE_TIMEOUT_S": "20",
         **env,
     }
