@@ -76,6 +76,12 @@ class Settings(BaseSettings):
             every this many seconds; a revoked key ends it with a ``closed`` event.
         metrics_cache_s: ``/metrics`` reads the job rows' figures (jobs by state, durations, queue waits)
             at most once per this many seconds per process; 0 reads them at every scrape.
+        tenant_max_queued_jobs: most jobs of one tenant ``queued`` at once (every kind); one more answers 429
+            (api/caps.py).
+        tenant_max_animate_jobs: most animate-queue jobs (animations, exports) of one tenant queued or running
+            at once; one more answers 429.
+        tenant_max_storage_mb: most MiB the rows of one tenant reference (scans, artefacts); an upload that
+            would pass it answers 413. 0 (the default): no cap (the disk or bucket is the limit).
         store: where artefacts live: ``local`` (``data_dir/artefacts``) or ``s3`` (an S3-compatible bucket
             shared by several machines; credentials from the usual AWS_* variables).
         s3_bucket: the bucket (required with ``store=s3``).
@@ -133,6 +139,9 @@ class Settings(BaseSettings):
     stream_max_s: float = Field(default=3600.0, gt=0)
     stream_recheck_s: float = Field(default=5.0, gt=0)
     metrics_cache_s: float = Field(default=15.0, ge=0)
+    tenant_max_queued_jobs: int = Field(default=20, ge=1)
+    tenant_max_animate_jobs: int = Field(default=4, ge=1)
+    tenant_max_storage_mb: float = Field(default=0.0, ge=0)
     store: Literal["local", "s3"] = "local"
     s3_bucket: str | None = Field(default=None, min_length=3, max_length=63)
     s3_prefix: str = ""
