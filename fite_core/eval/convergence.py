@@ -174,6 +174,9 @@ class ConvergenceMonitor:
 
     def on_start(self, step: int) -> None:
         """Score the state the run starts from (step 0, or the step it resumed from)."""
+        self._record(step)
+
+    def _record(self, step: int) -> None:
         if not self.curve.points or self.curve.points[-1].step != step:
             self.curve.points.append(self.score(step))
 
@@ -209,8 +212,7 @@ class ConvergenceMonitor:
 
     def __call__(self, info: StepInfo) -> bool:
         if info.step % self.curve.every == 0 or info.step == info.total:
-            if not self.curve.points or self.curve.points[-1].step != info.step:
-                self.curve.points.append(self.score(info.step))
+            self._record(info.step)
         return False
 
 
