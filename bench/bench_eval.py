@@ -16,10 +16,10 @@ import numpy as np
 import trimesh
 
 from fite_core.body import load_body
+from fite_core.data.poisson import poisson_reconstruct
 from fite_core.data.sampling import sample_surface
 from fite_core.eval.config import EVAL_PRESETS, EvalConfig
 from fite_core.eval.metrics import CHAMFER_TABLE_SCALE, frame_metrics
-from fite_core.eval.poisson import poisson_reconstruct
 
 NUM_POINTS = 50_000
 REPEATS = {"paper": 3, "fast": 3, "points": 5}

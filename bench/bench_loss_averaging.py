@@ -29,9 +29,10 @@ import torch
 from fite_core.avatar.animate import animate
 from fite_core.avatar.config import AvatarTrainConfig, LossConfig
 from fite_core.avatar.train import train_avatar
+from fite_core.data.validate import OrientedCloud
 from fite_core.eval.baselines import animate_lbs
 from fite_core.eval.config import EvalConfig
-from fite_core.eval.inputs import OrientedCloud, TriangleMesh
+from fite_core.eval.inputs import TriangleMesh
 from fite_core.eval.metrics import CHAMFER_TABLE_SCALE, point_metrics
 from fite_core.eval.run import load_test_set
 from testkit.stage2 import make_stage2_data

@@ -2,8 +2,9 @@
 
 A stage config is a frozen dataclass whose fields are plain values or nested section
 dataclasses; :func:`config_from_dict` rebuilds one from :func:`dataclasses.asdict` output and
-refuses unknown keys with a message that lists the known ones. :func:`check_positive` is the one
-positivity check of the configs; :func:`plain_values` turns numpy/paths into JSON-like values.
+refuses unknown keys with a message that lists the known ones. :func:`check_positive` and
+:func:`check_positive_int` are the positivity checks of the configs; :func:`plain_values` turns
+numpy/paths into JSON-like values.
 """
 
 from __future__ import annotations
@@ -46,6 +47,13 @@ def check_positive(name: str, value: object, what: str = "a positive number") ->
     """Refuse anything but a real number > 0 (a bool, a string, NaN, 0 or less) naming ``name``."""
     if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
         raise InvalidInputError(f"{name} = {value!r}", what)
+
+
+def check_positive_int(name: str, value: object, upper: int | None = None) -> None:
+    """Refuse anything but an integer >= 1 (and <= ``upper`` when given; a bool is no integer)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1 or (upper is not None and value > upper):
+        accepted = f"an integer in [1, {upper}]" if upper is not None else "a positive integer"
+        raise InvalidInputError(f"{name} = {value!r}", accepted)
 
 
 def plain_values(obj: Any) -> Any:

@@ -40,6 +40,8 @@ MAX_JOINT_ANGLE_RAD = 4.0 * np.pi
 # A translation beyond this many metres is taken for centimetres or millimetres.
 MAX_TRANSLATION_M = 100.0
 NORMAL_LENGTH_TOLERANCE = 1e-2
+# Normals shorter than this count as zero (an oriented cloud's normals are normalised, not refused).
+MIN_NORMAL_LENGTH = 1e-8
 # Relative area (to the squared bounding-box diagonal) under which a face counts as degenerate.
 DEGENERATE_AREA_RTOL = 1e-14
 # Points farther out than this fraction of the mesh's bounding-box diagonal are "outside" it.
@@ -236,6 +238,31 @@ def check_normals(normals: Float[np.ndarray, "N 3"], source: str | None = None, 
             f"unit normals (length 1 +- {NORMAL_LENGTH_TOLERANCE:g})",
             source=source,
         )
+
+
+@dataclass(frozen=True, eq=False)
+class OrientedCloud:
+    """A checked point cloud with unit normals."""
+
+    points: Float[np.ndarray, "N 3"]
+    normals: Float[np.ndarray, "N 3"]
+
+
+def check_cloud(points: object, normals: object, source: str | None = None) -> OrientedCloud:
+    """Points and normals: finite N x 3 arrays (N >= 1, the same N), no zero normal; normals made unit."""
+    p = check_vectors("points", points, source)
+    n = check_vectors("normals", normals, source)
+    if p.shape != n.shape:
+        raise ShapeError(f"points {p.shape} and normals {n.shape} differ", "one normal per point", source=source)
+    length = np.linalg.norm(n, axis=1)
+    bad = length < MIN_NORMAL_LENGTH
+    if bad.any():
+        raise InvalidInputError(
+            f"{int(bad.sum())} of {len(n)} normals have zero length (first: #{int(np.argmax(bad))})",
+            "a non-zero normal per point (it is normalised)",
+            source=source,
+        )
+    return OrientedCloud(points=p, normals=n / length[:, None])
 
 
 def check_points_near_mesh(

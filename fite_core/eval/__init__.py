@@ -1,15 +1,15 @@
 """Evaluation (paper 4.1): the paper's protocol, a fast point-based variant and Table-1-style tables.
 
-- :mod:`fite_core.eval.config`: :class:`EvalConfig` (presets ``paper``, ``fast``, ``points``) and
-  :class:`PoissonConfig`.
-- :mod:`fite_core.eval.poisson`: screened Poisson meshing of oriented point clouds (pymeshlab).
+- :mod:`fite_core.eval.config`: :class:`EvalConfig` (presets ``paper``, ``fast``, ``points``); the
+  screened Poisson meshing it uses lives in :mod:`fite_core.data.poisson` (scan intake meshes point
+  scans with it too).
 - :mod:`fite_core.eval.distance`: exact point-to-surface distances and nearest neighbours.
 - :mod:`fite_core.eval.metrics`: Chamfer-L2 and cosine similarity of one frame.
 - :mod:`fite_core.eval.table`: :class:`EvalTable`, markdown and JSON.
 - :mod:`fite_core.eval.evaluate`: :func:`evaluate_predictions`, the whole protocol.
 """
 
-from fite_core.eval.config import EVAL_PRESETS, EvalConfig, PoissonConfig
+from fite_core.eval.config import EVAL_PRESETS, EvalConfig
 from fite_core.eval.evaluate import evaluate_predictions
 from fite_core.eval.metrics import (
     CHAMFER_TABLE_SCALE,
@@ -21,7 +21,6 @@ from fite_core.eval.metrics import (
     point_metrics,
     protocol_metrics,
 )
-from fite_core.eval.poisson import PoissonMesh, poisson_reconstruct
 from fite_core.eval.table import CellResult, EvalTable
 
 __all__ = [
@@ -31,14 +30,11 @@ __all__ = [
     "EvalConfig",
     "EvalTable",
     "FrameMetrics",
-    "PoissonConfig",
-    "PoissonMesh",
     "chamfer_l2",
     "cosine_similarity",
     "evaluate_predictions",
     "frame_metrics",
     "mesh_metrics",
     "point_metrics",
-    "poisson_reconstruct",
     "protocol_metrics",
 ]

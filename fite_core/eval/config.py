@@ -1,7 +1,7 @@
 """Typed configuration of the evaluation (paper 4.1), with named presets.
 
-:class:`PoissonConfig` holds the screened Poisson parameters used to mesh every predicted point
-cloud (:mod:`fite_core.eval.poisson`); :class:`EvalConfig` holds the metric mode, the sample
+:class:`EvalConfig` holds the screened Poisson parameters used to mesh every predicted point
+cloud (:class:`fite_core.data.poisson.PoissonConfig`), and the metric mode, the sample
 counts and the query chunking (:mod:`fite_core.eval.metrics`).
 
 Presets (:data:`EVAL_PRESETS`, :meth:`EvalConfig.preset`):
@@ -24,7 +24,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
 
-from fite_core.config_io import check_positive
+from fite_core.config_io import check_positive_int
+from fite_core.data.poisson import PoissonConfig
 from fite_core.errors import InvalidInputError
 
 EvalMode = Literal["protocol", "points"]
@@ -35,53 +36,7 @@ FAST_SAMPLES = 20_000
 POINTS_GT_SAMPLES = 50_000
 DEFAULT_CHUNK = 50_000
 MAX_SAMPLES = 10_000_000
-MAX_POISSON_DEPTH = 12  # 4096³ cells: beyond it pymeshlab runs out of memory on a person-sized cloud
 ALL_WORKERS = -1  # scipy cKDTree: every core
-
-
-def _positive_int(name: str, value: object, upper: int | None = None) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1 or (upper is not None and value > upper):
-        accepted = f"an integer in [1, {upper}]" if upper is not None else "a positive integer"
-        raise InvalidInputError(f"{name} = {value!r}", accepted)
-
-
-@dataclass(frozen=True)
-class PoissonConfig:
-    """Screened Poisson reconstruction parameters (the names of pymeshlab's filter in brackets).
-
-    Attributes:
-        depth: maximum octree depth [depth]; the finest cell is ``scale`` x bbox / 2^depth.
-        full_depth: depth up to which the octree is complete [fulldepth].
-        scale: ratio of the reconstruction cube to the points' bounding cube [scale].
-        samples_per_node: minimum points per octree node; larger values smooth noisy clouds
-            [samplespernode].
-        point_weight: screening weight, how strongly the surface is pulled through the points
-            (0 gives unscreened Poisson) [pointweight].
-        iterations: Gauss-Seidel relaxations per level [iters].
-        threads: worker threads [threads]; 1 by default: with more threads than free cores the
-            OpenMP solver spins and gets several times slower (measured on 2 shared cores).
-    """
-
-    depth: int = 9
-    full_depth: int = 5
-    scale: float = 1.1
-    samples_per_node: float = 1.5
-    point_weight: float = 4.0
-    iterations: int = 8
-    threads: int = 1
-
-    def __post_init__(self) -> None:
-        _positive_int("poisson.depth", self.depth, MAX_POISSON_DEPTH)
-        _positive_int("poisson.full_depth", self.full_depth, self.depth)
-        _positive_int("poisson.iterations", self.iterations)
-        _positive_int("poisson.threads", self.threads)
-        check_positive("poisson.scale", self.scale)
-        check_positive("poisson.samples_per_node", self.samples_per_node)
-        weight = self.point_weight
-        if isinstance(weight, bool) or not isinstance(weight, int | float) or weight < 0:
-            raise InvalidInputError(f"poisson.point_weight = {self.point_weight!r}", "a number >= 0")
-        if self.scale < 1:
-            raise InvalidInputError(f"poisson.scale = {self.scale}", "a ratio >= 1 (the cube must hold the points)")
 
 
 @dataclass(frozen=True)
@@ -111,8 +66,8 @@ class EvalConfig:
     def __post_init__(self) -> None:
         if self.mode not in EVAL_MODES:
             raise InvalidInputError(f"evaluation mode {self.mode!r}", " | ".join(EVAL_MODES))
-        _positive_int("num_samples", self.num_samples, MAX_SAMPLES)
-        _positive_int("chunk_size", self.chunk_size)
+        check_positive_int("num_samples", self.num_samples, MAX_SAMPLES)
+        check_positive_int("chunk_size", self.chunk_size)
         if not isinstance(self.poisson, PoissonConfig):
             raise InvalidInputError(f"poisson is a {type(self.poisson).__name__}", "a PoissonConfig")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:

@@ -18,9 +18,10 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from jaxtyping import Float, Int
 
+from fite_core.data.validate import check_cloud
 from fite_core.errors import InvalidInputError
 from fite_core.eval.config import EvalConfig, resolve_config
-from fite_core.eval.inputs import TriangleMesh, check_cloud, check_mesh, split_pair
+from fite_core.eval.inputs import TriangleMesh, check_mesh, split_pair
 from fite_core.eval.metrics import frame_metrics
 from fite_core.eval.table import CellResult, EvalTable
 from fite_core.progress import NULL_PROGRESS, Progress

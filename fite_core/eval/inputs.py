@@ -1,4 +1,5 @@
-"""Checks of the evaluation's inputs: oriented point clouds and triangle meshes.
+"""Checks of the evaluation's inputs: triangle meshes and (point, normal) pairs (oriented clouds are
+checked by :func:`fite_core.data.validate.check_cloud`).
 
 Dimension legend: N points, V vertices, F faces.
 
@@ -15,17 +16,7 @@ import numpy as np
 from jaxtyping import Float, Int
 
 from fite_core.data.validate import check_faces, check_not_degenerate, check_vectors
-from fite_core.errors import InvalidInputError, ShapeError
-
-MIN_NORMAL_LENGTH = 1e-8
-
-
-@dataclass(frozen=True, eq=False)
-class OrientedCloud:
-    """A checked point cloud with unit normals."""
-
-    points: Float[np.ndarray, "N 3"]
-    normals: Float[np.ndarray, "N 3"]
+from fite_core.errors import InvalidInputError
 
 
 @dataclass(frozen=True, eq=False)
@@ -34,23 +25,6 @@ class TriangleMesh:
 
     vertices: Float[np.ndarray, "V 3"]
     faces: Int[np.ndarray, "F 3"]
-
-
-def check_cloud(points: object, normals: object, source: str | None = None) -> OrientedCloud:
-    """Points and normals: finite N x 3 arrays (N >= 1, the same N), no zero normal; normals made unit."""
-    p = check_vectors("points", points, source)
-    n = check_vectors("normals", normals, source)
-    if p.shape != n.shape:
-        raise ShapeError(f"points {p.shape} and normals {n.shape} differ", "one normal per point", source=source)
-    length = np.linalg.norm(n, axis=1)
-    bad = length < MIN_NORMAL_LENGTH
-    if bad.any():
-        raise InvalidInputError(
-            f"{int(bad.sum())} of {len(n)} normals have zero length (first: #{int(np.argmax(bad))})",
-            "a non-zero normal per point (it is normalised)",
-            source=source,
-        )
-    return OrientedCloud(points=p, normals=n / length[:, None])
 
 
 def check_mesh(vertices: object, faces: object, source: str | None = None) -> TriangleMesh:

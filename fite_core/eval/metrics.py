@@ -5,7 +5,7 @@ Dimension legend: N points, V vertices, F faces, S surface samples.
 Protocol (``EvalConfig.mode == "protocol"``, :func:`protocol_metrics`):
 
 1. the predicted oriented point cloud is meshed by screened Poisson reconstruction
-   (:mod:`fite_core.eval.poisson`); the ground truth is a closed mesh already;
+   (:mod:`fite_core.data.poisson`); the ground truth is a closed mesh already;
 2. ``num_samples`` area-uniform samples with face normals are drawn on each mesh;
 3. Chamfer-L2: each sample's exact distance to the *other mesh's surface*, divided by the
    ground truth's bounding-box diagonal, squared and averaged per direction; the result is the
@@ -44,7 +44,9 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 from jaxtyping import Float
 
+from fite_core.data.poisson import poisson_reconstruct
 from fite_core.data.sampling import sample_surface
+from fite_core.data.validate import OrientedCloud, check_cloud
 from fite_core.eval.config import EvalConfig
 from fite_core.eval.distance import (
     ClosestPoints,
@@ -53,8 +55,7 @@ from fite_core.eval.distance import (
     nearest_neighbours_reference,
     point_mesh_distance_reference,
 )
-from fite_core.eval.inputs import OrientedCloud, TriangleMesh, check_cloud, check_mesh
-from fite_core.eval.poisson import poisson_reconstruct
+from fite_core.eval.inputs import TriangleMesh, check_mesh
 from fite_core.progress import NULL_PROGRESS, Progress
 
 logger = logging.getLogger(__name__)

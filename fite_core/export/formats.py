@@ -20,9 +20,9 @@ from pathlib import Path
 
 from fite_core.avatar.animate import DEFAULT_BATCH, animate
 from fite_core.avatar.artefact import Avatar
+from fite_core.data.poisson import PoissonConfig
 from fite_core.errors import InvalidInputError
 from fite_core.eval.baselines import animate_lbs
-from fite_core.eval.config import PoissonConfig
 from fite_core.export.gltf import write_glb
 from fite_core.export.mesh import DEFAULT_NEIGHBOURS, animate_mesh, lbs_mesh
 from fite_core.export.plyseq import write_ply_mesh_zip, write_poisson_zip

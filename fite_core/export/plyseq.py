@@ -4,7 +4,7 @@
   (the template's faces in every frame: vertex i is the same surface point in every file).
 - :func:`write_poisson_zip`: screened-Poisson meshes of the animation's point clouds (the points
   and normals stage two predicts), one per frame, by the evaluation's
-  :func:`fite_core.eval.poisson.poisson_reconstruct`: watertight, but a new topology per frame.
+  :func:`fite_core.data.poisson.poisson_reconstruct`: watertight, but a new topology per frame.
 
 Each member is a binary little-endian PLY: ``x y z nx ny nz`` float32 per vertex (geometric
 vertex normals of that frame's mesh) and ``vertex_indices`` (uchar count, int32 indices) per
@@ -25,9 +25,8 @@ from jaxtyping import Float, Int
 
 from fite_core.atomic import atomic_path
 from fite_core.avatar.animate import AnimationFrames
+from fite_core.data.poisson import PoissonConfig, poisson_reconstruct
 from fite_core.errors import ShapeError
-from fite_core.eval.config import PoissonConfig
-from fite_core.eval.poisson import poisson_reconstruct
 from fite_core.export.mesh import MeshAnimation, vertex_normals
 from fite_core.progress import NULL_PROGRESS, Progress
 

@@ -6,7 +6,8 @@ import numpy as np
 import trimesh
 
 from fite_core.data.sampling import sample_surface
-from fite_core.eval.inputs import OrientedCloud, TriangleMesh
+from fite_core.data.validate import OrientedCloud
+from fite_core.eval.inputs import TriangleMesh
 
 RADIUS = 0.5
 

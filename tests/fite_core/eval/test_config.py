@@ -2,8 +2,9 @@ import json
 
 import pytest
 
+from fite_core.data.poisson import PoissonConfig
 from fite_core.errors import InvalidInputError
-from fite_core.eval.config import EVAL_PRESETS, EvalConfig, PoissonConfig, resolve_config
+from fite_core.eval.config import EVAL_PRESETS, EvalConfig, resolve_config
 
 
 def test_presets() -> None:

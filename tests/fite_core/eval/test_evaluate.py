@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
 
+from fite_core.data.poisson import PoissonConfig
 from fite_core.errors import CancelledError, InvalidInputError
-from fite_core.eval.config import EvalConfig, PoissonConfig
+from fite_core.eval.config import EvalConfig
 from fite_core.eval.evaluate import evaluate_predictions
 from fite_core.eval.inputs import TriangleMesh
 from fite_core.progress import Progress

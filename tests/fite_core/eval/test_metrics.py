@@ -1,9 +1,11 @@
 import numpy as np
 import pytest
 
+from fite_core.data.poisson import PoissonConfig
+from fite_core.data.validate import OrientedCloud
 from fite_core.errors import InvalidInputError
-from fite_core.eval.config import EvalConfig, PoissonConfig
-from fite_core.eval.inputs import OrientedCloud, TriangleMesh
+from fite_core.eval.config import EvalConfig
+from fite_core.eval.inputs import TriangleMesh
 from fite_core.eval.metrics import (
     bbox_diagonal,
     chamfer_l2,

@@ -17,9 +17,9 @@ import trimesh
 from fite_core.avatar.animate import animate, batch_inputs
 from fite_core.avatar.render import PosMapCache
 from fite_core.data import builtin_motion
+from fite_core.data.poisson import PoissonConfig
 from fite_core.errors import InvalidInputError, ShapeError
 from fite_core.eval.baselines import animate_lbs
-from fite_core.eval.config import PoissonConfig
 from fite_core.export import (
     MeshAnimation,
     animate_mesh,

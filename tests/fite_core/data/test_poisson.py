@@ -3,10 +3,9 @@ import logging
 import numpy as np
 import pytest
 
+from fite_core.data.poisson import MIN_POINTS, PoissonConfig, edges_closed, poisson_reconstruct
 from fite_core.errors import InvalidInputError
-from fite_core.eval.config import PoissonConfig
 from fite_core.eval.metrics import bbox_diagonal
-from fite_core.eval.poisson import MIN_POINTS, edges_closed, poisson_reconstruct
 from tests.fite_core.eval.eval_fixtures import RADIUS, cloud, sphere
 
 SMALL = PoissonConfig(depth=6)
@@ -47,7 +46,7 @@ def test_an_open_patch_is_reported_not_refused(caplog) -> None:
     rng = np.random.default_rng(0)
     points = np.c_[rng.random((3000, 2)), np.zeros(3000)]
     normals = np.tile([0.0, 0.0, 1.0], (3000, 1))
-    with caplog.at_level(logging.WARNING, logger="fite_core.eval.poisson"):
+    with caplog.at_level(logging.WARNING, logger="fite_core.data.poisson"):
         mesh = poisson_reconstruct(points, normals, SMALL, source="patch")
     assert not mesh.is_closed
     assert "not closed" in caplog.text and "patch" in caplog.text

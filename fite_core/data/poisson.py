@@ -5,7 +5,7 @@ Dimension legend: N points, V vertices, F faces.
 The evaluation protocol (paper 4.1) meshes every method's output before measuring it. This wraps
 pymeshlab's ``generate_surface_reconstruction_screened_poisson`` (Kazhdan and Hoppe's screened
 Poisson, in-process: no external binary, no temporary grid files). Parameters come from
-:class:`~fite_core.eval.config.PoissonConfig`. The faces are oriented like the normals (outward
+:class:`PoissonConfig`. The faces are oriented like the normals (outward
 normals give an outward-facing mesh with positive volume).
 
 The result is closed (every edge shared by exactly two faces) when the points sample a closed
@@ -25,15 +25,55 @@ from types import ModuleType
 import numpy as np
 from jaxtyping import Float, Int
 
+from fite_core.config_io import check_positive, check_positive_int
+from fite_core.data.validate import check_cloud
 from fite_core.errors import InvalidInputError
-from fite_core.eval.config import PoissonConfig
-from fite_core.eval.inputs import check_cloud
 
 logger = logging.getLogger(__name__)
 
 MIN_POINTS = 16  # pymeshlab returns an empty mesh from a handful of points
 PYMESHLAB_PIN = "pymeshlab==2025.7.post1"
 SYSTEM_PACKAGES = "libgl1 libopengl0"
+MAX_POISSON_DEPTH = 12  # 4096³ cells: beyond it pymeshlab runs out of memory on a person-sized cloud
+
+
+@dataclass(frozen=True)
+class PoissonConfig:
+    """Screened Poisson reconstruction parameters (the names of pymeshlab's filter in brackets).
+
+    Attributes:
+        depth: maximum octree depth [depth]; the finest cell is ``scale`` x bbox / 2^depth.
+        full_depth: depth up to which the octree is complete [fulldepth].
+        scale: ratio of the reconstruction cube to the points' bounding cube [scale].
+        samples_per_node: minimum points per octree node; larger values smooth noisy clouds
+            [samplespernode].
+        point_weight: screening weight, how strongly the surface is pulled through the points
+            (0 gives unscreened Poisson) [pointweight].
+        iterations: Gauss-Seidel relaxations per level [iters].
+        threads: worker threads [threads]; 1 by default: with more threads than free cores the
+            OpenMP solver spins and gets several times slower (measured on 2 shared cores).
+    """
+
+    depth: int = 9
+    full_depth: int = 5
+    scale: float = 1.1
+    samples_per_node: float = 1.5
+    point_weight: float = 4.0
+    iterations: int = 8
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        check_positive_int("poisson.depth", self.depth, MAX_POISSON_DEPTH)
+        check_positive_int("poisson.full_depth", self.full_depth, self.depth)
+        check_positive_int("poisson.iterations", self.iterations)
+        check_positive_int("poisson.threads", self.threads)
+        check_positive("poisson.scale", self.scale)
+        check_positive("poisson.samples_per_node", self.samples_per_node)
+        weight = self.point_weight
+        if isinstance(weight, bool) or not isinstance(weight, int | float) or weight < 0:
+            raise InvalidInputError(f"poisson.point_weight = {self.point_weight!r}", "a number >= 0")
+        if self.scale < 1:
+            raise InvalidInputError(f"poisson.scale = {self.scale}", "a ratio >= 1 (the cube must hold the points)")
 
 
 @dataclass(frozen=True, eq=False)
