@@ -1,4 +1,4 @@
-"""``fite data ...``: check input files (scans, fits, meshes, pose sequences)."""
+"""``fite data ...``: check input files (scans, fits, meshes, pose sequences); mesh point scans."""
 
 from __future__ import annotations
 
@@ -9,13 +9,18 @@ import typer
 
 from fite_core.cli.common import library_errors, print_json
 
-app = typer.Typer(help="Data files: validate scans, fits, meshes and pose sequences.", no_args_is_help=True)
+app = typer.Typer(
+    help="Data files: validate scans, fits, meshes and pose sequences; mesh point scans.", no_args_is_help=True
+)
 
 EXIT_INVALID = 1
 # fite_core.data.check.FILE_KINDS and fite_core.data.pose_sequence.UP_AXES (not imported here, to keep
 # `fite --help` light); a value outside them is a usage error (exit code 2).
 KindChoice = Literal["auto", "scan", "fit", "mesh", "poses"]
 UpAxisChoice = Literal["auto", "y", "z"]
+# fite_core.data.pointscan.UNIT_METRES and UP_AXES
+UnitsChoice = Literal["m", "cm", "mm"]
+ScanUpChoice = Literal["y", "z"]
 
 
 @app.command("check")
@@ -60,3 +65,54 @@ def check(
             typer.echo(f"  accepted: {report.accepted}")
     if not report.valid:
         raise typer.Exit(EXIT_INVALID)
+
+
+@app.command("reconstruct")
+def reconstruct(
+    points: Annotated[Path, typer.Argument(help="a point scan: PLY of points with normals (x y z nx ny nz), no faces")],
+    out: Annotated[Path, typer.Argument(help="the closed mesh to write (.ply)")],
+    units: Annotated[UnitsChoice, typer.Option(help="the scan's units: m, cm or mm")] = "m",
+    up: Annotated[ScanUpChoice, typer.Option(help="the scan's up axis: y or z")] = "y",
+    floor: Annotated[bool, typer.Option(help="find and remove a floor plane under the person")] = True,
+    depth: Annotated[int, typer.Option(min=5, max=12, help="screened Poisson octree depth (8: ~7 mm cells)")] = 8,
+    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+    as_json: Annotated[bool, typer.Option("--json", help="print the report as JSON")] = False,
+) -> None:
+    """Mesh a point scan as the scan intake does: units and up axis to metres and Y up, the floor
+    removed, a closed surface by screened Poisson, pieces no point supports trimmed.
+
+    Exit codes: 0 when OUT was written; 2 when the scan cannot be meshed (the problem, what is
+    accepted) or on usage errors.
+    """
+    from dataclasses import replace
+
+    from fite_core.cli.common import progress_bar
+    from fite_core.data.mesh_io import load_points_ply, save_mesh_ply
+    from fite_core.data.pointscan import FloorConfig, ReconstructConfig, reconstruct_point_scan, to_project_frame
+
+    with library_errors():
+        cloud = load_points_ply(points)
+        p, n = to_project_frame(cloud.points, cloud.normals, units=units, up=up)
+        base = ReconstructConfig()
+        cfg = replace(base, floor=FloorConfig(enabled=floor), poisson=replace(base.poisson, depth=depth))
+        with progress_bar(progress) as bar:
+            result = reconstruct_point_scan(p, n, cfg, source=str(points), progress=bar)
+        save_mesh_ply(out, result.vertices, result.faces)
+    report = {
+        "out": str(out),
+        "points": len(cloud.points),
+        "points_used": result.num_points,
+        "vertices": len(result.vertices),
+        "faces": len(result.faces),
+        "interpolated_fraction": round(result.interpolated_fraction, 4),
+        "floor": None
+        if result.floor is None
+        else {"normal": result.floor.normal.tolist(), "offset_m": result.floor.offset},
+        "actions": list(result.actions),
+    }
+    if as_json:
+        print_json(report)
+        return
+    typer.echo(f"wrote {out}: {len(result.vertices)} vertices, {len(result.faces)} faces (closed)")
+    for item in result.actions:
+        typer.echo(f"  {item}")

@@ -20,6 +20,7 @@ from fite_core.atomic import save_npz_atomic
 from fite_core.data.fit import BETAS_KEY, SCAN_ARRAY_KEYS, Fit, load_fit
 from fite_core.data.mesh_io import load_mesh
 from fite_core.data.npz import DecompressionBudget, read_npz
+from fite_core.data.pointscan import ReconstructConfig, reconstruct_point_scan
 from fite_core.data.sampling import NormalMode, sample_surface
 from fite_core.data.validate import (
     MeshCheckConfig,
@@ -32,6 +33,7 @@ from fite_core.data.validate import (
     validate_mesh,
 )
 from fite_core.errors import InvalidInputError, ShapeError
+from fite_core.progress import NULL_PROGRESS, Progress
 
 SCAN_KEYS = ("pose", "transl", *SCAN_ARRAY_KEYS)
 # every key a scan npz may hold: an unknown one refuses the file before anything is inflated
@@ -163,3 +165,22 @@ def load_scan_from_mesh(
     fit = load_fit(fit_path)
     scan = scan_from_mesh(mesh.vertices, mesh.faces, fit, num_points, seed, normals, config, str(mesh_path))
     return replace(scan, repairs=mesh.repairs + scan.repairs)
+
+
+def scan_from_points(
+    points: Float[np.ndarray, "N 3"],
+    normals: Float[np.ndarray, "N 3"],
+    fit: Fit,
+    num_points: int,
+    seed: int = 0,
+    config: ReconstructConfig | None = None,
+    source: str | None = None,
+    progress: Progress = NULL_PROGRESS,
+) -> Scan:
+    """A :class:`Scan` from an oriented point scan (metres, Y up; see
+    :func:`fite_core.data.pointscan.to_project_frame`) and its fit: the floor removed, a closed
+    surface reconstructed and trimmed (:func:`~fite_core.data.pointscan.reconstruct_point_scan`),
+    then sampled as :func:`scan_from_mesh` does; the repairs say what the reconstruction did."""
+    rec = reconstruct_point_scan(points, normals, config, source, progress)
+    scan = scan_from_mesh(rec.vertices, rec.faces, fit, num_points, seed, source=source)
+    return replace(scan, repairs=rec.actions + scan.repairs)
