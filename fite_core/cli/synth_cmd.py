@@ -48,14 +48,32 @@ def synth(
             help="frame 0 is a calibration scan in the canonical pose (default) or a motion frame",
         ),
     ] = None,
+    capture_views: Annotated[
+        int,
+        typer.Option(
+            "--capture-views",
+            min=0,
+            max=64,
+            help="also write OUT/<outfit>-captured: the training scans as N depth cameras see them (points, "
+            "holes, noise, a floor), meshed again by the scan intake (0: off)",
+        ),
+    ] = 0,
+    capture_noise_mm: Annotated[
+        float, typer.Option("--capture-noise-mm", min=0.0, max=50.0, help="depth noise of the captures (mm)")
+    ] = 3.0,
+    capture_floor: Annotated[
+        bool, typer.Option("--capture-floor/--no-capture-floor", help="the captures include a floor plane")
+    ] = True,
     show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show a progress bar")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
 ) -> None:
     """Build outfits (tight, skirt, dress) on a body, pose them by a real motion and write FITE scans.
 
-    Writes OUT/<outfit>/train/*.npz, test/*.npz, gt_canonical.ply, body.npz and manifest.json.
+    Writes OUT/<outfit>/train/*.npz, test/*.npz, gt_canonical.ply, body.npz and manifest.json
+    (and OUT/<outfit>-captured/ with --capture-views).
     """
     from fite_core.synthetic import SynthConfig, generate
+    from fite_core.synthetic.capture import CaptureConfig, capture_outfit
 
     overrides: dict[str, object] = {}
     if points is not None:
@@ -72,6 +90,13 @@ def synth(
         config = SynthConfig.from_preset(preset, **overrides)
         with progress_bar(show_progress and not as_json) as progress:
             result = generate(out, outfits, frames=frames, seed=seed, body=body, config=config, progress=progress)
+            captured = []
+            if capture_views:
+                noise = capture_noise_mm / 1000.0
+                shot = CaptureConfig(views=capture_views, noise=noise, floor=capture_floor, seed=seed)
+                for o in result.outfits:
+                    dst = Path(o.directory).with_name(f"{Path(o.directory).name}-captured")
+                    captured.append(capture_outfit(o.directory, dst, shot, progress=progress))
     summary = {
         "out": str(result.out_dir),
         "config": dataclasses.asdict(config),
@@ -88,6 +113,16 @@ def synth(
             }
             for o in result.outfits
         ],
+        "captured": [
+            {
+                "directory": str(c.out_dir),
+                "scans": len(c.scans),
+                "seen_fraction": min(x.seen_fraction for x in c.scans),
+                "interpolated_fraction": max(x.interpolated_fraction for x in c.scans),
+            }
+            for c in captured
+            if c.scans
+        ],
     }
     if as_json:
         print_json(summary)
@@ -96,4 +131,9 @@ def synth(
         typer.echo(
             f"{o['name']:>6}: {o['train']} train + {o['test']} test scans, canonical mesh "
             f"{o['canonical_vertices']} vertices / {o['canonical_faces']} faces -> {o['directory']}"
+        )
+    for c in summary["captured"]:  # type: ignore[union-attr]
+        typer.echo(
+            f"  captured: {c['scans']} training scans (each camera set saw >= {100 * c['seen_fraction']:.0f}% of "
+            f"the surface, <= {100 * c['interpolated_fraction']:.1f}% interpolated) -> {c['directory']}"
         )

@@ -13,14 +13,22 @@ takes (holes where no camera looks: under the arms, the soles, the top of the he
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+import shutil
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
 
 import numpy as np
 from jaxtyping import Float, Int
 
 from fite_core.config_io import check_positive, check_positive_int
+from fite_core.data.fit import Fit
+from fite_core.data.pointscan import ReconstructConfig
 from fite_core.data.sampling import sample_surface
+from fite_core.data.scan import load_scan, scan_from_points
 from fite_core.errors import InvalidInputError
+from fite_core.progress import NULL_PROGRESS, Progress
+from fite_core.synthetic.files import write_json, write_scan
 
 
 @dataclass(frozen=True)
@@ -122,3 +130,73 @@ def simulate_capture(
         n = np.concatenate([n, np.tile([0.0, 1.0, 0.0], (len(floor), 1))])
         num_floor = len(floor)
     return CapturedPoints(points=p, normals=n, num_floor=num_floor, seen_fraction=float(seen.mean()))
+
+
+@dataclass(frozen=True, eq=False)
+class CapturedScan:
+    """One training scan of :func:`capture_outfit`: its file and what the intake did to it."""
+
+    file: str
+    captured_points: int
+    seen_fraction: float
+    interpolated_fraction: float
+    repairs: tuple[str, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class CapturedOutfit:
+    """An outfit folder whose training scans were replaced by their simulated captures, meshed again."""
+
+    out_dir: Path
+    scans: tuple[CapturedScan, ...]
+
+
+def capture_outfit(
+    outfit_dir: str | Path,
+    out_dir: str | Path,
+    capture: CaptureConfig | None = None,
+    reconstruct: ReconstructConfig | None = None,
+    progress: Progress = NULL_PROGRESS,
+) -> CapturedOutfit:
+    """A copy of a ``fite synth`` outfit folder whose *training* scans are what the intake makes of
+    their camera captures: each scan mesh captured by :func:`simulate_capture` (its own seed per
+    scan), then meshed by :func:`fite_core.data.pointscan.reconstruct_point_scan` and sampled again
+    with the scan's fit (:func:`fite_core.data.scan.scan_from_points`). The test scans and the ground
+    truth stay as they are, so templates and avatars trained from either folder are scored alike.
+    ``manifest.json`` gains a ``capture`` section (the settings and each scan's figures)."""
+    src, dst = Path(outfit_dir), Path(out_dir)
+    cap = capture or CaptureConfig()
+    manifest = json.loads((src / "manifest.json").read_text())
+    if dst.exists():
+        raise InvalidInputError(f"{dst} exists", "a new output folder")
+    train = [f for f in manifest["frames"] if f["split"] == "train"]
+    points = int(manifest["config"]["points_per_scan"])
+    shutil.copytree(src, dst)
+    done: list[CapturedScan] = []
+    for k, frame in enumerate(train):
+        progress.update("synth.capture", k, len(train), message=frame["file"])
+        progress.check_cancelled()
+        scan = load_scan(src / frame["file"])
+        shot = simulate_capture(scan.vertices, scan.faces, replace(cap, seed=cap.seed + 1000 * k))
+        fit = Fit(pose=scan.pose, transl=scan.transl)
+        seed = int(manifest.get("seed", 0)) + k
+        made = scan_from_points(shot.points, shot.normals, fit, points, seed, reconstruct, frame["file"])
+        write_scan(dst / frame["file"], made)
+        interpolated = next((r for r in made.repairs if "interpolated" in r), "")
+        done.append(
+            CapturedScan(
+                file=frame["file"],
+                captured_points=len(shot.points),
+                seen_fraction=shot.seen_fraction,
+                interpolated_fraction=float(interpolated.split("%")[0]) / 100 if interpolated else 0.0,
+                repairs=made.repairs,
+            )
+        )
+    progress.update("synth.capture", len(train), len(train))
+    manifest["capture"] = {
+        "settings": asdict(cap),
+        "what": "training scans replaced by the intake's mesh of their simulated camera capture",
+        "scans": [asdict(s) for s in done],
+    }
+    write_json(dst / "manifest.json", manifest)
+    return CapturedOutfit(out_dir=dst, scans=tuple(done))
