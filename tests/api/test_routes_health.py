@@ -115,7 +115,10 @@ def test_job_creation_with_the_broker_down_is_503_fast_and_stores_nothing(make_s
             body = assert_problem(r, 503, "broker")
             assert r.headers["Retry-After"] == "5", kind
             assert "nothing was stored" in body["detail"], kind
-            assert elapsed < 2.0, (kind, elapsed)
+            # no retry loop, no wait for a timeout: a refused connection answers at once. The bound is
+            # far above the handling time (ms idle, ~2.6 s seen on a machine at load 12) and far below
+            # what a publish retry policy or a connect timeout loop would cost (tens of seconds).
+            assert elapsed < 10.0, (kind, elapsed)
             assert_nothing_kept(services, before)
 
 
