@@ -1,6 +1,6 @@
 # syntax=docker/dockerfile:1
 # The FITE service's image: the API by default; the workers are the same image with another command,
-# one per queue of api/queue.py (api/serve.py worker_args; docker-compose.yml runs them all):
+# one per queue of api/core/queue.py (api/serve.py worker_args; docker-compose.yml runs them all):
 #   python -m celery -A worker.main worker -Q train --pool solo -n train@%h --loglevel INFO --without-gossip --without-mingle --without-heartbeat
 #   python -m celery -A worker.main worker -Q animate --pool solo -n animate@%h --loglevel INFO --without-gossip --without-mingle --without-heartbeat
 # The install steps are the Makefile's own targets: `make install` in
@@ -44,4 +44,4 @@ USER fite
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
   CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"]
-CMD ["python", "-m", "uvicorn", "--factory", "api.main:app_from_env", "--host", "0.0.0.0", "--port", "8000", "--log-level", "warning", "--no-access-log", "--workers", "2"]
+CMD ["python", "-m", "uvicorn", "--factory", "api.http.app:app_from_env", "--host", "0.0.0.0", "--port", "8000", "--log-level", "warning", "--no-access-log", "--workers", "2"]

@@ -45,9 +45,9 @@ $(STAMP): pyproject.toml | system-deps
 	$(PIP) install -q --no-deps pyrender==0.1.45
 	touch $(STAMP)
 
-# The web viewer's bundle (three.js from the npm registry, bundled by esbuild) into api/viewer/dist/,
+# The web viewer's bundle (three.js from the npm registry, bundled by esbuild) into api/http/viewer/dist/,
 # served at /viewer: npm ci again only when the lock file changes, the bundle again only when a source does.
-VIEWER := api/viewer
+VIEWER := api/http/viewer
 VIEWER_MODULES := $(VIEWER)/node_modules/.package-lock.json
 VIEWER_BUNDLE := $(VIEWER)/dist/viewer.js
 viewer: $(VIEWER_BUNDLE)
@@ -100,7 +100,7 @@ serve: install
 
 # openapi/openapi.json from the app (tests/api/test_openapi.py fails when it drifts).
 openapi: install
-	$(PY) -m api.openapi_doc
+	$(PY) -m api.http.openapi_doc
 
 lint: install
 	$(VENV)/bin/ruff check .

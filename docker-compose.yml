@@ -6,10 +6,10 @@
 # More workers: `docker compose up -d --scale worker-train=3`. Workers on other machines run the same
 # image with the same environment; they need Redis, PostgreSQL and the S3 store reachable (none of
 # them publishes a port here: publish them in a docker-compose.override.yml, behind a firewall).
-# tests/deploy/ checks this file against api/settings.py, api/serve.py, api/queue.py and the Dockerfile.
+# tests/deploy/ checks this file against api/core/settings.py, api/serve.py, api/core/queue.py and the Dockerfile.
 name: fite
 
-# The settings of every FITE process (api/settings.py; the API and the workers read the same ones).
+# The settings of every FITE process (api/core/settings.py; the API and the workers read the same ones).
 x-fite-env: &fite-env
   FITE_DATA_DIR: /data
   DATABASE_URL: postgresql://fite:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in .env}@postgres:5432/fite
@@ -67,11 +67,11 @@ x-worker-healthcheck: &worker-healthcheck
 services:
   api:
     <<: *fite-image
-    command: ["python", "-m", "uvicorn", "--factory", "api.main:app_from_env", "--host", "0.0.0.0", "--port", "8000", "--log-level", "warning", "--no-access-log", "--workers", "2"]
+    command: ["python", "-m", "uvicorn", "--factory", "api.http.app:app_from_env", "--host", "0.0.0.0", "--port", "8000", "--log-level", "warning", "--no-access-log", "--workers", "2"]
     environment:
       <<: *fite-env
       # prometheus-client's multiprocess mode: the API's processes sum their /metrics through files in
-      # this folder, a tmpfs so that it is empty at every start (api/metrics.py)
+      # this folder, a tmpfs so that it is empty at every start (api/http/metrics.py)
       PROMETHEUS_MULTIPROC_DIR: /run/fite-metrics
     tmpfs:
       - /run/fite-metrics
@@ -125,10 +125,10 @@ services:
       - python
       - -c
       - |
-        from api.db.migrate import upgrade
-        from api.jobs import requeue_orphans
-        from api.services import Services
-        from api.settings import get_settings
+        from api.core.db.migrate import upgrade
+        from api.http.jobs import requeue_orphans
+        from api.core.services import Services
+        from api.core.settings import get_settings
         settings = get_settings()
         upgrade(settings.sqlalchemy_url)
         services = Services.from_settings(settings)
@@ -152,7 +152,7 @@ services:
       - |
         import boto3
         from botocore.exceptions import ClientError
-        from api.settings import get_settings
+        from api.core.settings import get_settings
         s = get_settings()
         s3 = boto3.client("s3", endpoint_url=s.s3_endpoint_url, region_name=s.s3_region)
         try:

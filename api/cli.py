@@ -56,9 +56,9 @@ def serve(
     ] = False,
 ) -> None:
     """Run the API, a worker per queue and (without REDIS_URL) an embedded Redis; Ctrl-C stops them all."""
+    from api.core.settings import SettingsError, load_settings
+    from api.core.webhooks import warn_default_secret
     from api.serve import ServeConfig, configure_logging, log_dir, serve_forever, start
-    from api.settings import SettingsError, load_settings
-    from api.webhooks import warn_default_secret
 
     try:
         settings = load_settings(auth_mode=auth, **({"data_dir": data_dir} if data_dir else {}))
@@ -123,10 +123,10 @@ def _database(data_dir: Path | None) -> Iterator[Session]:
     when the settings are bad, the database cannot be reached, or an operation is refused."""
     from sqlalchemy.exc import SQLAlchemyError
 
-    from api.auth import TenancyError
-    from api.db.migrate import upgrade
-    from api.db.session import Database
-    from api.settings import SettingsError, load_settings
+    from api.core.auth import TenancyError
+    from api.core.db.migrate import upgrade
+    from api.core.db.session import Database
+    from api.core.settings import SettingsError, load_settings
 
     try:
         settings = load_settings(**({"data_dir": data_dir} if data_dir else {}))
@@ -170,7 +170,7 @@ def tenants_create(
     data_dir: DataDirOption = None,
 ) -> None:
     """Make a tenant; prints its id and its webhook secret (shown once)."""
-    from api.auth import create_tenant
+    from api.core.auth import create_tenant
 
     with _database(data_dir) as s:
         made = create_tenant(s, name, max_training_jobs)
@@ -181,7 +181,7 @@ def tenants_create(
 @tenants_app.command("list")
 def tenants_list(data_dir: DataDirOption = None) -> None:
     """Every tenant: id, name, training-job limit, usable keys."""
-    from api.auth import list_tenants
+    from api.core.auth import list_tenants
 
     with _database(data_dir) as s:
         typer.echo(f"{'ID':<22} {'NAME':<24} {'MAX TRAINING JOBS':<18} KEYS")
@@ -198,7 +198,7 @@ def tenants_set_limit(
     data_dir: DataDirOption = None,
 ) -> None:
     """Set (or, without --max-training-jobs, reset to the default) a tenant's limit of running training jobs."""
-    from api.auth import set_training_limit
+    from api.core.auth import set_training_limit
 
     with _database(data_dir) as s:
         row = set_training_limit(s, tenant, max_training_jobs)
@@ -210,7 +210,7 @@ def tenants_rotate_webhook_secret(
     tenant: Annotated[str, typer.Argument(help="tenant id or name")], data_dir: DataDirOption = None
 ) -> None:
     """Give a tenant a new webhook secret (printed once); webhooks sent from now on are signed with it."""
-    from api.auth import rotate_webhook_secret
+    from api.core.auth import rotate_webhook_secret
 
     with _database(data_dir) as s:
         typer.echo(rotate_webhook_secret(s, tenant))
@@ -223,7 +223,7 @@ def keys_create(
     data_dir: DataDirOption = None,
 ) -> None:
     """Make an API key; prints the key (only this once: it is stored hashed) on stdout."""
-    from api.auth import create_key
+    from api.core.auth import create_key
 
     with _database(data_dir) as s:
         made = create_key(s, tenant, name)
@@ -237,7 +237,7 @@ def keys_list(
     data_dir: DataDirOption = None,
 ) -> None:
     """API keys (ids only: the keys themselves are not stored)."""
-    from api.auth import list_keys
+    from api.core.auth import list_keys
 
     with _database(data_dir) as s:
         typer.echo(f"{'KEY ID':<22} {'TENANT':<22} {'NAME':<20} {'CREATED':<20} REVOKED")
@@ -253,7 +253,7 @@ def keys_revoke(
     data_dir: DataDirOption = None,
 ) -> None:
     """Revoke a key: requests with it answer 401 from now on."""
-    from api.auth import revoke_key
+    from api.core.auth import revoke_key
 
     with _database(data_dir) as s:
         row = revoke_key(s, key_id)

@@ -9,7 +9,7 @@ checkpoint at the next start).
 It supervises its children: one that exits (a worker killed, say) is started again after a backoff
 (:data:`RESTART_BACKOFF_S`, reset once a child has run :data:`STABLE_AFTER_S`), each restart logged;
 the rest of the service stays up meanwhile, and the job the dead worker ran is sent again by the
-reaper (api/reaper.py) once its heartbeat is older than the lease.
+reaper (api/core/reaper.py) once its heartbeat is older than the lease.
 
 The children's output (uvicorn's, Celery's, the service's own log lines) goes to one file per child
 under ``DATA_DIR/logs/`` (``api.log``, ``worker-train-0.log``, ...; rotated at :data:`LOG_MAX_BYTES`,
@@ -34,8 +34,8 @@ from typing import IO
 
 import httpx
 
-from api.queue import ANIMATE_QUEUE, TRAIN_QUEUE
-from api.settings import Settings
+from api.core.queue import ANIMATE_QUEUE, TRAIN_QUEUE
+from api.core.settings import Settings
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +60,7 @@ class ServeConfig:
 _LEVELS = {"DEBUG": logging.DEBUG, "INFO": logging.INFO, "WARNING": logging.WARNING}
 _LEVELS |= {"WARN": logging.WARNING, "ERROR": logging.ERROR, "CRITICAL": logging.CRITICAL}
 # the start of a log record in the children's formats: Celery's "[time: LEVEL/Process]", the api
-# loggers' "date time LEVEL ..." (api/logcontext.py) and uvicorn's "LEVEL:  ..."
+# loggers' "date time LEVEL ..." (api/core/logcontext.py) and uvicorn's "LEVEL:  ..."
 _RECORD = re.compile(
     r"^(?:\[[^\]]*?: (?P<celery>[A-Z]+)/[^\]]*\]|\d{4}-\d\d-\d\d[ T][\d:.,]+ (?P<api>[A-Z]+) |(?P<uvicorn>[A-Z]+):\s)"
 )
@@ -198,7 +198,7 @@ def configure_logging(folder: Path, console: IO[str] | None = None) -> Path:
 def api_args(host: str, port: int, workers: int = 1) -> list[str]:
     """``python`` arguments of the API (uvicorn, ``workers`` processes)."""
     return [
-        "-m", "uvicorn", "--factory", "api.main:app_from_env", "--host", host, "--port", str(port),
+        "-m", "uvicorn", "--factory", "api.http.app:app_from_env", "--host", host, "--port", str(port),
         "--log-level", "warning", "--no-access-log", "--workers", str(workers),
     ]  # fmt: skip
 
@@ -290,14 +290,14 @@ def supervise(stack: Stack, now: float | None = None) -> None:
 
 
 def start(settings: Settings, config: ServeConfig) -> Stack:
-    from api.db.migrate import upgrade
+    from api.core.db.migrate import upgrade
 
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     upgrade(settings.sqlalchemy_url)
     env = dict(os.environ)
     env["FITE_DATA_DIR"] = str(settings.data_dir.resolve())
     env.setdefault("PYOPENGL_PLATFORM", "osmesa")
-    if not env.get("PROMETHEUS_MULTIPROC_DIR"):  # the API processes add up their /metrics (api/metrics.py)
+    if not env.get("PROMETHEUS_MULTIPROC_DIR"):  # the API processes add up their /metrics (api/http/metrics.py)
         env["PROMETHEUS_MULTIPROC_DIR"] = str(metrics_dir(settings.data_dir.resolve() / "metrics"))
     env["FITE_AUTH_MODE"] = settings.auth_mode  # fite serve's own default is open mode (local use)
     stack = Stack(settings, config, env)
@@ -332,8 +332,8 @@ def wait_ready(stack: Stack, timeout_s: float = READY_TIMEOUT_S) -> None:
 
 def requeue_unfinished(stack: Stack) -> int:
     """Send again the tasks of jobs an earlier run left queued or running (duplicates are ignored)."""
-    from api.jobs import requeue_orphans
-    from api.services import Services
+    from api.core.services import Services
+    from api.http.jobs import requeue_orphans
 
     settings = Settings(**{**stack.settings.model_dump(), "redis_url": stack.env["REDIS_URL"]})
     services = Services.from_settings(settings)

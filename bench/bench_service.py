@@ -223,12 +223,12 @@ def _breakdown(stack: Stack, job_id: str) -> dict:
     """One status request's server time, piece by piece, in this process (same SQLite file)."""
     from pydantic import TypeAdapter
 
-    from api.db.models import Job
-    from api.jobs import job_out
-    from api.main import create_app
-    from api.schemas.jobs import JobOut
-    from api.services import Services
-    from api.settings import Settings
+    from api.core.db.models import Job
+    from api.core.services import Services
+    from api.core.settings import Settings
+    from api.http.app import create_app
+    from api.http.jobs import job_out
+    from api.http.schemas.jobs import JobOut
 
     services = Services.from_settings(
         Settings(data_dir=stack.data_dir, database_url=stack.db_url, redis_url=REDIS_URL, auth_mode="keys")

@@ -52,7 +52,7 @@ def _timed(fn) -> float:
 def _store_figures(tmp: Path) -> list[dict]:
     import boto3
 
-    from api.storage import LocalStore, S3Store, file_sha256
+    from api.core.storage import LocalStore, S3Store, file_sha256
 
     os.environ.setdefault("AWS_ACCESS_KEY_ID", "bench")
     os.environ.setdefault("AWS_SECRET_ACCESS_KEY", "bench")
@@ -97,11 +97,11 @@ def _store_figures(tmp: Path) -> list[dict]:
 
 
 def _metrics_figures(tmp: Path) -> list[dict]:
-    from api.db.migrate import upgrade
-    from api.db.models import Job, utcnow
-    from api.metrics import render
-    from api.services import Services
-    from api.settings import Settings
+    from api.core.db.migrate import upgrade
+    from api.core.db.models import Job, utcnow
+    from api.core.services import Services
+    from api.core.settings import Settings
+    from api.http.metrics import render
 
     url = f"sqlite:///{tmp / 'fite.db'}"
     upgrade(url)

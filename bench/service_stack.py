@@ -106,12 +106,12 @@ class Stack:
         )
 
     def prepare(self) -> None:
-        from api.db.migrate import upgrade
+        from api.core.db.migrate import upgrade
 
         self.data_dir.mkdir(parents=True, exist_ok=True)
         upgrade(self.db_url)
-        from api.auth import create_key
-        from api.db.session import Database
+        from api.core.auth import create_key
+        from api.core.db.session import Database
 
         db = Database(self.db_url)
         try:

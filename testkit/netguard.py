@@ -1,6 +1,6 @@
 """No name lookups outside this machine from the test suite.
 
-The webhook egress rules resolve host names (:mod:`api.egress`), and fuzzed requests (schemathesis)
+The webhook egress rules resolve host names (:mod:`api.core.egress`), and fuzzed requests (schemathesis)
 carry made-up host names: each would be a DNS query to the machine's resolver. The tests never need
 one: every server they talk to is on loopback. :func:`install` wraps :func:`socket.getaddrinfo` so
 that only loopback names (``localhost``, ``*.localhost``, the names of ``/etc/hosts``, TestClient's

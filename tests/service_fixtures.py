@@ -31,9 +31,9 @@ import pytest
 import redis
 from sqlalchemy import Engine, create_engine, text
 
-from api.db.migrate import upgrade
-from api.services import Services
-from api.settings import Settings
+from api.core.db.migrate import upgrade
+from api.core.services import Services
+from api.core.settings import Settings
 
 TEST_PG_URL = os.environ.get("FITE_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 REDIS_DATABASES = 16  # Redis's default: databases 0-15
@@ -213,7 +213,7 @@ class SharedSchema:
 
 
 def _tables() -> list:
-    from api.db.models import Base
+    from api.core.db.models import Base
 
     return list(Base.metadata.sorted_tables)
 
@@ -287,7 +287,7 @@ def service_settings(data_dir: Path, db_url: str, redis_url: str | None, **overr
 
 def api_key(services: Services, tenant: str = "local", name: str = "test") -> str:
     """A new key of ``tenant`` (id or name; ``local`` exists in every migrated database)."""
-    from api.auth import create_key
+    from api.core.auth import create_key
 
     with services.db.session() as s:
         return create_key(s, tenant, name).key

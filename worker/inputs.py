@@ -15,9 +15,9 @@ from typing import Any, TypeVar
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
-from api.bodies import subject_body
-from api.db.models import Animation, Artefact, Avatar, Base, Outfit, Scan, Subject
-from api.storage import StoredObject
+from api.core.bodies import subject_body
+from api.core.db.models import Animation, Artefact, Avatar, Base, Outfit, Scan, Subject
+from api.core.storage import StoredObject
 from worker.runner import InputMissingError, JobContext
 
 log = logging.getLogger(__name__)

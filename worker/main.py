@@ -13,13 +13,13 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 from celery.signals import worker_process_init, worker_ready, worker_shutdown  # noqa: E402
 
-from api.db.models import JobKind  # noqa: E402
-from api.logcontext import WORKER_FORMAT  # noqa: E402
-from api.queue import POSE_TASK, make_celery  # noqa: E402
-from api.reaper import Reaper, start_reaper  # noqa: E402
-from api.services import Services  # noqa: E402
-from api.settings import SettingsError, get_settings  # noqa: E402
-from api.webhooks import warn_default_secret  # noqa: E402
+from api.core.db.models import JobKind  # noqa: E402
+from api.core.logcontext import WORKER_FORMAT  # noqa: E402
+from api.core.queue import POSE_TASK, make_celery  # noqa: E402
+from api.core.reaper import Reaper, start_reaper  # noqa: E402
+from api.core.services import Services  # noqa: E402
+from api.core.settings import SettingsError, get_settings  # noqa: E402
+from api.core.webhooks import warn_default_secret  # noqa: E402
 from worker.runner import run_job  # noqa: E402
 from worker.tasks.animation import AvatarCache, pose_points, run_animation  # noqa: E402
 from worker.tasks.avatar import run_avatar, run_fit_scan  # noqa: E402
@@ -70,7 +70,7 @@ def _ready(**_: object) -> None:
     _set_threads()
     log.info("worker ready (data dir %s)", settings.data_dir)
     warn_default_secret(settings)  # the worker signs the webhooks
-    _reaper = start_reaper(services(), "worker")  # recovery runs wherever the service runs (api/reaper.py)
+    _reaper = start_reaper(services(), "worker")  # recovery runs wherever the service runs (api/core/reaper.py)
 
 
 @worker_shutdown.connect

@@ -32,9 +32,9 @@ from typing import Any
 from sqlalchemy import select, update
 from sqlalchemy.exc import SQLAlchemyError
 
-from api.db.models import Job, JobState, utcnow
-from api.db.session import Database
-from api.logcontext import ContextFilter
+from api.core.db.models import Job, JobState, utcnow
+from api.core.db.session import Database
+from api.core.logcontext import ContextFilter
 from fite_core.progress import CancelToken, Progress, ProgressEvent
 
 log = logging.getLogger(__name__)
@@ -90,7 +90,7 @@ class _TailHandler(logging.Handler):
         self.setFormatter(
             _TailFormatter("%(asctime)s %(levelname)s [job %(job_id)s] %(name)s: %(message)s", "%H:%M:%S")
         )
-        self.addFilter(ContextFilter())  # job_id on records made before api.logcontext was installed
+        self.addFilter(ContextFilter())  # job_id on records made before api.core.logcontext was installed
 
     def emit(self, record: logging.LogRecord) -> None:
         try:

@@ -1,7 +1,7 @@
 """The life of a job inside a worker: claim the row, run the fite_core work with a reporter, and
 record the outcome (succeeded, failed with what and why, cancelled), then call the webhook.
 
-A job whose worker died is re-queued by the reaper (api/reaper.py) once its heartbeat is older than
+A job whose worker died is re-queued by the reaper (api/core/reaper.py) once its heartbeat is older than
 the lease; the next delivery claims it with the next attempt number and resumes from the checkpoint
 in the job's scratch folder (a delivery that finds the row ``running`` with a stale heartbeat takes
 it over the same way). A delivery that finds the job terminal, or running under a live worker (a
@@ -38,13 +38,13 @@ from sqlalchemy import func, select, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
-from api.auth import effective_limit, touch_tenant
-from api.db.models import Job, JobKind, JobState, Tenant, utcnow
-from api.logcontext import job_context
-from api.queue import TRAIN_QUEUE
-from api.reaper import MAX_ATTEMPTS
-from api.services import Services
-from api.settings import Settings
+from api.core.auth import effective_limit, touch_tenant
+from api.core.db.models import Job, JobKind, JobState, Tenant, utcnow
+from api.core.logcontext import job_context
+from api.core.queue import TRAIN_QUEUE
+from api.core.reaper import MAX_ATTEMPTS
+from api.core.services import Services
+from api.core.settings import Settings
 from fite_core.progress import Progress
 from worker.progress import JobReporter, TimeLimit
 
@@ -259,7 +259,7 @@ def _finish(services: Services, job_id: str, attempt: int, state: JobState, **fi
 def run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[str, Any]]) -> None:
     """Run ``body`` for the job, recording its outcome on the row. Never raises for the job's own errors.
 
-    Every log line emitted meanwhile (in this thread) carries the job id (``record.job_id``, api/logcontext.py)."""
+    Every log line emitted meanwhile (in this thread) carries the job id (``record.job_id``, api/core/logcontext.py)."""
     with job_context(job_id):
         _run_job(services, job_id, body)
 

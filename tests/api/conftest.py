@@ -12,7 +12,7 @@ from collections.abc import Iterator
 import pytest
 from fastapi.testclient import TestClient
 
-from api.main import create_app
+from api.http.app import create_app
 from tests.service_fixtures import auth_headers, db_url, make_services, redis_url, synth_root  # noqa: F401
 
 

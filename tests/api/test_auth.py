@@ -15,10 +15,10 @@ from fastapi.testclient import TestClient
 from sqlalchemy import inspect, select, text
 from typer.testing import CliRunner
 
-from api.auth import create_key, create_tenant, revoke_key
-from api.db.models import ApiKey, Subject, Tenant
-from api.main import create_app
-from api.services import Services
+from api.core.auth import create_key, create_tenant, revoke_key
+from api.core.db.models import ApiKey, Subject, Tenant
+from api.core.services import Services
+from api.http.app import create_app
 from tests.api.test_routes_support import assert_problem
 
 BOTH_DATABASES = pytest.mark.parametrize("db_url", ["sqlite", "postgresql"], indirect=True)
@@ -186,7 +186,7 @@ def test_open_mode_needs_no_key_and_acts_as_the_local_tenant(make_services) -> N
 
 
 def test_settings_default_to_keys_mode() -> None:
-    from api.settings import Settings
+    from api.core.settings import Settings
 
     assert Settings().auth_mode == "keys"
     assert Settings(auth_mode="open").auth_mode == "open"

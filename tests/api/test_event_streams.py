@@ -21,11 +21,11 @@ import redis
 import uvicorn
 from fastapi.testclient import TestClient
 
-from api import streams
-from api.auth import create_key, create_tenant, revoke_key
-from api.main import create_app
-from api.services import Services
-from api.streams import KEY_PREFIX, StreamPlaces, StreamsFull
+from api.core import streams
+from api.core.auth import create_key, create_tenant, revoke_key
+from api.core.services import Services
+from api.core.streams import KEY_PREFIX, StreamPlaces, StreamsFull
+from api.http.app import create_app
 from tests.api.test_routes_jobs import add_job, sse_events
 
 WAIT_S = 10.0  # the bound of every wait below

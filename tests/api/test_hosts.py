@@ -1,4 +1,4 @@
-"""The Host header check (api/hosts.py) and ``fite serve``'s refusal of open mode on a network address."""
+"""The Host header check (api/http/hosts.py) and ``fite serve``'s refusal of open mode on a network address."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import pytest
 from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
-from api.hosts import host_name, is_trusted, trusted_hosts
-from api.main import create_app
-from api.settings import Settings
+from api.core.settings import Settings
+from api.http.app import create_app
+from api.http.hosts import host_name, is_trusted, trusted_hosts
 from tests.api.test_routes_support import assert_problem
 
 

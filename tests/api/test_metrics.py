@@ -19,11 +19,11 @@ from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 from sqlalchemy import event
 
-from api import metrics
-from api.db.models import Job, utcnow
-from api.queue import ANIMATE_QUEUE, TRAIN_QUEUE
+from api.core.db.models import Job, utcnow
+from api.core.queue import ANIMATE_QUEUE, TRAIN_QUEUE
+from api.core.services import Services
+from api.http import metrics
 from api.serve import api_args, wait_until_ok
-from api.services import Services
 from tests.api.test_routes_support import (  # noqa: F401
     client_for,
     outfit_fixture,
@@ -200,7 +200,7 @@ def test_job_histograms_in_sql_match_the_reference(services: Services) -> None:
     Python reference, over jobs of every kind and state with random times (off the bucket bounds)."""
     import numpy as np
 
-    from api.metrics import job_histograms, job_histograms_reference
+    from api.http.metrics import job_histograms, job_histograms_reference
 
     rng = np.random.default_rng(7)
     now = utcnow()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from api.openapi_doc import OPENAPI_PATH, openapi_text
+from api.http.openapi_doc import OPENAPI_PATH, openapi_text
 
 NO_ERROR_ROUTES = {"healthz", "listBodies"}  # answer from the process alone: no refusal is possible
 

@@ -1,4 +1,4 @@
-"""api.pointbin: the compact binary format of animated point clouds."""
+"""api.core.pointbin: the compact binary format of animated point clouds."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from api.pointbin import DESCRIPTION, ENCODINGS, MAGIC, MEDIA_TYPE, decode, encode_frames
+from api.core.pointbin import DESCRIPTION, ENCODINGS, MAGIC, MEDIA_TYPE, decode, encode_frames
 from fite_core.errors import InvalidInputError, ShapeError
 
 
@@ -362,5 +362,5 @@ def test_error_source_names_the_format():
 
 
 def test_import_does_not_pull_torch():
-    code = "import sys, api.pointbin, api.ranges, api.uploads; assert 'torch' not in sys.modules"
+    code = "import sys, api.core.pointbin, api.http.ranges, api.http.uploads; assert 'torch' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[2])

@@ -1,4 +1,4 @@
-"""api.ranges: conditional and ranged download responses, from bytes and from files."""
+"""api.http.ranges: conditional and ranged download responses, from bytes and from files."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from fastapi import FastAPI, Request
 from fastapi.testclient import TestClient
 from starlette.responses import StreamingResponse
 
-from api.errors import PROBLEM_JSON, install_error_handlers
-from api.ranges import CHUNK_BYTES, content_disposition, download_response, parse_range, quote_etag
+from api.http.errors import PROBLEM_JSON, install_error_handlers
+from api.http.ranges import CHUNK_BYTES, content_disposition, download_response, parse_range, quote_etag
 
 MEDIA = "application/octet-stream"
 BODY = bytes(range(256)) * 1000 + b"tail"  # 256004 bytes: several 64 KiB chunks

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from api import pointbin
-from api.db.models import Animation, Artefact, Avatar
-from api.queue import ANIMATE_QUEUE, POSE_TASK
-from api.services import Services
+from api.core import pointbin
+from api.core.db.models import Animation, Artefact, Avatar
+from api.core.queue import ANIMATE_QUEUE, POSE_TASK
+from api.core.services import Services
 from tests.api.test_routes_support import (  # noqa: F401
     add_animation,
     add_avatar,

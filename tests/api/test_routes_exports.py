@@ -16,8 +16,8 @@ import trimesh
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from api.db.models import Artefact, Avatar, Job
-from api.services import Services
+from api.core.db.models import Artefact, Avatar, Job
+from api.core.services import Services
 from fite_core.export.preview import background_mask
 from tests.api.test_routes_support import (  # noqa: F401
     add_animation,
@@ -184,7 +184,7 @@ def test_export_and_preview_refusals(client, services, subject, outfit, tmp_path
 
 
 def test_another_tenants_exports_and_previews_answer_404(client, services, subject, outfit, tmp_path):
-    from api.auth import create_tenant
+    from api.core.auth import create_tenant
     from tests.service_fixtures import api_key
 
     avatar_id, _ = add_avatar(services, subject["id"], [outfit["id"]], ["skirt"])
@@ -208,7 +208,7 @@ def test_an_animation_deleted_during_its_export_leaves_no_export_behind(
     client, services, redis_url, dance_animation, monkeypatch
 ):
     import fite_core.export
-    from api.db.models import Animation
+    from api.core.db.models import Animation
 
     real = fite_core.export.export_motion
 

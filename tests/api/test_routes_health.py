@@ -7,9 +7,9 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
-from api.db.session import Database
-from api.services import Services
-from api.storage import open_store
+from api.core.db.session import Database
+from api.core.services import Services
+from api.core.storage import open_store
 from tests.api.test_routes_support import (
     add_avatar,
     add_scan_rows,
@@ -145,7 +145,7 @@ def test_cors_answers_expose_etag_to_the_allowed_origin(cors_client: TestClient)
     """The browser reads ETag (and the range headers) of a cross-origin download only when exposed."""
     services = cors_client.app.state.services
     obj = services.store.put_bytes("avatars/ava_c/x.pt", b"weights")
-    from api.db.models import Artefact
+    from api.core.db.models import Artefact
 
     with services.db.transaction() as s:
         art = Artefact(

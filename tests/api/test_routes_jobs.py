@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from api.db.models import Avatar, Job, JobState
-from api.routes import jobs as jobs_routes
-from api.services import Services
-from api.webhooks import SIGNATURE_HEADER, verify
+from api.core.db.models import Avatar, Job, JobState
+from api.core.services import Services
+from api.core.webhooks import SIGNATURE_HEADER, verify
+from api.http.routes import jobs as jobs_routes
 from tests.api.test_routes_support import (  # noqa: F401
     add_avatar,
     add_scan_rows,
@@ -126,18 +126,18 @@ def test_concurrent_requests_with_one_idempotency_key_answer_the_first_job(
 ) -> None:
     """The race: the second request looks the key up before the first commits, then its insert meets the
     unique key. It answers the first job (not 500), and queues nothing more."""
-    import api.jobs
+    import api.http.jobs
 
     add_scan_rows(services, outfit["id"], 2)
     first = template_job(client, outfit["id"], "race", preset="tiny")
-    real = api.jobs.find_idempotent
+    real = api.http.jobs.find_idempotent
     calls: list[int] = []
 
     def missed_once(*args, **kwargs):  # the look-up that ran before the first request's commit
         calls.append(1)
         return None if len(calls) == 1 else real(*args, **kwargs)
 
-    monkeypatch.setattr(api.jobs, "find_idempotent", missed_once)
+    monkeypatch.setattr(api.http.jobs, "find_idempotent", missed_once)
     second = template_job(client, outfit["id"], "race", preset="tiny")
     assert second.status_code == 202, second.text
     assert second.json()["id"] == first.json()["id"] and len(calls) == 2

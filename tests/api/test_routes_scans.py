@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from api.db.models import Scan
-from api.services import Services
+from api.core.db.models import Scan
+from api.core.services import Services
 from tests.api.test_routes_support import (  # noqa: F401
     assert_nothing_kept,
     assert_problem,

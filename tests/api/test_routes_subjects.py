@@ -7,8 +7,8 @@ from datetime import datetime
 import pytest
 from fastapi.testclient import TestClient
 
-from api.db.models import Animation, Artefact, Avatar, Outfit, Scan, Subject
-from api.services import Services
+from api.core.db.models import Animation, Artefact, Avatar, Outfit, Scan, Subject
+from api.core.services import Services
 from tests.api.test_routes_support import (  # noqa: F401
     add_animation,
     add_avatar,

@@ -24,9 +24,9 @@ import redis
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
-from api.db.models import Animation, Artefact, Avatar, Job, Outfit, Scan, Subject
-from api.main import create_app
-from api.services import Services
+from api.core.db.models import Animation, Artefact, Avatar, Job, Outfit, Scan, Subject
+from api.core.services import Services
+from api.http.app import create_app
 from tests.service_fixtures import auth_headers
 
 PROBLEM_JSON = "application/problem+json"

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 from api import serve
+from api.core.settings import Settings
 from api.serve import ChildLog, ServeConfig, Stack, _spawn, line_level, stop, supervise
-from api.settings import Settings
 
 INFO, WARNING, ERROR = logging.INFO, logging.WARNING, logging.ERROR
 
@@ -24,10 +24,14 @@ INFO, WARNING, ERROR = logging.INFO, logging.WARNING, logging.ERROR
     ("line", "previous", "level"),
     [
         ("[2026-12-19 21:00:00,123: INFO/MainProcess] [job -] celery.worker: Task fite.template received", ERROR, INFO),
-        ("[2026-12-19 21:00:00,123: WARNING/MainProcess] [job -] api.reaper: reaper: job x re-queued", INFO, WARNING),
+        (
+            "[2026-12-19 21:00:00,123: WARNING/MainProcess] [job -] api.core.reaper: reaper: job x re-queued",
+            INFO,
+            WARNING,
+        ),
         ("[2026-12-19 21:00:00,123: ERROR/MainProcess] fite.template[job_1]: crashed", INFO, ERROR),
-        ("2026-12-19 21:00:00,123 INFO [req ab12] api.jobs: job x queued on train", WARNING, INFO),
-        ("2026-12-19 21:00:00,123 ERROR [req ab12] api.errors: unhandled", INFO, ERROR),
+        ("2026-12-19 21:00:00,123 INFO [req ab12] api.http.jobs: job x queued on train", WARNING, INFO),
+        ("2026-12-19 21:00:00,123 ERROR [req ab12] api.http.errors: unhandled", INFO, ERROR),
         ("WARNING:  Invalid HTTP request received.", INFO, WARNING),
         ("INFO:     Started server process [12]", WARNING, INFO),
         ("Traceback (most recent call last):", INFO, ERROR),
@@ -46,7 +50,7 @@ def test_a_childs_output_goes_to_its_file_and_only_warnings_and_errors_to_the_co
     lines = [
         " -------------- train0@host v5.5.0 (banner)",
         "[2026-12-19 21:00:00,123: INFO/MainProcess] [job j1] worker.runner: job j1 started",
-        "[2026-12-19 21:00:01,000: WARNING/MainProcess] [job -] api.reaper: reaper: job j2 re-queued",
+        "[2026-12-19 21:00:01,000: WARNING/MainProcess] [job -] api.core.reaper: reaper: job j2 re-queued",
         "[2026-12-19 21:00:02,000: ERROR/MainProcess] [job j1] worker.runner: job j1 crashed:",
         "Traceback (most recent call last):",
         '  File "x.py", line 1, in <module>',
@@ -124,7 +128,7 @@ def test_fite_serve_runs_the_supervisor_until_a_signal(tmp_path: Path) -> None:
 import logging, os, signal, sys, threading, time
 sys.path.insert(0, {str(Path(__file__).resolve().parents[2])!r})
 from api.serve import ServeConfig, Stack, _spawn, serve_forever
-from api.settings import Settings
+from api.core.settings import Settings
 logging.basicConfig(level=logging.WARNING)
 stack = Stack(Settings(data_dir={str(tmp_path)!r}, redis_url=None), ServeConfig(), dict(os.environ))
 _spawn(stack, "worker-train-0", ["-c", "import time; time.sleep(120)"])

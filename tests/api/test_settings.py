@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from api.settings import SettingsError, load_settings
+from api.core.settings import SettingsError, load_settings
 
 
 def test_defaults_and_the_unprefixed_urls(monkeypatch, tmp_path):

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from api.services import Services
-from api.settings import Settings
-from api.storage import ArtefactStore, LocalStore, S3Store, StoreUnavailableError, file_sha256, open_store
+from api.core.services import Services
+from api.core.settings import Settings
+from api.core.storage import ArtefactStore, LocalStore, S3Store, StoreUnavailableError, file_sha256, open_store
 from testkit.ports import free_port
 from tests.api.test_routes_support import add_template, assert_problem, client_for
 from tests.s3_fixtures import S3Server, s3_bucket, s3_server  # noqa: F401

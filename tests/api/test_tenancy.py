@@ -26,12 +26,12 @@ from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, inspect, select, text
 from sqlalchemy.exc import IntegrityError
 
-from api.auth import create_key, create_tenant
-from api.db.migrate import downgrade, upgrade
-from api.db.models import Artefact, Job, Scan, Tenant
-from api.main import create_app
-from api.services import Services
-from api.webhooks import SIGNATURE_HEADER, verify
+from api.core.auth import create_key, create_tenant
+from api.core.db.migrate import downgrade, upgrade
+from api.core.db.models import Artefact, Job, Scan, Tenant
+from api.core.services import Services
+from api.core.webhooks import SIGNATURE_HEADER, verify
+from api.http.app import create_app
 from tests.api.test_auth import app_routes
 from tests.api.test_routes_support import (  # noqa: F401
     add_animation,

@@ -1,4 +1,4 @@
-"""Per-tenant caps (api/caps.py): jobs queued, animate-queue jobs queued or running, stored bytes.
+"""Per-tenant caps (api/http/caps.py): jobs queued, animate-queue jobs queued or running, stored bytes.
 
 Each cap is refused with the numbers (what the tenant has, the cap, the setting) and nothing stored
 (no row, no file, no task message); under the cap the same request is accepted; another tenant is
@@ -19,11 +19,11 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select, update
 
-from api.auth import create_key, create_tenant
-from api.db.models import Artefact, Job, JobState, Scan
-from api.main import create_app
-from api.services import Services
-from api.settings import MB
+from api.core.auth import create_key, create_tenant
+from api.core.db.models import Artefact, Job, JobState, Scan
+from api.core.services import Services
+from api.core.settings import MB
+from api.http.app import create_app
 from tests.api.test_routes_support import (  # noqa: F401
     add_animation,
     add_avatar,
@@ -147,7 +147,7 @@ def _tenant_bytes(services: Services, tenant_id: str, outfit_id: str) -> int:
 
 
 def _tenant_id(services: Services, name: str) -> str:
-    from api.auth import find_tenant
+    from api.core.auth import find_tenant
 
     with services.db.session() as s:
         return find_tenant(s, name).id

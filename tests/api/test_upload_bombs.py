@@ -1,7 +1,7 @@
 """Decompression bombs at the scan upload's intake, measured in a child process (issue 18, finding 4).
 
 The bomb of the issue: a 2 MB npz with three 700 MiB arrays of zeros under unknown key names. Each case
-runs the intake (api/scan_intake.read_scans, what POST /v1/outfits/{id}/scans calls) in a fresh Python
+runs the intake (api/http/scan_intake.read_scans, what POST /v1/outfits/{id}/scans calls) in a fresh Python
 whose peak resident memory is measured from its resident size just before (Linux: the peak is reset
 through ``/proc/self/clear_refs`` and read as ``VmHWM``): a refusal must cost under 100 MB.
 A control case that does inflate shows the measurement sees it.
@@ -25,8 +25,8 @@ CHILD = r"""
 import json, shutil, sys, tempfile
 from pathlib import Path
 import numpy as np
-from api.errors import ApiError
-from api.scan_intake import read_scans
+from api.http.errors import ApiError
+from api.http.scan_intake import read_scans
 
 def proc_status(field):
     for line in open("/proc/self/status"):

@@ -1,4 +1,4 @@
-"""api.uploads: streaming multipart uploads to disk, limits and refusals that leave nothing behind."""
+"""api.http.uploads: streaming multipart uploads to disk, limits and refusals that leave nothing behind."""
 
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ from fastapi import FastAPI, Request
 from fastapi.testclient import TestClient
 from starlette.requests import ClientDisconnect
 
-from api.errors import PROBLEM_JSON, install_error_handlers
-from api.uploads import TEXT_FIELD_LIMIT, ReceivedForm, receive_form, sanitise_filename
+from api.http.errors import PROBLEM_JSON, install_error_handlers
+from api.http.uploads import TEXT_FIELD_LIMIT, ReceivedForm, receive_form, sanitise_filename
 
 MB = 1024 * 1024
 BOUNDARY = "----fite-test-boundary-7MA4YWxkTrZu0gW"

@@ -1,4 +1,4 @@
-"""Webhook egress rules (api/egress.py, api/webhooks.py).
+"""Webhook egress rules (api/core/egress.py, api/core/webhooks.py).
 
 Refusals of addresses outside loopback are tested with the validator alone (no job, no socket): a
 fake resolver stands for DNS. Every test that sends does so to a listener on 127.0.0.1.
@@ -17,9 +17,9 @@ from ipaddress import ip_address
 import pytest
 from fastapi.testclient import TestClient
 
-from api.egress import EgressPolicy, EgressRefused, check_url, numeric_ipv4
-from api.services import Services
-from api.webhooks import DELIVERED, FAILED, WebhookSender, deliver, notify_job
+from api.core.egress import EgressPolicy, EgressRefused, check_url, numeric_ipv4
+from api.core.services import Services
+from api.core.webhooks import DELIVERED, FAILED, WebhookSender, deliver, notify_job
 from tests.api.test_routes_jobs import template_job
 from tests.api.test_routes_support import (  # noqa: F401
     add_scan_rows,
@@ -257,7 +257,7 @@ def _flood(conn: socket.socket, stop: threading.Event) -> None:
 
 
 def test_a_trickling_receiver_is_cut_at_the_deadline(services: Services, monkeypatch) -> None:
-    monkeypatch.setattr("api.webhooks.ATTEMPTS", 1)
+    monkeypatch.setattr("api.core.webhooks.ATTEMPTS", 1)
     settings = _settings(services, webhook_allow_private=True, webhook_timeout_s=1.0)
     with raw_server(_trickle) as port:
         start = time.monotonic()
@@ -267,7 +267,7 @@ def test_a_trickling_receiver_is_cut_at_the_deadline(services: Services, monkeyp
 
 
 def test_a_long_answer_is_cut_at_the_size_cap(services: Services, monkeypatch) -> None:
-    monkeypatch.setattr("api.webhooks.ATTEMPTS", 1)
+    monkeypatch.setattr("api.core.webhooks.ATTEMPTS", 1)
     settings = _settings(services, webhook_allow_private=True, webhook_timeout_s=20.0, webhook_max_response_kb=64)
     with raw_server(_flood) as port:
         start = time.monotonic()
@@ -280,7 +280,7 @@ def test_webhook_status_holds_no_network_error_text(
 ) -> None:
     """A refused connection and an HTTP error both read ``failed``: no port-scanner oracle."""
     monkeypatch.setattr(services.settings, "webhook_allow_private", True)
-    monkeypatch.setattr("api.webhooks.ATTEMPTS", 1)
+    monkeypatch.setattr("api.core.webhooks.ATTEMPTS", 1)
     add_scan_rows(services, outfit["id"], 2)
     closed = socket.socket()
     closed.bind(("127.0.0.1", 0))
@@ -322,8 +322,8 @@ def test_the_sender_queue_is_bounded_and_drops_with_a_log(caplog) -> None:
 
 
 def test_the_default_secret_is_warned_about_at_start_up(caplog) -> None:
-    from api.settings import Settings
-    from api.webhooks import warn_default_secret
+    from api.core.settings import Settings
+    from api.core.webhooks import warn_default_secret
 
     assert warn_default_secret(Settings(webhook_secret="change-me"))
     assert "FITE_WEBHOOK_SECRET is the default 'change-me'" in caplog.text

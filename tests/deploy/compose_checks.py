@@ -1,10 +1,10 @@
 """Static checks of docker-compose.yml and .env.example against the code they deploy.
 
-The variables the FITE services set must be settings of ``api.settings.Settings`` (names derived from
+The variables the FITE services set must be settings of ``api.core.settings.Settings`` (names derived from
 its fields, prefix and aliases, so a renamed setting breaks the check), read by the settings class
 itself as the processes would, and agree with the other services (Redis's password, PostgreSQL's
 user and database, the S3 store's port and identity). The commands are ``api.serve``'s own command
-lines on ``api.queue``'s queues. Every check returns a list of problems (empty: fine).
+lines on ``api.core.queue``'s queues. Every check returns a list of problems (empty: fine).
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ from urllib.parse import urlsplit
 import yaml
 from pydantic import AliasChoices, AliasPath
 
-from api.queue import QUEUES
+from api.core.queue import QUEUES
+from api.core.settings import Settings, SettingsError, load_settings
 from api.serve import worker_args
-from api.settings import Settings, SettingsError, load_settings
 from tests.deploy.dockerfile_checks import (
     ROOT,
     check_api_command,
@@ -49,7 +49,7 @@ FITE_PROCESSES = ("api", "worker-train", "worker-animate")
 WORKERS = ("worker-train", "worker-animate")
 BACKING = ("redis", "postgres", "s3")
 STATEFUL_MOUNTS = {"redis": "/data", "postgres": "/var/lib/postgresql/data", "s3": "/data"}
-# Settings every deployed FITE process must be given (field names of api.settings.Settings): a
+# Settings every deployed FITE process must be given (field names of api.core.settings.Settings): a
 # renamed field makes the check fail, and so does a deployment that leaves one to its default.
 DEPLOYMENT_SETTINGS = (
     "data_dir",
@@ -67,7 +67,7 @@ THIRD_PARTY_ENV = {
     "AWS_ACCESS_KEY_ID": "boto3's credential chain (the S3 store)",
     "AWS_SECRET_ACCESS_KEY": "boto3's credential chain (the S3 store)",
     "PYOPENGL_PLATFORM": "PyOpenGL (off-screen rendering)",
-    "PROMETHEUS_MULTIPROC_DIR": "prometheus-client's multiprocess mode (the API's processes, api/metrics.py)",
+    "PROMETHEUS_MULTIPROC_DIR": "prometheus-client's multiprocess mode (the API's processes, api/http/metrics.py)",
 }
 # Of those, the ones that belong to one process kind (the rest must be the same for every FITE process).
 PER_PROCESS_ENV = frozenset({"PROMETHEUS_MULTIPROC_DIR"})
@@ -394,7 +394,7 @@ def _check_environment(raw: Mapping[str, Any], services: Mapping[str, Any], fite
     for name, env in envs.items():
         for var in env:
             if var.upper() not in known and var not in THIRD_PARTY_ENV:
-                problems.append(f"{name}: {var} is not a setting of api.settings.Settings (nor a known library's)")
+                problems.append(f"{name}: {var} is not a setting of api.core.settings.Settings (nor a known library's)")
         shared, api_shared = _shared(env), _shared(envs["api"])
         if shared != api_shared:
             diff = sorted(set(shared.items()) ^ set(api_shared.items()))
@@ -459,14 +459,14 @@ def _check_values(services: Mapping[str, Any]) -> list[str]:
 
 
 def _check_commands(services: Mapping[str, Any], fite: list[str], dockerfile_text: str | None) -> list[str]:
-    """Workers: api.serve.worker_args on every queue of api.queue; the API: api.serve.api_args, the
+    """Workers: api.serve.worker_args on every queue of api.core.queue; the API: api.serve.api_args, the
     Dockerfile's CMD, its port published; the one-shot programs resolve."""
     problems, queues = [], set()
     for name in WORKERS:
         argv = argv_of(services[name].get("command"))
         queue, node = flag_value(argv, "-Q"), flag_value(argv, "-n")
         if queue not in QUEUES:
-            problems.append(f"{name}: queue {queue!r} is not one of api.queue.QUEUES {QUEUES}")
+            problems.append(f"{name}: queue {queue!r} is not one of api.core.queue.QUEUES {QUEUES}")
             continue
         queues.add(queue)
         if argv != (expected := ["python", *worker_args(queue, str(node))]):

@@ -17,7 +17,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from api.queue import QUEUES
+from api.core.queue import QUEUES
 from api.serve import api_args, worker_args
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -412,7 +412,7 @@ DOCKERIGNORE_REQUIRED = {
     ".git": ".git/HEAD",
     ".venv": ".venv/bin/python",
     "out": "out/demo/x",
-    "node_modules": "api/viewer/node_modules/three/package.json",
+    "node_modules": "api/http/viewer/node_modules/three/package.json",
     "data": "data/x",
     "fite-data": "fite-data/fite.db",
     ".env": ".env",
@@ -445,6 +445,6 @@ def check_dockerignore(text: str) -> list[str]:
         if not dockerignore_excludes(patterns, example)
     ] + [
         f".dockerignore excludes {keep}, which the image is built from"
-        for keep in ("Makefile", "pyproject.toml", "api/main.py", "fite_core/data/assets/motions/dance_127f.npz")
+        for keep in ("Makefile", "pyproject.toml", "api/http/app.py", "fite_core/data/assets/motions/dance_127f.npz")
         if dockerignore_excludes(patterns, keep)
     ]

@@ -1,6 +1,6 @@
 """docker-compose.yml and .env.example: every service, healthcheck and volume; every variable a setting
-of api.settings.Settings (names derived from the class) with values that agree across the services;
-commands that are api.serve's on api.queue's queues; the one-shot jobs run for real (the migration on
+of api.core.settings.Settings (names derived from the class) with values that agree across the services;
+commands that are api.serve's on api.core.queue's queues; the one-shot jobs run for real (the migration on
 SQLite, the bucket creation on a moto S3 server); every broken variant caught by the checker."""
 
 from __future__ import annotations
@@ -157,7 +157,7 @@ BROKEN = [
     (_set("api", "depends_on", ["redis", "postgres", "s3", "db-init", "s3-init"]), "without conditions"),
     (_set("worker-train", "depends_on", {"redis": {"condition": "service_started"}}), "needs condition"),
     (_set("worker-train", "depends_on", {"redis": {"condition": "service_healthy"}}), "does not wait for postgres"),
-    (_replace_in_command("worker-train", "train", "trian"), "not one of api.queue.QUEUES"),
+    (_replace_in_command("worker-train", "train", "trian"), "not one of api.core.queue.QUEUES"),
     (_replace_in_command("worker-animate", "animate", "train"), "not every queue"),
     (_replace_in_command("worker-train", "worker.main", "worker.mian"), "module 'worker.mian' does not exist"),
     (_replace_in_command("worker-train", "--without-mingle", "--with-mingle"), "is not api.serve.worker_args"),
@@ -168,7 +168,10 @@ BROKEN = [
     (_set_env("api", "PROMETHEUS_MULTIPROC_DIR", None), "without PROMETHEUS_MULTIPROC_DIR"),
     (_set("api", "tmpfs", None), "is not a tmpfs"),
     (_replace_in_command("s3-init", "s.s3_bucket", "s.s3_buckett"), "Settings has no 's3_buckett'"),
-    (_replace_in_command("db-init", "api.db.migrate", "api.db.migrations_gone"), "api.db.migrations_gone"),
+    (
+        _replace_in_command("db-init", "api.core.db.migrate", "api.core.db.migrations_gone"),
+        "api.core.db.migrations_gone",
+    ),
     (_replace_in_command("db-init", "import requeue_orphans", "import requeue_orphan"), "no 'requeue_orphan'"),
     (_replace_in_command("db-init", "upgrade(", "upgrade(("), "does not compile"),
     (_set("worker-train", "stop_signal", None), "stop cold"),
@@ -215,7 +218,7 @@ def _run(service: str, env: dict[str, str]) -> subprocess.CompletedProcess:
 def test_the_db_init_job_brings_a_database_to_the_newest_schema(tmp_path: Path) -> None:
     from alembic.script import ScriptDirectory
 
-    from api.db.migrate import alembic_config
+    from api.core.db.migrate import alembic_config
 
     db = tmp_path / "fite.db"
     done = _run("db-init", _process_env("db-init", DATABASE_URL=f"sqlite:///{db}", FITE_DATA_DIR=str(tmp_path)))

@@ -104,7 +104,7 @@ BROKEN = [
     ),
     ("COPY --from=build /app /app", "COPY --from=builder /app /app", "names no stage"),
     ('"--host", "0.0.0.0"', '"--host", "127.0.0.1"', "must listen on 0.0.0.0"),
-    ("api.main:app_from_env", "api.main:app_from_nowhere", "has no attribute 'app_from_nowhere'"),
+    ("api.http.app:app_from_env", "api.http.app:app_from_nowhere", "has no attribute 'app_from_nowhere'"),
     ('"--no-access-log", ', "", "is not api.serve.api_args"),
     ("PYOPENGL_PLATFORM=osmesa", "PYOPENGL_PLATFORM=egl", "PYOPENGL_PLATFORM=osmesa"),
     ("EXPOSE 8000", "EXPOSE 9000", "EXPOSE"),

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from api import pointbin
 from api.client import FiteClient
-from api.webhooks import SIGNATURE_HEADER, verify
+from api.core import pointbin
+from api.core.webhooks import SIGNATURE_HEADER, verify
 from tests.e2e.conftest import upload_outfit
 
 pytestmark = pytest.mark.slow

@@ -18,7 +18,7 @@ from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 
 from api.client import FiteClient
-from api.db.models import Job
+from api.core.db.models import Job
 from tests.e2e.stack import ServiceStack
 from tests.s3_fixtures import S3_ENV, S3Server, s3_bucket, s3_server  # noqa: F401
 

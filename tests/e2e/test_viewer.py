@@ -24,10 +24,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from api import pointbin
 from api.client import FiteClient
-from api.main import create_app
-from api.routes import viewer as viewer_routes
+from api.core import pointbin
+from api.http.app import create_app
+from api.http.routes import viewer as viewer_routes
 from tests.e2e.conftest import upload_outfit
 from tests.service_fixtures import make_services  # noqa: F401
 
@@ -183,7 +183,7 @@ def test_js_pointbin_reader_matches_the_server(tmp_path: Path, encoding: str) ->
 
 
 def test_js_event_stream_parser_any_split() -> None:
-    """The job-events stream as the server writes it (api/routes/jobs.py), CRLF and CR line ends,
+    """The job-events stream as the server writes it (api/http/routes/jobs.py), CRLF and CR line ends,
     comments and a multi-line data field, fed in pieces of every size: the same events."""
     text = (
         "retry: 2000\n\n"
@@ -300,7 +300,7 @@ def make_key(db_url: str) -> str:
     from sqlalchemy import create_engine
     from sqlalchemy.orm import Session
 
-    from api.auth import create_key
+    from api.core.auth import create_key
 
     engine = create_engine(db_url)
     try:

@@ -14,7 +14,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from api.settings import Settings
+from api.core.settings import Settings
 from tests.e2e.stack import ServiceStack
 
 # the modules that use the session's live service (conftest.trained_live) are one pytest-xdist group,
@@ -50,8 +50,8 @@ class Live:
 
 def make_key(db_url: str) -> str:
     """A tenant and an API key, made in the database as `fite keys create` makes them."""
-    from api.auth import create_key, create_tenant
-    from api.db.session import Database
+    from api.core.auth import create_key, create_tenant
+    from api.core.db.session import Database
 
     db = Database(db_url)
     try:

@@ -1,4 +1,4 @@
-"""Request limits in-process (api/limits.py): the size of a non-upload body (413 before it is read),
+"""Request limits in-process (api/http/limits.py): the size of a non-upload body (413 before it is read),
 the rate per client counted in Redis (429 with Retry-After, shared by every app on that Redis), the
 exempt health routes, and the fail-open behaviour when Redis is down."""
 
@@ -11,9 +11,9 @@ from collections.abc import Iterator
 import pytest
 from fastapi.testclient import TestClient
 
-from api import limits
-from api.db.models import Subject
-from api.main import create_app
+from api.core.db.models import Subject
+from api.http import limits
+from api.http.app import create_app
 
 PROBLEM = "application/problem+json"
 
@@ -127,12 +127,12 @@ def test_two_api_processes_share_one_count(make_services, frozen_clock):
 
 
 def test_the_rate_limit_fails_open_with_a_log_line_when_redis_is_down(make_services, frozen_clock, caplog):
-    caplog.set_level(logging.WARNING, logger="api.limits")
+    caplog.set_level(logging.WARNING, logger="api.http.limits")
     with make_client(make_services, rate_limit_per_min=2, redis_url="redis://127.0.0.1:9/0") as c:
         codes = [c.get("/v1/bodies").status_code for _ in range(6)]
         assert codes == [200] * 6
         assert c.get("/readyz").status_code == 503  # the outage shows where it should
-    lines = [r.getMessage() for r in caplog.records if r.name == "api.limits"]
+    lines = [r.getMessage() for r in caplog.records if r.name == "api.http.limits"]
     assert len(lines) == 1 and "Redis is unreachable" in lines[0] and "requests pass" in lines[0]
 
 

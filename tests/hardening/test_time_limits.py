@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from api.db.models import LOCAL_TENANT, Job, JobKind, JobState
+from api.core.db.models import LOCAL_TENANT, Job, JobKind, JobState
 from fite_core.errors import CancelledError
 from worker import progress as worker_progress
 from worker.progress import JobReporter, TimeLimit

@@ -7,8 +7,8 @@ import logging
 
 import pytest
 
-from api.db.models import Job
-from api.logcontext import WORKER_FORMAT, job_id_var
+from api.core.db.models import Job
+from api.core.logcontext import WORKER_FORMAT, job_id_var
 from worker.runner import run_job
 
 log = logging.getLogger("fite_core.test_job_logs")

@@ -1,4 +1,4 @@
-"""The job reaper (api/reaper.py) against the machine's Redis and both databases: jobs of silent workers
+"""The job reaper (api/core/reaper.py) against the machine's Redis and both databases: jobs of silent workers
 re-queued and sent again, lost queued tasks sent again, abandoned jobs failed, the lock held by one
 process; and the worker's side: writes fenced by the delivery's attempt, the final write tried again."""
 
@@ -13,9 +13,9 @@ from prometheus_client.parser import text_string_to_metric_families
 from sqlalchemy import event
 from sqlalchemy.exc import OperationalError
 
-from api import metrics
-from api.db.models import Job, utcnow
-from api.reaper import MAX_ATTEMPTS, Reaper, pending_task_ids, scan
+from api.core.db.models import Job, utcnow
+from api.core.reaper import MAX_ATTEMPTS, Reaper, pending_task_ids, scan
+from api.http import metrics
 from worker import runner
 from worker.progress import JobReporter
 from worker.runner import claim, run_job
@@ -267,7 +267,7 @@ def test_a_claim_is_tried_again_on_a_database_error(services, monkeypatch):
 
 
 def test_requeue_at_start_up_sends_only_the_tasks_missing_from_redis(services):
-    from api.jobs import requeue_orphans
+    from api.http.jobs import requeue_orphans
 
     waiting, lost, running = add_job(services), add_job(services), silent_job(services)
     add_job(services, state="succeeded")

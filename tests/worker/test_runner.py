@@ -8,7 +8,7 @@ from datetime import timedelta
 import pytest
 from sqlalchemy import event
 
-from api.db.models import Job, JobState, utcnow
+from api.core.db.models import Job, JobState, utcnow
 from fite_core.errors import InvalidInputError
 from worker import runner
 from worker.progress import JobReporter

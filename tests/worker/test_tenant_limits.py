@@ -14,10 +14,10 @@ import pytest
 import redis
 from fastapi.testclient import TestClient
 
-from api.auth import create_key, create_tenant
-from api.db.models import Job, Tenant, utcnow
-from api.main import create_app
-from api.queue import TRAIN_QUEUE
+from api.core.auth import create_key, create_tenant
+from api.core.db.models import Job, Tenant, utcnow
+from api.core.queue import TRAIN_QUEUE
+from api.http.app import create_app
 from tests.api.test_routes_support import add_scan_rows
 from worker import runner
 from worker.runner import WAIT_RETRY_S, claim, run_job
@@ -197,7 +197,7 @@ def test_the_api_shows_a_waiting_job_as_queued_with_the_reason(make_services, re
 def test_the_worker_signs_a_tenants_webhook_with_the_tenants_secret(services, monkeypatch) -> None:
     """The webhook a worker sends on the terminal state: the job's tenant's secret, not FITE_WEBHOOK_SECRET;
     sent by the background sender, so the job's run does not wait for the receiver."""
-    from api.webhooks import SIGNATURE_HEADER, verify
+    from api.core.webhooks import SIGNATURE_HEADER, verify
 
     acme = tenant(services, "acme")
     with services.db.session() as s:

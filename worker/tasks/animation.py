@@ -11,9 +11,9 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
-from api import pointbin
-from api.db.models import Animation
-from api.storage import file_sha256
+from api.core import pointbin
+from api.core.db.models import Animation
+from api.core.storage import file_sha256
 from worker.inputs import animation_inputs
 from worker.runner import InputMissingError, JobContext
 from worker.tasks.export import animation_preview

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from api.db.models import Artefact, Avatar, Outfit, Scan, Subject
+from api.core.db.models import Artefact, Avatar, Outfit, Scan, Subject
 from worker.inputs import local_file, outfit_folder, row, store_artefact, subject_model
 from worker.runner import InputMissingError, JobContext
 from worker.tasks.export import avatar_preview

@@ -6,7 +6,7 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from api.db.models import Animation, Artefact
+from api.core.db.models import Animation, Artefact
 from worker.inputs import animation_inputs, store_artefact
 from worker.runner import InputMissingError, JobContext
 

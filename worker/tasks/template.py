@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from api.db.models import Outfit, Subject
+from api.core.db.models import Outfit, Subject
 from worker.inputs import outfit_folder, row, skinning_field, store_artefact, subject_model
 from worker.runner import JobContext
 

@@ -1,0 +1,3 @@
+"""What the API and the worker share, free of HTTP: settings, the database (models, sessions,
+migrations), artefact storage, the Celery app and its queues, tenants and keys, webhooks and their
+egress rules, bodies, the job reaper, event-stream places, log context and the service's errors."""

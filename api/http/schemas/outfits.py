@@ -1,0 +1,42 @@
+"""Outfits of a subject and their scans."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+from api.http.schemas.common import NAME_PATTERN, UtcDateTime
+
+Split = Literal["train", "test"]
+
+
+class OutfitCreate(BaseModel):
+    name: str = Field(pattern=NAME_PATTERN, description="unique within the subject")
+
+
+class OutfitOut(BaseModel):
+    id: str
+    subject_id: str
+    name: str
+    train_scans: int
+    test_scans: int
+    template_id: str | None = Field(description="artefact id of the stage-one template, once trained")
+    created_at: UtcDateTime
+
+
+class ScanOut(BaseModel):
+    id: str
+    outfit_id: str
+    split: Split
+    filename: str
+    sha256: str = Field(description="of the stored (validated, normalised) FITE scan npz")
+    size: int
+    summary: dict[str, Any]
+    created_at: UtcDateTime
+
+
+class ScanUploadOut(BaseModel):
+    """What an upload stored: one scan, or one per frame of a zip."""
+
+    scans: list[ScanOut]
