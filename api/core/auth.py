@@ -22,7 +22,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from api.core.db.models import LOCAL_TENANT, ApiKey, Tenant, utcnow
-from api.http.errors import ApiError
+from api.core.errors import UnauthorizedError
 
 KEY_PREFIX = "fite_"
 KEY_ID_HEX = 16
@@ -167,13 +167,13 @@ def list_tenants(session: Session) -> list[tuple[Tenant, int]]:
 
 
 # ---------------------------------------------------------------------------------------------- requests
-def unauthorized(detail: str, error: str | None = None) -> ApiError:
-    challenge = 'Bearer realm="fite"' + (f', error="{error}"' if error else "")
-    return ApiError(401, detail, KEY_ACCEPTED, headers={"WWW-Authenticate": challenge})
+def unauthorized(detail: str, error: str | None = None) -> UnauthorizedError:
+    """A refused key (401 with a ``WWW-Authenticate`` challenge naming ``error``, when given)."""
+    return UnauthorizedError(detail, KEY_ACCEPTED, reason=error)
 
 
 def tenant_of_key(session: Session, key: str) -> Tenant:
-    """The tenant of a presented key; a 401 :class:`ApiError` when it is malformed, unknown or revoked."""
+    """The tenant of a presented key; an :class:`UnauthorizedError` when it is malformed, unknown or revoked."""
     m = _KEY.match(key)
     if m is None:
         hmac.compare_digest(_DUMMY_HASH, key_sha256(key))

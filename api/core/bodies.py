@@ -8,8 +8,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from api.core.errors import InvalidRequestError
 from api.core.settings import Settings
-from api.http.errors import ApiError
 
 if TYPE_CHECKING:
     from fite_core.body.model import BodyModel
@@ -26,7 +26,9 @@ def body_spec(settings: Settings, name: str) -> str:
     if name == DEFAULT:
         return DEFAULT
     if name not in settings.body_models:
-        raise ApiError(422, f"unknown body {name!r}", f"one of: {', '.join(body_names(settings))} (GET /v1/bodies)")
+        raise InvalidRequestError(
+            f"unknown body {name!r}", f"one of: {', '.join(body_names(settings))} (GET /v1/bodies)"
+        )
     return str(Path(settings.body_models[name]).resolve())
 
 
@@ -49,17 +51,17 @@ def num_betas(body: BodyModel) -> int:
 
 
 def subject_body(settings: Settings, name: str, betas: list[float] | None) -> BodyModel:
-    """The (shaped) body of a subject; 422 when betas do not fit the model."""
+    """The (shaped) body of a subject; :class:`InvalidRequestError` (422) when betas do not fit the model."""
     base = _load(body_spec(settings, name))
     if not betas:
         return base
     count = num_betas(base)
     if count == 0:
-        raise ApiError(
-            422, f"body {name!r} has no shape blendshapes, but {len(betas)} betas were given", "betas omitted (null)"
+        raise InvalidRequestError(
+            f"body {name!r} has no shape blendshapes, but {len(betas)} betas were given", "betas omitted (null)"
         )
     if len(betas) > count:
-        raise ApiError(422, f"{len(betas)} betas for body {name!r}", f"at most {count} betas")
+        raise InvalidRequestError(f"{len(betas)} betas for body {name!r}", f"at most {count} betas")
     return _shaped(body_spec(settings, name), tuple(float(b) for b in betas))
 
 
@@ -76,8 +78,7 @@ def check_fit_betas(subject_betas: list[float] | None, fit_betas: object, source
     padded[: len(fit)] = fit
     if not np.allclose(padded, ref, atol=BETAS_ATOL):
         worst = int(np.argmax(np.abs(padded - ref)))
-        raise ApiError(
-            422,
+        raise InvalidRequestError(
             f"{source}: the fit's betas differ from the subject's "
             f"(beta {worst}: {padded[worst]:.4g} vs {ref[worst]:.4g})",
             "fits of this subject's shape (the betas given when the subject was created), or a fit without betas",

@@ -11,12 +11,12 @@ import redis
 from celery import Celery
 
 from api.core.db.session import Database
+from api.core.errors import BrokerUnavailableError
 from api.core.queue import make_celery
 from api.core.settings import Settings
 from api.core.storage import ArtefactStore, open_store
 from api.core.streams import StreamPlaces
 from api.core.webhooks import WebhookSender, mark_dropped, notify_job
-from api.http.errors import ApiError
 
 log = logging.getLogger(__name__)
 
@@ -61,17 +61,13 @@ class Services:
         self._redis.ping()
 
     def require_broker(self) -> None:
-        """503 (with Retry-After) when the broker is down; nothing has been stored yet when this is called."""
+        """:class:`BrokerUnavailableError` (503 with Retry-After) when the broker is down; nothing has been
+        stored yet when this is called."""
         try:
             self.ping_broker()
         except Exception as err:  # redis raises ConnectionError, TimeoutError, OSError, ...
             log.warning("broker unreachable: %s", err)
-            raise ApiError(
-                503,
-                f"the job queue (Redis broker) is unreachable ({type(err).__name__}); nothing was stored",
-                "a retry once the broker is back (GET /readyz says when)",
-                headers={"Retry-After": "5"},
-            ) from None
+            raise BrokerUnavailableError(err) from None
 
     def queue_depths(self) -> dict[str, int]:
         from api.core.queue import QUEUES

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Any, Protocol
 
-from api.http.errors import ApiError
+from api.core.errors import StoreUnavailableError
 
 if TYPE_CHECKING:
     from api.core.settings import Settings
@@ -58,18 +58,6 @@ def check_key(key: str) -> str:
     if not key or p.is_absolute() or any(part in ("", ".", "..") for part in key.split("/")):
         raise ValueError(f"invalid storage key {key!r}")
     return key
-
-
-class StoreUnavailableError(ApiError):
-    """The artefact store cannot be reached (an API request answers 503 with Retry-After)."""
-
-    def __init__(self, store: str, err: BaseException) -> None:
-        super().__init__(
-            503,
-            f"the artefact store ({store}) is unreachable ({type(err).__name__}: {err})",
-            "a retry once the store is back (GET /readyz says when)",
-            headers={"Retry-After": "5"},
-        )
 
 
 class ArtefactStore(Protocol):

@@ -32,9 +32,9 @@ from sqlalchemy.orm import Session
 from api.core.db.models import Job, Tenant
 from api.core.db.session import Database
 from api.core.egress import EgressPolicy, EgressRefused, Resolver, check_url, pinned_client, system_resolver
+from api.core.errors import InvalidRequestError
+from api.core.job_view import job_out
 from api.core.settings import Settings
-from api.http.errors import ApiError
-from api.http.schemas.jobs import job_out
 
 
 class Services(Protocol):
@@ -103,7 +103,7 @@ def require_webhook_url(url: str | None, settings: Settings, resolver: Resolver 
     try:
         check_url(url, policy(settings), resolver)
     except EgressRefused as err:
-        raise ApiError(422, err.problem, err.accepted, extra={"field": "webhook_url"}) from None
+        raise InvalidRequestError(err.problem, err.accepted, field="webhook_url") from None
     return url
 
 

@@ -1,7 +1,9 @@
-"""The service's errors and their one mapping to ``application/problem+json`` (RFC 9457).
+"""The one mapping of errors to ``application/problem+json`` (RFC 9457).
 
-Every refusal is an :class:`ApiError` (or a fite_core :class:`InvalidInputError`, mapped to 422)
-whose body says what was wrong (``detail``) and what is accepted (``accepted``).
+A refusal of the web layer is an :class:`ApiError` (it knows its status); one of the service core
+is an :class:`api.core.errors.ServiceError` (it knows only the facts: :data:`STATUS_OF` gives its
+status, :func:`as_api_error` its headers); a fite_core :class:`InvalidInputError` answers 422.
+Each body says what was wrong (``detail``) and what is accepted (``accepted``).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from api.core.errors import InvalidRequestError, ServiceError, UnauthorizedError, UnavailableError
 from fite_core.errors import InvalidInputError
 
 log = logging.getLogger(__name__)
@@ -67,6 +70,29 @@ class ApiError(Exception):
         self.headers = dict(headers or {})
 
 
+#: The status of each kind of service error (the nearest class in the error's MRO wins).
+STATUS_OF: dict[type[ServiceError], int] = {
+    InvalidRequestError: 422,
+    UnauthorizedError: 401,
+    UnavailableError: 503,
+}
+
+
+def as_api_error(err: ServiceError) -> ApiError:
+    """The HTTP refusal of a service error: its status (500 for a kind :data:`STATUS_OF` lacks), the
+    refused field, and the headers its facts call for (``WWW-Authenticate``, ``Retry-After``)."""
+    status = next((STATUS_OF[k] for k in type(err).__mro__ if k in STATUS_OF), 500)
+    extra: dict[str, Any] = {}
+    headers: dict[str, str] = {}
+    if isinstance(err, InvalidRequestError) and err.field is not None:
+        extra["field"] = err.field
+    if isinstance(err, UnauthorizedError):
+        headers["WWW-Authenticate"] = 'Bearer realm="fite"' + (f', error="{err.reason}"' if err.reason else "")
+    if isinstance(err, UnavailableError):
+        headers["Retry-After"] = str(err.retry_after_s)
+    return ApiError(status, err.detail, err.accepted, extra=extra, headers=headers)
+
+
 def not_found(kind: str, ident: str) -> ApiError:
     return ApiError(404, f"no {kind} {ident!r}", f"the id of an existing {kind}")
 
@@ -105,6 +131,10 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
         return problem_response(exc.status, exc.detail, exc.accepted, exc.extra, exc.headers, request.url.path)
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:
+        return await _api_error(request, as_api_error(exc))
 
     @app.exception_handler(InvalidInputError)
     async def _invalid_input(request: Request, exc: InvalidInputError) -> JSONResponse:

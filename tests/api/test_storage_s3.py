@@ -13,9 +13,11 @@ from pathlib import Path
 
 import pytest
 
+from api.core.errors import StoreUnavailableError
 from api.core.services import Services
 from api.core.settings import Settings
-from api.core.storage import ArtefactStore, LocalStore, S3Store, StoreUnavailableError, file_sha256, open_store
+from api.core.storage import ArtefactStore, LocalStore, S3Store, file_sha256, open_store
+from api.http.errors import as_api_error
 from testkit.ports import free_port
 from tests.api.test_routes_support import add_template, assert_problem, client_for
 from tests.s3_fixtures import S3Server, s3_bucket, s3_server  # noqa: F401
@@ -209,7 +211,8 @@ def test_unreachable_endpoint(tmp_path: Path, s3_server: S3Server) -> None:  # n
         st.ping()
     with pytest.raises(StoreUnavailableError) as info:
         st.local_path("a/b.bin")
-    assert info.value.status == 503 and "artefact store" in info.value.detail
+    assert info.value.retry_after_s == 5 and "artefact store" in info.value.detail
+    assert as_api_error(info.value).status == 503 and as_api_error(info.value).headers == {"Retry-After": "5"}
 
 
 def test_missing_bucket_is_unready(s3_server: S3Server, tmp_path: Path) -> None:  # noqa: F811

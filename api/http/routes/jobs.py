@@ -18,6 +18,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.types import Receive, Scope, Send
 
 from api.core.db.models import Job, JobKind, JobState, Tenant
+from api.core.errors import UnauthorizedError
 from api.core.services import Services
 from api.core.streams import StreamPlace, StreamPlaces, StreamsFull
 from api.http.deps import ServicesDep, SessionDep, TenantDep, current_tenant, tenant_router
@@ -117,7 +118,7 @@ async def _events(
             checked = now
             try:
                 await current_tenant(request, services, None)
-            except ApiError as err:
+            except UnauthorizedError as err:
                 yield _closed("unauthorized", err.detail)
                 return
             await run_in_threadpool(services.streams.renew, place)

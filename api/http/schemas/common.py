@@ -2,25 +2,17 @@
 
 from __future__ import annotations
 
-from datetime import UTC, datetime
-from typing import Annotated, Generic, TypeVar
+from typing import Generic, TypeVar
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field
+
+from api.core.job_view import UtcDateTime as UtcDateTime  # every response's timestamps
 
 T = TypeVar("T")
 
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$"
 NAME_ACCEPTED = "1-100 characters: letters, digits, '_', '.', '-' (starting with a letter or digit)"
 PROBLEM_SCHEMA = {"$ref": "#/components/schemas/Problem"}
-
-
-def _utc(value: datetime) -> datetime:
-    """Times are UTC; SQLite gives the stored times back without their zone, so a naive one is UTC."""
-    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
-
-
-#: A timestamp of a response, always with its zone (UTC, written with a ``Z``), whatever the database.
-UtcDateTime = Annotated[datetime, AfterValidator(_utc)]
 
 
 class Problem(BaseModel):
