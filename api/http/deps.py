@@ -1,4 +1,6 @@
-"""FastAPI dependencies: the process's services, a session per request, and the request's tenant."""
+"""FastAPI dependencies: the process's services, a session per request, the request's tenant, and the
+look-ups of that tenant's resources (every route finds a subject, outfit, scan, avatar, animation,
+artefact or job through these, so none imports another route module)."""
 
 from __future__ import annotations
 
@@ -7,12 +9,14 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from api.core.auth import local_tenant, tenant_of_key, unauthorized
-from api.core.db.models import Tenant
+from api.core.db.models import Animation, Artefact, Avatar, Job, Outfit, Scan, Subject, Tenant
 from api.core.services import Services
+from api.http.errors import ApiError, not_found
 from api.http.schemas.common import problems
 
 # declares the scheme in the OpenAPI (HTTP bearer); the header is checked by current_tenant
@@ -81,3 +85,84 @@ def tenant_router(**kwargs: Any) -> APIRouter:
     return APIRouter(
         dependencies=[Depends(current_tenant), *kwargs.pop("dependencies", [])], responses=responses, **kwargs
     )
+
+
+# ------------------------------------------------------------------------- the tenant's resources
+# Each answers 404 for another tenant's row as for one that never was.
+
+
+def get_subject(session: Session, tenant: Tenant, subject_id: str) -> Subject:
+    """The tenant's subject (404, as for a missing one, when it is another tenant's)."""
+    subject = session.scalars(select(Subject).where(Subject.id == subject_id, Subject.tenant_id == tenant.id)).first()
+    if subject is None:
+        raise not_found("subject", subject_id)
+    return subject
+
+
+def get_outfit(session: Session, tenant: Tenant, outfit_id: str) -> Outfit:
+    """The tenant's outfit (through its subject; 404 as for a missing one when it is another tenant's)."""
+    stmt = select(Outfit).join(Subject).where(Outfit.id == outfit_id, Subject.tenant_id == tenant.id)
+    outfit = session.scalars(stmt).first()
+    if outfit is None:
+        raise not_found("outfit", outfit_id)
+    return outfit
+
+
+def get_scan(session: Session, tenant: Tenant, scan_id: str) -> Scan:
+    """The tenant's scan (through its outfit's subject; 404 when it is another tenant's)."""
+    stmt = select(Scan).join(Outfit).join(Subject).where(Scan.id == scan_id, Subject.tenant_id == tenant.id)
+    scan = session.scalars(stmt).first()
+    if scan is None:
+        raise not_found("scan", scan_id)
+    return scan
+
+
+def get_avatar(session: Session, tenant: Tenant, avatar_id: str) -> Avatar:
+    """The tenant's avatar (through its subject; 404, as for a missing one, when it is another tenant's)."""
+    stmt = select(Avatar).join(Subject).where(Avatar.id == avatar_id, Subject.tenant_id == tenant.id)
+    avatar = session.scalars(stmt).first()
+    if avatar is None:
+        raise not_found("avatar", avatar_id)
+    return avatar
+
+
+def trained_artefact(session: Session, avatar: Avatar) -> Artefact:
+    """The avatar's trained weights (409 while its job has not succeeded)."""
+    art = session.get(Artefact, avatar.artefact_id) if avatar.artefact_id else None
+    if art is None:
+        raise ApiError(
+            409, f"avatar {avatar.id} is not trained yet", f"an avatar whose job ({avatar.job_id}) succeeded"
+        )
+    return art
+
+
+def get_animation(session: Session, tenant: Tenant, animation_id: str) -> Animation:
+    """The tenant's animation (through its avatar's subject; 404 when it is another tenant's)."""
+    stmt = (
+        select(Animation).join(Avatar).join(Subject).where(Animation.id == animation_id, Subject.tenant_id == tenant.id)
+    )
+    ani = session.scalars(stmt).first()
+    if ani is None:
+        raise not_found("animation", animation_id)
+    return ani
+
+
+def get_artefact(session: Session, tenant: Tenant, artefact_id: str) -> Artefact:
+    """The tenant's artefact (404, as for a missing one, when it is another tenant's)."""
+    art = session.scalars(select(Artefact).where(Artefact.id == artefact_id, Artefact.tenant_id == tenant.id)).first()
+    if art is None:
+        raise not_found("artefact", artefact_id)
+    return art
+
+
+def get_job(session: Session, tenant_id: str, job_id: str) -> Job | None:
+    """The tenant's job, or ``None`` (another tenant's job is as missing as one that never was)."""
+    return session.scalars(select(Job).where(Job.id == job_id, Job.tenant_id == tenant_id)).first()
+
+
+def require_job(session: Session, tenant: Tenant, job_id: str) -> Job:
+    """The tenant's job (404 when :func:`get_job` finds none)."""
+    job = get_job(session, tenant.id, job_id)
+    if job is None:
+        raise not_found("job", job_id)
+    return job

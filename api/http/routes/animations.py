@@ -13,16 +13,15 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from api.core import pointbin
-from api.core.db.models import Animation, Avatar, JobKind, Subject, Tenant
+from api.core.db.models import Animation, Avatar, JobKind
 from api.core.storage import file_sha256
 from api.core.webhooks import require_webhook_url
 from api.http.caps import check_job_caps, check_storage
-from api.http.deps import ServicesDep, SessionDep, TenantDep, tenant_router
-from api.http.errors import ApiError, not_found
+from api.http.deps import ServicesDep, SessionDep, TenantDep, get_animation, get_avatar, tenant_router, trained_artefact
+from api.http.errors import ApiError
 from api.http.jobs import IDEMPOTENCY_HEADER, NewJob, create_job, find_idempotent, located, request_hash, submit_job
 from api.http.pagination import LimitQuery, OffsetQuery, paginate
 from api.http.ranges import download_response, head_too
-from api.http.routes.avatars import get_avatar, trained_artefact
 from api.http.schemas.avatars import AnimationOut
 from api.http.schemas.common import Page, problems
 from api.http.schemas.jobs import AnimationCreate, JobOut
@@ -74,17 +73,6 @@ def animation_out(a: Animation) -> AnimationOut:
         job_id=a.job_id,
         created_at=a.created_at,
     )
-
-
-def get_animation(session: Session, tenant: Tenant, animation_id: str) -> Animation:
-    """The tenant's animation (through its avatar's subject; 404 when it is another tenant's)."""
-    stmt = (
-        select(Animation).join(Avatar).join(Subject).where(Animation.id == animation_id, Subject.tenant_id == tenant.id)
-    )
-    ani = session.scalars(stmt).first()
-    if ani is None:
-        raise not_found("animation", animation_id)
-    return ani
 
 
 def _check_outfit(avatar: Avatar, outfit: str) -> None:

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from fastapi import Request, Response
 from sqlalchemy import select
-from sqlalchemy.orm import Session
 
-from api.core.db.models import Artefact, Tenant
-from api.http.deps import ServicesDep, SessionDep, TenantDep, tenant_router
-from api.http.errors import ApiError, not_found
+from api.core.db.models import Artefact
+from api.http.deps import ServicesDep, SessionDep, TenantDep, get_artefact, tenant_router
+from api.http.errors import ApiError
 from api.http.pagination import LimitQuery, OffsetQuery, paginate
 from api.http.ranges import download_response, head_too
 from api.http.schemas.artefacts import ArtefactOut
@@ -34,14 +33,6 @@ def artefact_out(a: Artefact) -> ArtefactOut:
         created_at=a.created_at,
         download_url=f"/v1/artefacts/{a.id}/content",
     )
-
-
-def get_artefact(session: Session, tenant: Tenant, artefact_id: str) -> Artefact:
-    """The tenant's artefact (404, as for a missing one, when it is another tenant's)."""
-    art = session.scalars(select(Artefact).where(Artefact.id == artefact_id, Artefact.tenant_id == tenant.id)).first()
-    if art is None:
-        raise not_found("artefact", artefact_id)
-    return art
 
 
 @router.get("", operation_id="listArtefacts", response_model=Page[ArtefactOut], responses=problems(422))

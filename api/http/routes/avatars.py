@@ -9,17 +9,15 @@ from typing import Annotated
 from celery.exceptions import TimeoutError as CeleryTimeoutError
 from fastapi import Header, Response
 from sqlalchemy import select
-from sqlalchemy.orm import Session
 
 from api.core import pointbin
-from api.core.db.models import Artefact, Avatar, JobKind, Outfit, Scan, Subject, Tenant
+from api.core.db.models import Avatar, JobKind, Outfit, Scan, Subject
 from api.core.queue import ANIMATE_QUEUE, POSE_TASK
-from api.http.deps import ServicesDep, SessionDep, TenantDep, tenant_router
-from api.http.errors import ApiError, not_found
+from api.http.deps import ServicesDep, SessionDep, TenantDep, get_avatar, get_subject, tenant_router, trained_artefact
+from api.http.errors import ApiError
 from api.http.jobs import IDEMPOTENCY_HEADER, NewJob, submit_job
 from api.http.pagination import LimitQuery, OffsetQuery, paginate
 from api.http.resources import delete_avatar_files
-from api.http.routes.subjects import get_subject
 from api.http.schemas.avatars import AvatarOut, PoseRequest
 from api.http.schemas.common import Page, problems
 from api.http.schemas.jobs import AvatarCreate, FitScanJobCreate, JobOut
@@ -43,24 +41,6 @@ def avatar_out(a: Avatar) -> AvatarOut:
         job_id=a.job_id,
         created_at=a.created_at,
     )
-
-
-def get_avatar(session: Session, tenant: Tenant, avatar_id: str) -> Avatar:
-    """The tenant's avatar (through its subject; 404, as for a missing one, when it is another tenant's)."""
-    stmt = select(Avatar).join(Subject).where(Avatar.id == avatar_id, Subject.tenant_id == tenant.id)
-    avatar = session.scalars(stmt).first()
-    if avatar is None:
-        raise not_found("avatar", avatar_id)
-    return avatar
-
-
-def trained_artefact(session: Session, avatar: Avatar) -> Artefact:
-    art = session.get(Artefact, avatar.artefact_id) if avatar.artefact_id else None
-    if art is None:
-        raise ApiError(
-            409, f"avatar {avatar.id} is not trained yet", f"an avatar whose job ({avatar.job_id}) succeeded"
-        )
-    return art
 
 
 @router.post(

@@ -10,12 +10,10 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from api.core.db.models import Animation, Artefact, Job, JobKind, JobState, Tenant
-from api.http.deps import ServicesDep, SessionDep, TenantDep, tenant_router
+from api.http.deps import ServicesDep, SessionDep, TenantDep, get_animation, get_avatar, tenant_router, trained_artefact
 from api.http.errors import ApiError
 from api.http.jobs import IDEMPOTENCY_HEADER, NewJob, submit_job
 from api.http.ranges import download_response, head_too
-from api.http.routes.animations import get_animation
-from api.http.routes.avatars import get_avatar, trained_artefact
 from api.http.schemas.common import problems
 from api.http.schemas.exports import ExportCreate, ExportFormatName, ExportOut
 from api.http.schemas.jobs import JobOut

@@ -13,7 +13,6 @@ import anyio
 from fastapi import Request
 from fastapi.responses import StreamingResponse
 from sqlalchemy import select
-from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 from starlette.types import Receive, Scope, Send
 
@@ -21,8 +20,8 @@ from api.core.db.models import Job, JobKind, JobState, Tenant
 from api.core.errors import UnauthorizedError
 from api.core.services import Services
 from api.core.streams import StreamPlace, StreamPlaces, StreamsFull
-from api.http.deps import ServicesDep, SessionDep, TenantDep, current_tenant, tenant_router
-from api.http.errors import ApiError, not_found
+from api.http.deps import ServicesDep, SessionDep, TenantDep, current_tenant, get_job, require_job, tenant_router
+from api.http.errors import ApiError
 from api.http.jobs import cancel_job, job_out
 from api.http.pagination import LimitQuery, OffsetQuery, paginate
 from api.http.schemas.common import PROBLEM_SCHEMA, Page, Problem, problems
@@ -32,18 +31,6 @@ router = tenant_router(prefix="/v1/jobs", tags=["jobs"])
 
 EVENT_POLL_S = 0.5
 EVENT_KEEPALIVE_S = 15.0
-
-
-def get_job(session: Session, tenant_id: str, job_id: str) -> Job | None:
-    """The tenant's job, or ``None`` (another tenant's job is as missing as one that never was)."""
-    return session.scalars(select(Job).where(Job.id == job_id, Job.tenant_id == tenant_id)).first()
-
-
-def require_job(session: Session, tenant: Tenant, job_id: str) -> Job:
-    job = get_job(session, tenant.id, job_id)
-    if job is None:
-        raise not_found("job", job_id)
-    return job
 
 
 @router.get("", operation_id="listJobs", response_model=Page[JobOut], responses=problems(422))

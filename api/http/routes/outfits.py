@@ -6,15 +6,13 @@ from typing import Annotated
 
 from fastapi import Header, Response
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session
 
-from api.core.db.models import JobKind, Outfit, Scan, Subject, Tenant
-from api.http.deps import ServicesDep, SessionDep, TenantDep, tenant_router
-from api.http.errors import ApiError, not_found
+from api.core.db.models import JobKind, Outfit, Scan, Subject
+from api.http.deps import ServicesDep, SessionDep, TenantDep, get_outfit, get_subject, tenant_router
+from api.http.errors import ApiError
 from api.http.jobs import IDEMPOTENCY_HEADER, NewJob, submit_job
 from api.http.pagination import LimitQuery, OffsetQuery, paginate
 from api.http.resources import delete_outfit_files
-from api.http.routes.subjects import get_subject
 from api.http.schemas.common import Page, problems
 from api.http.schemas.jobs import JobOut, TemplateJobCreate
 from api.http.schemas.outfits import OutfitCreate, OutfitOut
@@ -38,15 +36,6 @@ def outfit_out(session: SessionDep, o: Outfit) -> OutfitOut:
         template_id=o.template_id,
         created_at=o.created_at,
     )
-
-
-def get_outfit(session: Session, tenant: Tenant, outfit_id: str) -> Outfit:
-    """The tenant's outfit (through its subject; 404 as for a missing one when it is another tenant's)."""
-    stmt = select(Outfit).join(Subject).where(Outfit.id == outfit_id, Subject.tenant_id == tenant.id)
-    outfit = session.scalars(stmt).first()
-    if outfit is None:
-        raise not_found("outfit", outfit_id)
-    return outfit
 
 
 @router.post(

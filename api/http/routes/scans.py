@@ -7,19 +7,17 @@ from pathlib import Path
 
 from fastapi import Request, Response
 from sqlalchemy import select
-from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from api.core.bodies import subject_body
-from api.core.db.models import Outfit, Scan, Subject, Tenant
+from api.core.db.models import Outfit, Scan
 from api.core.services import Services
 from api.core.storage import file_sha256
 from api.http.caps import check_storage
-from api.http.deps import ServicesDep, SessionDep, TenantDep, tenant_router
-from api.http.errors import ApiError, not_found
+from api.http.deps import ServicesDep, SessionDep, TenantDep, get_outfit, get_scan, tenant_router
+from api.http.errors import ApiError
 from api.http.pagination import LimitQuery, OffsetQuery, paginate
 from api.http.resources import delete_scan_blob
-from api.http.routes.outfits import get_outfit
 from api.http.scan_intake import ACCEPTED, IntakeScan, check_against_body, read_scans
 from api.http.schemas.common import Page, problems
 from api.http.schemas.outfits import ScanOut, ScanUploadOut
@@ -161,15 +159,6 @@ def list_scans(
             raise ApiError(422, f"split {split!r}", "train or test")
         stmt = stmt.where(Scan.split == split)
     return paginate(session, stmt.order_by(Scan.created_at.desc(), Scan.id), limit, offset, scan_out)
-
-
-def get_scan(session: Session, tenant: Tenant, scan_id: str) -> Scan:
-    """The tenant's scan (through its outfit's subject; 404 when it is another tenant's)."""
-    stmt = select(Scan).join(Outfit).join(Subject).where(Scan.id == scan_id, Subject.tenant_id == tenant.id)
-    scan = session.scalars(stmt).first()
-    if scan is None:
-        raise not_found("scan", scan_id)
-    return scan
 
 
 @router.get("/v1/scans/{scan_id}", operation_id="getScan", response_model=ScanOut, responses=problems(404))

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 from fastapi import Response
 from sqlalchemy import select
-from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from api.core.bodies import subject_body
-from api.core.db.models import Subject, Tenant
-from api.http.deps import ServicesDep, SessionDep, TenantDep, tenant_router
-from api.http.errors import not_found
+from api.core.db.models import Subject
+from api.http.deps import ServicesDep, SessionDep, TenantDep, get_subject, tenant_router
 from api.http.pagination import LimitQuery, OffsetQuery, paginate
 from api.http.resources import delete_subject_files
 from api.http.schemas.common import Page, problems
@@ -23,14 +21,6 @@ def subject_out(s: Subject) -> SubjectOut:
     return SubjectOut(
         id=s.id, name=s.name, body=s.body, betas=s.betas, body_fingerprint=s.body_fingerprint, created_at=s.created_at
     )
-
-
-def get_subject(session: Session, tenant: Tenant, subject_id: str) -> Subject:
-    """The tenant's subject (404, as for a missing one, when it is another tenant's)."""
-    subject = session.scalars(select(Subject).where(Subject.id == subject_id, Subject.tenant_id == tenant.id)).first()
-    if subject is None:
-        raise not_found("subject", subject_id)
-    return subject
 
 
 @router.post("", operation_id="createSubject", status_code=201, response_model=SubjectOut, responses=problems(422))
