@@ -1,5 +1,9 @@
 """The import graph of fite_core/, api/, worker/, bench/, tools/ and testkit/: one direction, no circle.
 
+api/ has its rooms (../shared/DESIGN.md): ``api.core`` (what the worker shares, free of HTTP),
+``api.http`` (the web layer) and the entry points at api/'s root; worker -> api.core -> fite_core,
+api.http -> api.core, and no route module imports another.
+
 Read from the sources (:mod:`tests.architecture.import_graph`), so TYPE_CHECKING blocks and
 function-local imports count as much as module-level ones. Every failure names the offending
 import as ``file:line: module imports target``.
@@ -11,7 +15,16 @@ from collections.abc import Iterable
 
 import pytest
 
-from tests.architecture.import_graph import ALL_PACKAGES, PACKAGES, Import, cycles, read_imports, within
+from tests.architecture.import_graph import (
+    ALL_PACKAGES,
+    PACKAGES,
+    Import,
+    cycles,
+    module_name,
+    read_imports,
+    source_files,
+    within,
+)
 
 FITE_CORE_LAYERS: tuple[tuple[str, ...], ...] = (
     ("errors",),
@@ -40,6 +53,13 @@ two) starts from templates; ``eval`` and ``export`` use trained avatars; ``cli``
 
 SERVICE = ("api", "worker")
 DEV_ONLY = ("tests", "bench", "tools", "testkit")
+
+API_ROOMS = ("api.core", "api.http")
+"""api's two rooms: the service core (the worker may use it) and the web layer (the worker may not)."""
+API_ENTRY_POINTS = ("api", "api.serve", "api.cli", "api.client")
+"""The only api modules outside the rooms: the package itself and its entry points."""
+ROUTES = "api.http.routes"
+WEB_FRAMEWORKS = ("fastapi", "starlette")
 
 
 @pytest.fixture(scope="module")
@@ -104,6 +124,36 @@ def test_api_never_imports_the_worker(edges: list[Import]) -> None:
     assert not bad, _report("api sends tasks by name and never imports worker/", bad)
 
 
+def test_the_worker_imports_nothing_of_the_web_layer(edges: list[Import]) -> None:
+    bad = [e for e in edges if within(e.source, "worker") and within(e.target, "api.http")]
+    assert not bad, _report("the worker uses api.core only, never api.http", bad)
+
+
+def test_the_service_core_is_free_of_http(edges: list[Import]) -> None:
+    bad = [
+        e
+        for e in edges
+        if within(e.source, "api.core") and (within(e.target, "api.http") or _top(e.target) in WEB_FRAMEWORKS)
+    ]
+    assert not bad, _report("api.core imports neither api.http nor a web framework (fastapi, starlette)", bad)
+
+
+def test_no_route_module_imports_another(edges: list[Import]) -> None:
+    bad = [
+        e
+        for e in edges
+        if within(e.source, ROUTES) and e.source != ROUTES and within(e.target, ROUTES) and e.target != e.source
+    ]
+    assert not bad, _report("route modules share their look-ups through api/http/deps.py, not each other", bad)
+
+
+def test_api_modules_live_in_their_rooms() -> None:
+    names = {module_name(p) for p in source_files(("api",))}
+    assert {*API_ROOMS, *API_ENTRY_POINTS} <= names, "api's rooms or entry points were not found"
+    stray = sorted(n for n in names if n not in API_ENTRY_POINTS and not any(within(n, r) for r in API_ROOMS))
+    assert not stray, f"api modules outside api/core/ and api/http/ that are not entry points: {stray}"
+
+
 def test_the_service_imports_no_development_code(edges: list[Import]) -> None:
     bad = [e for e in edges if _top(e.source) in SERVICE and _top(e.target) in DEV_ONLY]
     assert not bad, _report("api/ and worker/ import nothing from tests, bench, tools or testkit", bad)
@@ -123,3 +173,7 @@ def test_the_graph_sees_every_kind_of_import(edges: list[Import]) -> None:
     assert ("fite_core.template.correspondence", "fite_core.body.model") in found
     assert ("fite_core.template.quality", "fite_core.data.mesh_io") in found
     assert {_top(e.source) for e in edges} == set(PACKAGES)
+    # the room rules above have edges to judge: worker -> api.core, a route -> deps, api.http -> api.core
+    assert ("worker.tasks.animation", "api.core.pointbin") in found
+    assert ("api.http.routes.avatars", "api.http.deps") in found
+    assert ("api.http.errors", "api.core.errors") in found
