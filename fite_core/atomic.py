@@ -52,6 +52,32 @@ def atomic_open(target: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO
         yield fh
 
 
+def torch_save(payload: Any, fh: IO[bytes]) -> None:
+    """``torch.save(payload, fh)`` that raises the operating system's :class:`OSError` when a write fails.
+
+    Given a path, ``torch.save`` writes through its own C++ stream and a full disk surfaces as
+    ``RuntimeError: ... unexpected pos N vs M`` with no trace of the cause; through a Python file
+    object the ``OSError`` (``ENOSPC``, ...) is kept as the ``RuntimeError``'s context, and raised here.
+    """
+    import torch
+
+    try:
+        torch.save(payload, fh)
+    except RuntimeError as err:
+        cause = err.__context__
+        if isinstance(cause, OSError):
+            raise OSError(cause.errno, cause.strerror, getattr(fh, "name", None)) from err
+        raise
+
+
+def save_torch_atomic(target: str | os.PathLike[str], payload: Any) -> Path:
+    """Save ``payload`` with ``torch.save`` atomically (see :func:`torch_save`) and return its path."""
+    target = Path(target)
+    with atomic_open(target, "wb") as fh:
+        torch_save(payload, fh)
+    return target
+
+
 def save_npz_atomic(target: str | os.PathLike[str], compressed: bool = False, **arrays: Any) -> Path:
     """Save arrays as an ``.npz`` file atomically and return its path."""
     target = Path(target)

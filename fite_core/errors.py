@@ -6,6 +6,10 @@ says *what* is wrong and *what is accepted*, so that the CLI and the API can sho
 
 from __future__ import annotations
 
+import errno
+
+NO_SPACE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+
 
 class FiteError(Exception):
     """Base class of every error raised on purpose by fite_core."""
@@ -50,3 +54,24 @@ class ResourceLimitError(InvalidInputError):
 
 class CancelledError(FiteError):
     """A long computation stopped because cancellation was requested."""
+
+
+def is_disk_full(err: BaseException) -> bool:
+    """Whether ``err`` is, or was raised while handling or because of, an :class:`OSError` saying that
+    the file system is full (``ENOSPC``) or a quota is spent (``EDQUOT``).
+
+    Libraries wrap the operating system's error: ``torch.save`` to a file object raises a
+    ``RuntimeError`` ("unexpected pos ...") with the ``OSError`` as its context, so the chain of
+    causes and contexts is searched (each exception once).
+    """
+    seen: set[int] = set()
+    todo: list[BaseException] = [err]
+    while todo:
+        e = todo.pop()
+        if id(e) in seen:
+            continue
+        seen.add(id(e))
+        if isinstance(e, OSError) and e.errno in NO_SPACE_ERRNOS:
+            return True
+        todo.extend(x for x in (e.__cause__, e.__context__) if x is not None)
+    return False

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from jaxtyping import Float, Int
 
-from fite_core.atomic import atomic_path
+from fite_core.atomic import save_torch_atomic
 from fite_core.avatar.config import AvatarNetConfig
 from fite_core.avatar.model import PointAvatar
 from fite_core.avatar.posing import Skeleton
@@ -195,8 +195,7 @@ class Avatar:
     def save(self, path: str | Path) -> Path:
         """Write the avatar atomically."""
         payload = self.to_dict()
-        with atomic_path(path) as tmp:
-            torch.save(payload, tmp)
+        save_torch_atomic(path, payload)
         log.info("avatar with outfits %s written to %s", self.outfit_names, path)
         return Path(path)
 

@@ -24,7 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from fite_core.atomic import atomic_path
+from fite_core.atomic import save_torch_atomic
 from fite_core.errors import CancelledError, IncompatibleArtefactError, InvalidInputError
 from fite_core.progress import NULL_PROGRESS, Progress
 
@@ -200,9 +200,7 @@ def save_checkpoint(path: Path, task: TrainTask, step: int, history: list[dict[s
         "meta": meta,
     }
     check_plain(payload)
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
-    return path
+    return save_torch_atomic(path, payload)
 
 
 def _pickle_bytes(path: Path) -> bytes:
