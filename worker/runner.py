@@ -45,6 +45,7 @@ from api.queue import TRAIN_QUEUE
 from api.reaper import MAX_ATTEMPTS
 from api.services import Services
 from api.settings import Settings
+from fite_core.errors import is_disk_full
 from fite_core.progress import Progress
 from worker.progress import JobReporter, TimeLimit
 
@@ -256,6 +257,25 @@ def _finish(services: Services, job_id: str, attempt: int, state: JobState, **fi
     return retried(f"final write of job {job_id}", write, FINAL_WRITE_DELAYS_S)
 
 
+DISK_FULL_WHAT = "no space left on the data volume"
+DISK_FULL_WHY = (
+    "the worker could not write the job's files (checkpoints, artefacts) because its data volume "
+    "(FITE_DATA_DIR) is full; nothing partial was kept. Run the job again once space is freed"
+)
+
+
+def _crash_outcome(job_id: str, err: Exception) -> tuple[JobState, dict[str, Any]]:
+    """The outcome of a job that raised something else than the errors it may meet: a full data volume
+    (the operator's to fix: one log line, the reason for the tenant), else a bug (the traceback goes to
+    the operator's log, the tenant sees the exception's type and message)."""
+    if is_disk_full(err):
+        # the line reaches the tenant's log tail too: no path, no exception text
+        log.error("job %s failed: no space left on the data volume (FITE_DATA_DIR is full)", job_id)
+        return JobState.FAILED, {"error_what": DISK_FULL_WHAT, "error_why": DISK_FULL_WHY}
+    log.error("job %s crashed: %s: %s", job_id, type(err).__name__, err, exc_info=True)
+    return JobState.FAILED, {"error_what": "internal error", "error_why": f"{type(err).__name__}: {err}"}
+
+
 def run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[str, Any]]) -> None:
     """Run ``body`` for the job, recording its outcome on the row. Never raises for the job's own errors.
 
@@ -318,9 +338,8 @@ def _run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[
             log.warning("job %s failed: %s", job_id, err)
         except MemoryError:
             outcome = (JobState.FAILED, {"error_what": "out of memory", "error_why": "the worker ran out of memory"})
-        except Exception as err:  # anything else is a bug: keep the trace in the log, not in the API
-            log.error("job %s crashed: %s: %s", job_id, type(err).__name__, err, exc_info=True)
-            outcome = (JobState.FAILED, {"error_what": "internal error", "error_why": f"{type(err).__name__}: {err}"})
+        except Exception as err:
+            outcome = _crash_outcome(job_id, err)
     if reporter.superseded:
         log.warning(
             "job %s: attempt %d was superseded (re-queued or taken over); its outcome is dropped", job_id, job.attempts

@@ -90,3 +90,32 @@ def test_a_crash_keeps_its_traceback_in_the_operators_log_only(services, caplog:
     assert row.error_what == "internal error" and row.error_why == "RuntimeError: boom in a helper"
     assert "crashed: RuntimeError: boom in a helper" in row.log_tail
     assert "Traceback" not in row.log_tail and 'File "' not in row.log_tail
+
+
+def test_a_full_data_volume_fails_the_job_with_its_reason_and_no_traceback(
+    services, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A write that meets ENOSPC, even wrapped by a library (torch.save's RuntimeError with the OSError as
+    its context), fails the job with "no space left on the data volume": the operator's log has one line
+    without a traceback, the tenant's tail names no path, and the scratch folder is removed."""
+    job_id = add_job(services)
+    scratch = services.settings.scratch_dir / job_id
+
+    def body(ctx):
+        (ctx.scratch / "partial.bin").write_bytes(b"x")
+        try:
+            with open("/dev/full", "wb", buffering=0) as full:  # the kernel's ENOSPC
+                full.write(b"checkpoint bytes")
+        except OSError:
+            raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 576 vs 534") from None
+
+    with caplog.at_level(logging.INFO):
+        run_job(services, job_id, body)
+    with services.db.session() as s:
+        row = s.get(Job, job_id)
+    assert row.state == "failed" and row.error_what == "no space left on the data volume"
+    assert "FITE_DATA_DIR" in row.error_why and "inline_container" not in row.error_why
+    (line,) = [r for r in caplog.records if "no space left" in r.getMessage()]
+    assert line.levelno == logging.ERROR and line.exc_info is None and "Traceback" not in caplog.text
+    assert "no space left on the data volume" in row.log_tail and "/dev/full" not in row.log_tail
+    assert not scratch.exists()
