@@ -12,9 +12,10 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DBAPIError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from fite_core.errors import InvalidInputError
+from fite_core.errors import InvalidInputError, is_disk_full
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +37,13 @@ _TITLES = {
     500: "Internal server error",
     503: "Service unavailable",
     504: "Gateway timeout",
+    507: "Insufficient storage",
 }
+
+DISK_FULL_DETAIL = "the service's data volume is full: the request's files could not be written, and nothing was stored"
+DISK_FULL_ACCEPTED = "the same request once an operator has freed space on the data volume (FITE_DATA_DIR)"
+DATABASE_DOWN_DETAIL = "the database is unavailable (connection lost or refused); nothing was changed"
+DATABASE_DOWN_ACCEPTED = "a retry once the database is back (GET /readyz says when)"
 
 
 class ApiError(Exception):
@@ -133,7 +140,29 @@ def install_error_handlers(app: FastAPI) -> None:
             exc.status_code, str(exc.detail), accepted, headers=getattr(exc, "headers", None), instance=request.url.path
         )
 
+    def disk_full(request: Request, exc: BaseException) -> JSONResponse:
+        # the operator's to fix: 507 and one log line (no traceback); the answer names no path
+        log.error("data volume full on %s %s: %s", request.method, request.url.path, exc)
+        return problem_response(507, DISK_FULL_DETAIL, DISK_FULL_ACCEPTED, instance=request.url.path)
+
+    def internal(request: Request, exc: BaseException) -> JSONResponse:
+        log.error("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+        return problem_response(500, "internal error (it has been logged)", instance=request.url.path)
+
+    @app.exception_handler(OSError)
+    async def _os_error(request: Request, exc: OSError) -> JSONResponse:
+        return disk_full(request, exc) if is_disk_full(exc) else internal(request, exc)
+
+    @app.exception_handler(DBAPIError)
+    async def _database(request: Request, exc: DBAPIError) -> JSONResponse:
+        if not (isinstance(exc, OperationalError) or exc.connection_invalidated):
+            return internal(request, exc)
+        # the server is down or restarting: 503 with Retry-After, one log line, no driver text in the answer
+        log.error("database unavailable on %s %s: %s", request.method, request.url.path, exc.orig or exc)
+        return problem_response(
+            503, DATABASE_DOWN_DETAIL, DATABASE_DOWN_ACCEPTED, headers={"Retry-After": "5"}, instance=request.url.path
+        )
+
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
-        log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return problem_response(500, "internal error (it has been logged)", instance=request.url.path)
+        return disk_full(request, exc) if is_disk_full(exc) else internal(request, exc)

@@ -89,7 +89,7 @@ def _zip_scans(
 ) -> list[IntakeScan]:
     from fite_core.data import load_scan
     from fite_core.data.fit import read_fit_betas
-    from fite_core.errors import InvalidInputError
+    from fite_core.errors import InvalidInputError, is_disk_full
 
     members = _zip_members(path, limit_bytes)
     out = []
@@ -101,6 +101,8 @@ def _zip_scans(
                     while chunk := src.read(1 << 20):
                         dst.write(chunk)
             except (OSError, zipfile.BadZipFile, RuntimeError) as err:
+                if is_disk_full(err):  # the service's volume, not the member: 507 (api/errors.py)
+                    raise
                 raise ApiError(422, f"{m.filename}: cannot be extracted ({err})", ACCEPTED) from None
             try:
                 scan = load_scan(tmp, budget=budget)

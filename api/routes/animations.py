@@ -150,7 +150,7 @@ def _validate_poses(path: Path, filename: str) -> PoseSequence:
     operation_id="createAnimationFromUpload",
     status_code=202,
     response_model=JobOut,
-    responses=problems(400, 404, 409, 413, 415, 422, 429, 503),
+    responses=problems(400, 404, 409, 413, 415, 422, 429, 503, 507),
     openapi_extra=UPLOAD_DOC,
 )
 async def create_animation_upload(

@@ -94,7 +94,7 @@ def _store(services: Services, normalised: list[tuple[IntakeScan, Path]]) -> lis
     operation_id="uploadScans",
     status_code=201,
     response_model=ScanUploadOut,
-    responses=problems(400, 404, 413, 415, 422),
+    responses=problems(400, 404, 413, 415, 422, 507),
     openapi_extra=UPLOAD_DOC,
     description=f"Upload one scan, or a zip of scan frames. Accepted: {ACCEPTED}. Nothing is kept when any part "
     "is refused, nor when the normalised scans would take the tenant over its storage cap (413, "

@@ -64,6 +64,7 @@ def problems(*codes: int) -> dict[int | str, dict]:
         "(FITE_TENANT_MAX_QUEUED_JOBS, FITE_TENANT_MAX_ANIMATE_JOBS): nothing was stored",
         503: "Queue (broker) unavailable",
         504: "The worker did not answer in time",
+        507: "The service's data volume is full: nothing of the request was stored (an operator frees space)",
     }
     out: dict[int | str, dict] = {
         c: {
