@@ -27,8 +27,12 @@ def redis_url() -> Iterator[str]:
 def stack_factory(tmp_path: Path, db_url: str, redis_url: str) -> Iterator:  # noqa: F811
     made: list[ServiceStack] = []
 
-    def make(redis: str | None = None, **env: str) -> ServiceStack:
-        stack = ServiceStack(tmp_path / f"data{len(made)}", db_url, redis or redis_url, env_extra=env)
+    def make(
+        redis: str | None = None, db: str | None = None, prefix: list[str] | None = None, **env: str
+    ) -> ServiceStack:
+        stack = ServiceStack(
+            tmp_path / f"data{len(made)}", db or db_url, redis or redis_url, env_extra=env, prefix=list(prefix or [])
+        )
         made.append(stack)
         return stack
 

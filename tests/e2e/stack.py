@@ -23,6 +23,7 @@ class ServiceStack:
     db_url: str
     redis_url: str
     env_extra: dict[str, str] = field(default_factory=dict)
+    prefix: list[str] = field(default_factory=list)  # runs each process through it (e.g. nsenter into a namespace)
     port: int = field(default_factory=free_port)
     api: subprocess.Popen | None = None
     workers: dict[str, subprocess.Popen] = field(default_factory=dict)
@@ -55,7 +56,7 @@ class ServiceStack:
         self.data_dir.mkdir(parents=True, exist_ok=True)
         with open(log, "ab") as out:
             return subprocess.Popen(
-                [sys.executable, *args],
+                [*self.prefix, sys.executable, *args],
                 env={**self.env, **(env or {})},
                 cwd=ROOT,
                 stdout=out,
