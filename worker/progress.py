@@ -41,6 +41,7 @@ log = logging.getLogger(__name__)
 
 HEARTBEAT_MIN_S = 5.0
 LAST_FLUSH_DELAYS_S = (0.5, 1.0, 2.0, 4.0)  # waits between tries of the last flush on a database error
+FAILURE_LOG_EVERY_S = 30.0  # while progress writes keep failing (a database outage), one warning this often
 
 
 def clock() -> float:
@@ -70,6 +71,36 @@ class OverTime:
             f"it ran for {self.elapsed_s:.1f} s (stage {self.stage or '(none)'}), over its limit of "
             f"{self.limit.seconds:g} s; raise {self.limit.setting} to let such jobs run longer"
         )
+
+
+@dataclass
+class WriteFailures:
+    """The failed progress writes of one outage: the first is logged, then one in every
+    :data:`FAILURE_LOG_EVERY_S` seconds (each tick tries again, and a database outage must not write a
+    warning per progress interval), and the recovery once."""
+
+    since: float | None = None
+    count: int = 0
+    logged_at: float = 0.0
+
+    def failed(self, now: float) -> bool:
+        """Count a failed write at ``now``; whether to log it."""
+        self.count += 1
+        if self.since is None:
+            self.since = self.logged_at = now
+            return True
+        if now - self.logged_at >= FAILURE_LOG_EVERY_S:
+            self.logged_at = now
+            return True
+        return False
+
+    def recovered(self, now: float) -> tuple[float, int] | None:
+        """A write worked at ``now``: (seconds failing, writes failed) when it ends an outage, else ``None``."""
+        if self.since is None:
+            return None
+        out = (now - self.since, self.count)
+        self.since, self.count = None, 0
+        return out
 
 
 class _TailFormatter(logging.Formatter):
@@ -182,6 +213,7 @@ class JobReporter:
 
     def _run(self) -> None:
         last = clock()
+        failures = WriteFailures()
         while not self._stop.wait(self.interval_s):
             # wall time, not counted waits: a thread that was starved (the GIL held by a long native call)
             # beats as soon as it runs again
@@ -189,8 +221,18 @@ class JobReporter:
                 last = clock()
                 try:
                     self.flush()
-                except Exception as err:  # the DB may blip; the next tick tries again
-                    log.warning("progress write of %s failed: %s", self.job_id, err)
+                except Exception as err:  # the DB may blip or restart; the next tick tries again
+                    if failures.failed(clock()):
+                        log.warning(
+                            "progress write of %s failed (%d in a row; tried again every tick): %s",
+                            self.job_id,
+                            failures.count,
+                            err,
+                        )
+                    continue
+                back = failures.recovered(clock())
+                if back is not None:
+                    log.info("progress writes of %s work again after %.1f s (%d failed)", self.job_id, *back)
 
     def flush(self) -> None:
         """One write: progress, tail and heartbeat; reads the cancel flag."""

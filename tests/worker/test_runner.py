@@ -152,3 +152,18 @@ def test_a_cancelled_run_ends_cancelled(services):
 
     run_job(services, job_id, body)
     assert read(services, job_id).state == JobState.CANCELLED.value
+
+
+def test_failing_progress_writes_are_logged_once_per_interval_and_their_end_once() -> None:
+    """A database outage fails every tick's write: the first failure is logged, then one per
+    FAILURE_LOG_EVERY_S, and the first write that works again says how long and how many."""
+    from worker.progress import FAILURE_LOG_EVERY_S, WriteFailures
+
+    failures = WriteFailures()
+    assert failures.recovered(0.0) is None  # no outage: nothing to say
+    ticks = [0.2 * i for i in range(int(2.5 * FAILURE_LOG_EVERY_S / 0.2))]
+    logged = [t for t in ticks if failures.failed(100.0 + t)]
+    assert [round(t, 1) for t in logged] == [0.0, FAILURE_LOG_EVERY_S, 2 * FAILURE_LOG_EVERY_S]
+    seconds, count = failures.recovered(100.0 + ticks[-1] + 0.2)
+    assert count == len(ticks) and abs(seconds - (ticks[-1] + 0.2)) < 1e-9
+    assert failures.recovered(200.0) is None and failures.failed(300.0)  # a new outage is logged at once
