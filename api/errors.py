@@ -42,7 +42,7 @@ _TITLES = {
 
 DISK_FULL_DETAIL = "the service's data volume is full: the request's files could not be written, and nothing was stored"
 DISK_FULL_ACCEPTED = "the same request once an operator has freed space on the data volume (FITE_DATA_DIR)"
-DATABASE_DOWN_DETAIL = "the database is unavailable (connection lost or refused); nothing was changed"
+DATABASE_DOWN_DETAIL = "the database is unavailable (down, restarting or busy); the request was not completed"
 DATABASE_DOWN_ACCEPTED = "a retry once the database is back (GET /readyz says when)"
 
 
