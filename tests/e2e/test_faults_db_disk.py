@@ -19,6 +19,7 @@ from testkit import pgcluster, volume
 from testkit.pgcluster import PgCluster
 from testkit.volume import SmallVolume
 from tests.e2e.conftest import upload_outfit
+from tests.e2e.stack import ServiceStack
 from tests.e2e.test_failures import LEASE_S, REAP_INTERVAL_S, training, wait_for
 
 pytestmark = pytest.mark.slow
@@ -66,14 +67,23 @@ def _terminal(c: FiteClient, job_id: str, timeout_s: float) -> dict:
     return wait_for(lambda: (j := c.job(job_id))["state"] in TERMINAL and j, timeout_s, poll_s=0.5, what="the end")
 
 
-def test_postgresql_restarted_mid_job(stack_factory, own_pg, synth_root, dump_logs):
+@pytest.fixture
+def pg_stack(tmp_path: Path, own_pg: PgCluster, redis_url: str) -> Iterator[ServiceStack]:
+    """A stack on the throwaway cluster (not through ``stack_factory``, whose SQLite database it does not need)."""
+    env = dict(FITE_LEASE_TIMEOUT_S=LEASE_S, FITE_REAP_INTERVAL_S=REAP_INTERVAL_S, FITE_SKINNING_RESOLUTION="16")
+    stack = ServiceStack(tmp_path / "data", own_pg.url, redis_url, env_extra=env)
+    try:
+        yield stack
+    finally:
+        stack.stop()
+
+
+def test_postgresql_restarted_mid_job(pg_stack, own_pg, synth_root, dump_logs):
     """The database stops (fast shutdown: every connection cut) while a template job trains and comes back
     a few seconds later. Meanwhile /healthz answers 200, /readyz 503 naming the database, a job read 503
     problem+json at once; afterwards the job ends succeeded (or failed with a reason), nothing stays
     ``running``, and the API reads and writes again."""
-    stack = stack_factory(
-        db=own_pg.url, FITE_LEASE_TIMEOUT_S=LEASE_S, FITE_REAP_INTERVAL_S=REAP_INTERVAL_S, FITE_SKINNING_RESOLUTION="16"
-    )
+    stack = pg_stack
     dump_logs.append(stack)
     stack.start_api()
     stack.start_worker("train", name="worker")
