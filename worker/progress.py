@@ -105,21 +105,29 @@ class WriteFailures:
 
 class _TailFormatter(logging.Formatter):
     """A record's line without its traceback or stack: those stay in the operator's log, the tenant's
-    ``log_tail`` says what failed and why."""
+    ``log_tail`` says what failed and why. The worker's folders (``redact``: text -> its name, e.g. the
+    data dir -> ``$FITE_DATA_DIR``) are written by name, so that the tail shows no server path."""
+
+    def __init__(self, fmt: str, datefmt: str, redact: dict[str, str]) -> None:
+        super().__init__(fmt, datefmt)
+        self.redact = sorted(((k, v) for k, v in redact.items() if k), key=lambda kv: -len(kv[0]))
 
     def format(self, record: logging.LogRecord) -> str:
         record.message = record.getMessage()
         if self.usesTime():
             record.asctime = self.formatTime(record, self.datefmt)
-        return self.formatMessage(record)
+        line = self.formatMessage(record)
+        for text, name in self.redact:
+            line = line.replace(text, name)
+        return line
 
 
 class _TailHandler(logging.Handler):
-    def __init__(self, sink: JobReporter) -> None:
+    def __init__(self, sink: JobReporter, redact: dict[str, str]) -> None:
         super().__init__(logging.INFO)
         self.sink = sink
         self.setFormatter(
-            _TailFormatter("%(asctime)s %(levelname)s [job %(job_id)s] %(name)s: %(message)s", "%H:%M:%S")
+            _TailFormatter("%(asctime)s %(levelname)s [job %(job_id)s] %(name)s: %(message)s", "%H:%M:%S", redact)
         )
         self.addFilter(ContextFilter())  # job_id on records made before api.logcontext was installed
 
@@ -142,7 +150,10 @@ class JobReporter:
         lease_timeout_s: float,
         time_limit: TimeLimit | None = None,
         attempt: int | None = None,
+        redact: dict[str, str] | None = None,
     ) -> None:
+        """``redact``: texts of the log tail's lines replaced by names (the worker's data dir by
+        ``$FITE_DATA_DIR``)."""
         self.db = db
         self.job_id = job_id
         self.attempt = attempt  # the delivery's attempt: writes are fenced by it (None: unfenced)
@@ -160,7 +171,7 @@ class JobReporter:
         self._tail: collections.deque[str] = collections.deque(maxlen=tail_lines)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"job-{job_id}", daemon=True)
-        self._handler = _TailHandler(self)
+        self._handler = _TailHandler(self, dict(redact or {}))
         self.writes = 0
 
     def _stop_requested(self) -> bool:

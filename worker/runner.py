@@ -264,6 +264,13 @@ DISK_FULL_WHY = (
 )
 
 
+def data_dir_names(settings: Settings) -> dict[str, str]:
+    """The worker's data dir (its absolute path) written as ``$FITE_DATA_DIR`` in a job's log tail:
+    fite_core logs the paths it is given (scratch folders, artefact files)."""
+    root = str(settings.data_dir.resolve())
+    return {root: "$FITE_DATA_DIR"} if root != "/" else {}
+
+
 def _crash_outcome(job_id: str, err: Exception) -> tuple[JobState, dict[str, Any]]:
     """The outcome of a job that raised something else than the errors it may meet: a full data volume
     (the operator's to fix: one log line, the reason for the tenant), else a bug (the traceback goes to
@@ -302,6 +309,7 @@ def _run_job(services: Services, job_id: str, body: Callable[[JobContext], dict[
         settings.lease_timeout_s,
         time_limit=TimeLimit(limit_s, limit_setting),
         attempt=job.attempts,
+        redact=data_dir_names(settings),
     )
     reporter.load_tail(job.log_tail or "")
     ctx = JobContext(

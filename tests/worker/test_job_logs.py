@@ -119,3 +119,22 @@ def test_a_full_data_volume_fails_the_job_with_its_reason_and_no_traceback(
     assert line.levelno == logging.ERROR and line.exc_info is None and "Traceback" not in caplog.text
     assert "no space left on the data volume" in row.log_tail and "/dev/full" not in row.log_tail
     assert not scratch.exists()
+
+
+def test_the_log_tail_names_the_data_dir_not_its_path(services, caplog: pytest.LogCaptureFixture) -> None:
+    """fite_core logs the paths it is given ("loaded 3 scans from /srv/.../scratch/job_x/outfits/skirt"):
+    the tenant's tail shows ``$FITE_DATA_DIR`` instead, the operator's log the path."""
+    job_id = add_job(services)
+    root = str(services.settings.data_dir.resolve())
+
+    def body(ctx):
+        log.info("loaded 3 scans from %s", ctx.scratch / "outfits" / "skirt")
+        return {}
+
+    with caplog.at_level(logging.INFO):
+        run_job(services, job_id, body)
+    with services.db.session() as s:
+        row = s.get(Job, job_id)
+    assert f"loaded 3 scans from $FITE_DATA_DIR/scratch/{job_id}/outfits/skirt" in row.log_tail
+    assert root not in row.log_tail
+    assert f"{root}/scratch/{job_id}" in caplog.text
