@@ -176,7 +176,8 @@ def test_data_volume_full_during_a_job(stack_factory, small_volume, synth_root, 
     assert "FITE_DATA_DIR" in done["error"]["why"]
     tail = "\n".join(done["log_tail"])
     assert "Traceback" not in tail and "Errno" not in tail and "unexpected pos" not in tail, tail
-    assert str(small_volume.mount_point) not in done["error"]["what"] + done["error"]["why"]
+    assert str(small_volume.mount_point) not in tail + done["error"]["what"] + done["error"]["why"]
+    assert "$FITE_DATA_DIR/scratch/" in tail  # fite_core's "loaded 3 scans from ..." line, the data dir named
     assert listed["template_id"] is None and not done["result"]
     assert not any(f.startswith(("scratch/", "artefacts/.tmp/", "uploads/")) for f in files), files
     assert not any(".tmp" in Path(f).name for f in files), files
