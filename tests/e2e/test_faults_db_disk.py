@@ -50,7 +50,10 @@ def small_volume(tmp_path: Path) -> Iterator[SmallVolume]:
     if reason is not None:
         pytest.skip(f"a size-limited data volume cannot be made here: {reason}")
     vol = SmallVolume(tmp_path / "volume", VOLUME_BYTES)
-    vol.start()
+    try:
+        vol.start()
+    except RuntimeError as err:  # root without CAP_SYS_ADMIN (an unprivileged container)
+        pytest.skip(f"a size-limited data volume cannot be made here: {err}")
     try:
         yield vol
     finally:
