@@ -41,6 +41,7 @@ log = logging.getLogger(__name__)
 
 HEARTBEAT_MIN_S = 5.0
 LAST_FLUSH_DELAYS_S = (0.5, 1.0, 2.0, 4.0)  # waits between tries of the last flush on a database error
+FAILURE_LOG_EVERY_S = 30.0  # while progress writes keep failing (a database outage), one warning this often
 
 
 def clock() -> float:
@@ -72,23 +73,61 @@ class OverTime:
         )
 
 
+@dataclass
+class WriteFailures:
+    """The failed progress writes of one outage: the first is logged, then one in every
+    :data:`FAILURE_LOG_EVERY_S` seconds (each tick tries again, and a database outage must not write a
+    warning per progress interval), and the recovery once."""
+
+    since: float | None = None
+    count: int = 0
+    logged_at: float = 0.0
+
+    def failed(self, now: float) -> bool:
+        """Count a failed write at ``now``; whether to log it."""
+        self.count += 1
+        if self.since is None:
+            self.since = self.logged_at = now
+            return True
+        if now - self.logged_at >= FAILURE_LOG_EVERY_S:
+            self.logged_at = now
+            return True
+        return False
+
+    def recovered(self, now: float) -> tuple[float, int] | None:
+        """A write worked at ``now``: (seconds failing, writes failed) when it ends an outage, else ``None``."""
+        if self.since is None:
+            return None
+        out = (now - self.since, self.count)
+        self.since, self.count = None, 0
+        return out
+
+
 class _TailFormatter(logging.Formatter):
     """A record's line without its traceback or stack: those stay in the operator's log, the tenant's
-    ``log_tail`` says what failed and why."""
+    ``log_tail`` says what failed and why. The worker's folders (``redact``: text -> its name, e.g. the
+    data dir -> ``$FITE_DATA_DIR``) are written by name, so that the tail shows no server path."""
+
+    def __init__(self, fmt: str, datefmt: str, redact: dict[str, str]) -> None:
+        super().__init__(fmt, datefmt)
+        self.redact = sorted(((k, v) for k, v in redact.items() if k), key=lambda kv: -len(kv[0]))
 
     def format(self, record: logging.LogRecord) -> str:
         record.message = record.getMessage()
         if self.usesTime():
             record.asctime = self.formatTime(record, self.datefmt)
-        return self.formatMessage(record)
+        line = self.formatMessage(record)
+        for text, name in self.redact:
+            line = line.replace(text, name)
+        return line
 
 
 class _TailHandler(logging.Handler):
-    def __init__(self, sink: JobReporter) -> None:
+    def __init__(self, sink: JobReporter, redact: dict[str, str]) -> None:
         super().__init__(logging.INFO)
         self.sink = sink
         self.setFormatter(
-            _TailFormatter("%(asctime)s %(levelname)s [job %(job_id)s] %(name)s: %(message)s", "%H:%M:%S")
+            _TailFormatter("%(asctime)s %(levelname)s [job %(job_id)s] %(name)s: %(message)s", "%H:%M:%S", redact)
         )
         self.addFilter(ContextFilter())  # job_id on records made before api.core.logcontext was installed
 
@@ -111,7 +150,10 @@ class JobReporter:
         lease_timeout_s: float,
         time_limit: TimeLimit | None = None,
         attempt: int | None = None,
+        redact: dict[str, str] | None = None,
     ) -> None:
+        """``redact``: texts of the log tail's lines replaced by names (the worker's data dir by
+        ``$FITE_DATA_DIR``)."""
         self.db = db
         self.job_id = job_id
         self.attempt = attempt  # the delivery's attempt: writes are fenced by it (None: unfenced)
@@ -129,7 +171,7 @@ class JobReporter:
         self._tail: collections.deque[str] = collections.deque(maxlen=tail_lines)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"job-{job_id}", daemon=True)
-        self._handler = _TailHandler(self)
+        self._handler = _TailHandler(self, dict(redact or {}))
         self.writes = 0
 
     def _stop_requested(self) -> bool:
@@ -182,6 +224,7 @@ class JobReporter:
 
     def _run(self) -> None:
         last = clock()
+        failures = WriteFailures()
         while not self._stop.wait(self.interval_s):
             # wall time, not counted waits: a thread that was starved (the GIL held by a long native call)
             # beats as soon as it runs again
@@ -189,8 +232,18 @@ class JobReporter:
                 last = clock()
                 try:
                     self.flush()
-                except Exception as err:  # the DB may blip; the next tick tries again
-                    log.warning("progress write of %s failed: %s", self.job_id, err)
+                except Exception as err:  # the DB may blip or restart; the next tick tries again
+                    if failures.failed(clock()):
+                        log.warning(
+                            "progress write of %s failed (%d in a row; tried again every tick): %s",
+                            self.job_id,
+                            failures.count,
+                            err,
+                        )
+                    continue
+                back = failures.recovered(clock())
+                if back is not None:
+                    log.info("progress writes of %s work again after %.1f s (%d failed)", self.job_id, *back)
 
     def flush(self) -> None:
         """One write: progress, tail and heartbeat; reads the cancel flag."""
