@@ -33,7 +33,11 @@ an SMPL-compatible :class:`fite_core.body.model.BodyModel`:
    (the mirror x -> -x of every vertex is another vertex within 1e-5 m, an involution); vertex
    positions, joint positions and the weights (with the left/right joint swap) are averaged with
    their mirror images.
-8. Save with :meth:`BodyModel.save` (compressed npz, float32).
+8. Save (:func:`save_body`: compressed npz, float32; the shape directions in float16).
+9. Add a shape space (tools/body_shape_space.py, SMPL's ``shapedirs`` and ``J_regressor``):
+   10 principal components of 400 Anny bodies sampled over Anny's phenotype parameters, about
+   this body (betas = 0 is this body), each body at betas ±2 checked. ``--shape-only`` keeps an
+   already built body and recomputes only this step.
 
 Environment (once, offline afterwards; anny caches its parsed assets under ~/.cache/anny, the
 first construction takes about a minute)::
@@ -56,7 +60,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -66,12 +70,14 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
+from fite_core.atomic import save_npz_atomic  # noqa: E402
 from fite_core.body.joints import (  # noqa: E402
     JOINT_INDEX,
     NUM_SMPL_JOINTS,
     SMPL_JOINT_NAMES,
     SMPL_PARENTS,
 )
+from fite_core.body.loaders import load_body_npz  # noqa: E402
 from fite_core.body.model import BodyModel  # noqa: E402
 from tools.body_mesh_ops import (  # noqa: E402
     MIRROR_MATCH_TOLERANCE,
@@ -84,6 +90,7 @@ from tools.body_mesh_ops import (  # noqa: E402
     symmetrize,
     weight_gradient_stats,
 )
+from tools.body_shape_space import NUM_COMPONENTS, NUM_SAMPLES, Topology, build_shape_space  # noqa: E402
 
 log = logging.getLogger("build_default_body")
 
@@ -206,6 +213,7 @@ class AnnyRest:
     bone_labels: tuple[str, ...]
     bone_parents: tuple[int, ...]
     rest_bone_poses: Float[np.ndarray, "K 4 4"]
+    phenotype: dict[str, float]
 
     @property
     def heads(self) -> Float[np.ndarray, "K 3"]:
@@ -215,23 +223,35 @@ class AnnyRest:
         return self.bone_labels.index(label)
 
 
-def load_anny() -> AnnyRest:
+def anny_model() -> object:
+    """Anny's model with dense LBS (no NVIDIA Warp kernels needed)."""
     import anny
+
+    return anny.Anny(skinning_method="lbs")
+
+
+def anny_rest(model: object, phenotype: dict[str, float] | None = None) -> AnnyRest:
+    """Anny's body of ``phenotype`` (default :data:`ANNY_PHENOTYPE`) in its rest pose."""
     import torch
 
-    model = anny.Anny(skinning_method="lbs")  # dense LBS: no NVIDIA Warp kernels needed
+    phenotype = dict(ANNY_PHENOTYPE if phenotype is None else phenotype)
     with torch.no_grad():
-        rest = model(phenotype_kwargs=ANNY_PHENOTYPE)  # no pose
-    faces = model.get_triangular_faces().cpu().numpy()
+        rest = model(phenotype_kwargs=phenotype)  # type: ignore[operator]  # no pose
+    faces = model.get_triangular_faces().cpu().numpy()  # type: ignore[attr-defined]
     return AnnyRest(
         model=model,
         vertices=rest["rest_vertices"][0].cpu().numpy().astype(np.float64),
         faces=faces.astype(np.int64),
-        weights=model.dense_vertex_bone_weights.cpu().numpy().astype(np.float64),
-        bone_labels=tuple(model.bone_labels),
-        bone_parents=tuple(int(p) for p in model.bone_parents),
+        weights=model.dense_vertex_bone_weights.cpu().numpy().astype(np.float64),  # type: ignore[attr-defined]
+        bone_labels=tuple(model.bone_labels),  # type: ignore[attr-defined]
+        bone_parents=tuple(int(p) for p in model.bone_parents),  # type: ignore[attr-defined]
         rest_bone_poses=rest["rest_bone_poses"][0].cpu().numpy().astype(np.float64),
+        phenotype=phenotype,
     )
+
+
+def load_anny() -> AnnyRest:
+    return anny_rest(anny_model())
 
 
 def pose_anny_world(rest: AnnyRest, world_rotations: Float[np.ndarray, "K 3 3"]) -> tuple[np.ndarray, np.ndarray]:
@@ -251,7 +271,7 @@ def pose_anny_world(rest: AnnyRest, world_rotations: Float[np.ndarray, "K 3 3"])
     with torch.no_grad():
         out = model(
             pose_parameters=torch.as_tensor(deltas[None], dtype=dtype),
-            phenotype_kwargs=ANNY_PHENOTYPE,
+            phenotype_kwargs=rest.phenotype,
             pose_parameterization="world-orient",
         )
     return out["vertices"][0].cpu().numpy(), out["bone_poses"][0, :, :3, 3].cpu().numpy()
@@ -343,32 +363,50 @@ def smpl_joints(rest: AnnyRest, heads: Float[np.ndarray, "K 3"]) -> Float[np.nda
 
 
 # ----------------------------------------------------------------------------- build
-def build_body(smoothing_length: float = WEIGHT_SMOOTHING_LENGTH) -> BodyModel:
-    rest = load_anny()
+def tpose_smpl(rest: AnnyRest) -> tuple[Float[np.ndarray, "V 3"], Float[np.ndarray, "J 3"]]:
+    """Steps 2 and 4 of the module doc: Anny's vertices (all of them) and the SMPL joints in the
+    T-pose, SMPL axes, the pelvis joint at ``(0, SMPL_REST_PELVIS_Y, z)``."""
+    tpose_vertices, tpose_heads = pose_anny_world(rest, tpose_world_rotations(rest))
+    vertices = tpose_vertices @ ANNY_TO_SMPL_AXES.T
+    joints = smpl_joints(rest, tpose_heads) @ ANNY_TO_SMPL_AXES.T
+    offset = np.array([-joints[0, 0], SMPL_REST_PELVIS_Y - joints[0, 1], 0.0])
+    return vertices + offset, joints + offset
+
+
+def kept_topology(rest: AnnyRest) -> Topology:
+    """Step 5's kept component (as Anny vertex indices) and the mirror image of each kept vertex."""
+    num = len(rest.vertices)
+    _, _, old_index = largest_component(rest.vertices, rest.faces, np.arange(num))
+    new_of_old = -np.ones(num, dtype=np.int64)
+    new_of_old[old_index] = np.arange(len(old_index))
+    mirror = new_of_old[mirror_correspondence(rest.vertices)[old_index]]
+    if (mirror < 0).any():
+        raise ValueError("the kept component is not closed under the mirror correspondence")
+    return Topology(old_index=old_index, mirror=mirror)
+
+
+def remap_faces(faces: Int[np.ndarray, "F 3"], old_index: Int[np.ndarray, " V"]) -> Int[np.ndarray, "G 3"]:
+    """The faces among the kept vertices, re-indexed."""
+    new_of_old = -np.ones(int(faces.max()) + 1, dtype=np.int64)
+    new_of_old[old_index] = np.arange(len(old_index))
+    kept = new_of_old[faces]
+    return kept[(kept >= 0).all(1)]
+
+
+def build_body(rest: AnnyRest, smoothing_length: float = WEIGHT_SMOOTHING_LENGTH) -> BodyModel:
     log.info("anny: %d vertices, %d faces, %d bones", len(rest.vertices), len(rest.faces), len(rest.bone_labels))
     identity = np.tile(np.eye(3), (len(rest.bone_labels), 1, 1))
     same, _ = pose_anny_world(rest, identity)
     err = np.abs(same - rest.vertices).max()
     if err > REST_REPRODUCTION_TOLERANCE:
         raise RuntimeError(f"identity deltas moved Anny's rest mesh by {err:.2e} m")
-    mirror_rest = mirror_correspondence(rest.vertices)
-
-    tpose_vertices, tpose_heads = pose_anny_world(rest, tpose_world_rotations(rest))
+    vertices, joints = tpose_smpl(rest)
     weights = rest.weights @ merge_matrix(rest.bone_labels)
-    joints = smpl_joints(rest, tpose_heads)
 
-    vertices = tpose_vertices @ ANNY_TO_SMPL_AXES.T
-    joints = joints @ ANNY_TO_SMPL_AXES.T
-    offset = np.array([-joints[0, 0], SMPL_REST_PELVIS_Y - joints[0, 1], 0.0])
-    vertices, joints = vertices + offset, joints + offset
-
-    num_anny_vertices = len(vertices)
-    vertices, faces, weights, old_index = largest_component(vertices, rest.faces, weights, np.arange(len(vertices)))
-    new_of_old = -np.ones(num_anny_vertices, dtype=np.int64)
-    new_of_old[old_index] = np.arange(len(old_index))
-    mirror = new_of_old[mirror_rest[old_index]]
-    if (mirror < 0).any():
-        raise ValueError("the kept component is not closed under the mirror correspondence")
+    topology = kept_topology(rest)
+    vertices, weights = vertices[topology.old_index], weights[topology.old_index]
+    faces = remap_faces(rest.faces, topology.old_index)
+    mirror = topology.mirror
     asymmetry = np.abs(vertices[mirror] * MIRROR_X - vertices).max()
     log.info("T-pose asymmetry before averaging: %.2e m", asymmetry)
     if asymmetry > MIRROR_MATCH_TOLERANCE:
@@ -410,6 +448,34 @@ def build_body(smoothing_length: float = WEIGHT_SMOOTHING_LENGTH) -> BodyModel:
     return body
 
 
+def with_shape_space(body: BodyModel, rest: AnnyRest, num_samples: int = NUM_SAMPLES) -> BodyModel:
+    """Step 9: ``body`` with the shape space of tools/body_shape_space.py (shapedirs, J_regressor)."""
+    topology = kept_topology(rest)
+    if not np.array_equal(remap_faces(rest.faces, topology.old_index), body.faces):
+        raise ValueError("the body's faces are not Anny's kept component: build the body again first")
+
+    def tpose_of(phenotype: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+        return tpose_smpl(anny_rest(rest.model, phenotype))
+
+    built = build_shape_space(body, tpose_of, ANNY_PHENOTYPE, topology, num_samples=num_samples)
+    log.info(
+        "shape space: samples projected on %d components, RMS error %.2f mm",
+        NUM_COMPONENTS,
+        1000 * built.sample_error_rms,
+    )
+    return replace(
+        body, shape_dirs=built.shape_dirs, joint_regressor=built.joint_regressor, shape_space=built.space, _cache={}
+    )
+
+
+def save_body(body: BodyModel, path: Path) -> Path:
+    """Step 8: the body as a compressed npz; shapedirs in float16 (checked exact enough at build time)."""
+    arrays = body.to_npz_dict()
+    if "shapedirs" in arrays:
+        arrays["shapedirs"] = arrays["shapedirs"].astype(np.float16)
+    return save_npz_atomic(path, compressed=True, **arrays)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output npz (default: the package asset)")
@@ -419,10 +485,23 @@ def main(argv: list[str] | None = None) -> int:
         default=WEIGHT_SMOOTHING_LENGTH,
         help=f"weight smoothing length in metres, 0 for none (default {WEIGHT_SMOOTHING_LENGTH})",
     )
+    parser.add_argument(
+        "--shape-only",
+        action="store_true",
+        help="keep the body in --out as it is and (re)compute only its shape space (step 9)",
+    )
+    parser.add_argument(
+        "--shape-samples",
+        type=int,
+        default=NUM_SAMPLES,
+        help=f"Anny bodies sampled for the shape space (default {NUM_SAMPLES})",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    body = build_body(args.smoothing_length)
-    path = body.save(args.out)
+    rest = load_anny()
+    body = load_body_npz(args.out) if args.shape_only else build_body(rest, args.smoothing_length)
+    body = with_shape_space(body, rest, args.shape_samples)
+    path = save_body(body, args.out)
     log.info("wrote %s (%d bytes, fingerprint %s)", path, path.stat().st_size, body.fingerprint())
     return 0
 

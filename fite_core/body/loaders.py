@@ -21,6 +21,7 @@ import numpy as np
 
 from fite_core.body.joints import SMPL_JOINT_NAMES
 from fite_core.body.model import BodyModel
+from fite_core.body.shape_space import ShapeSpace
 from fite_core.errors import InvalidInputError
 
 DEFAULT_BODY = "default"
@@ -101,6 +102,7 @@ def body_from_arrays(arrays: dict[str, Any], source: str, name: str | None = Non
             pose_dirs=pose_dirs,
             joint_regressor=regressor,
             name=name,
+            shape_space=ShapeSpace.from_arrays(arrays),
         )
     except InvalidInputError as err:
         raise err.with_source(source) from None

@@ -19,6 +19,14 @@ from jaxtyping import Float, Int
 from fite_core.atomic import save_npz_atomic
 from fite_core.body.joints import SMPL_JOINT_NAMES
 from fite_core.body.lbs import LBSOutput, lbs
+from fite_core.body.shape_space import (
+    ShapeSpace,
+    check_betas,
+    shape_offsets,
+    shape_offsets_np,
+    shaped_joints,
+    shaped_joints_np,
+)
 from fite_core.errors import InvalidInputError, ShapeError
 
 WEIGHT_SUM_TOLERANCE = 1e-4
@@ -41,8 +49,11 @@ class BodyModel:
         joint_names: name of each joint (SMPL's 24 names by default).
         shape_dirs: shape blendshapes (optional).
         pose_dirs: pose blendshapes (optional), driven by (R_j - I) of joints 1..J-1.
-        joint_regressor: maps (shaped) vertices to joints (optional; used with shape_dirs).
+        joint_regressor: maps (shaped) vertices to joints (optional; used with shape_dirs): a
+            shape's joints are ``joints + joint_regressor @ (shape_dirs · betas)``.
         name: a short human-readable name.
+        shape_space: what the shape blendshapes mean and the range of betas they accept
+            (optional; the built-in body's, :mod:`fite_core.body.shape_space`).
     """
 
     vertices: Float[np.ndarray, "V 3"]
@@ -55,6 +66,7 @@ class BodyModel:
     pose_dirs: Float[np.ndarray, "V 3 P"] | None = None
     joint_regressor: Float[np.ndarray, "J V"] | None = None
     name: str = "body"
+    shape_space: ShapeSpace | None = None
     _cache: dict[Any, Any] = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -91,6 +103,16 @@ class BodyModel:
             raise _shape_error("pose_dirs", self.pose_dirs, f"{nv} x 3 x {9 * (nj - 1)}")
         if self.joint_regressor is not None and self.joint_regressor.shape != (nj, nv):
             raise _shape_error("joint_regressor", self.joint_regressor, f"{nj} x {nv}")
+        for name, opt in (("shape_dirs", self.shape_dirs), ("joint_regressor", self.joint_regressor)):
+            if opt is not None and not np.isfinite(opt).all():
+                raise InvalidInputError(f"{name} contain NaN or Inf", "finite numbers")
+        if self.shape_space is not None:
+            num = 0 if self.shape_dirs is None else int(self.shape_dirs.shape[2])
+            if self.shape_space.num_components != num:
+                raise InvalidInputError(
+                    f"a shape space of {self.shape_space.num_components} components for {num} shape blendshapes",
+                    "one shape-space entry per shape blendshape",
+                )
 
     # ------------------------------------------------------------------ properties
     @property
@@ -133,40 +155,47 @@ class BodyModel:
         return trimesh.Trimesh(np.asarray(verts, dtype=np.float64), self.faces, process=False)
 
     # ------------------------------------------------------------------ shape
-    def shaped(self, betas: Float[np.ndarray, " S"] | Sequence[float]) -> BodyModel:
-        """A new body in the shape ``betas``: rest vertices ``vertices + shape_dirs[..., :S] @ betas``.
+    @property
+    def num_betas(self) -> int:
+        """How many shape coefficients the body accepts (0: none)."""
+        return 0 if self.shape_dirs is None else int(self.shape_dirs.shape[2])
 
-        Its joints are regressed from the shaped vertices by ``joint_regressor`` (kept as they are
-        when the body has none); its ``shape_dirs`` are dropped, so that :meth:`fingerprint`
-        identifies the shape and the result is posed without betas. Pose blendshapes, weights,
-        faces, skeleton and joint regressor are kept; the name is ``f"{name}-shaped"``.
-        At zero pose, ``shaped(b).pose(0).vertices == pose(0, betas=b).vertices``.
+    @property
+    def beta_limit(self) -> float | None:
+        """Each beta must lie in ``[-beta_limit, beta_limit]`` (``None``: no stated range)."""
+        return None if self.shape_space is None else self.shape_space.beta_limit
 
-        Raises:
-            InvalidInputError: the body has no shape blendshapes, or ``betas`` is not a 1-D
-                array of 1 to S finite numbers (S: the body's shape coefficients).
-        """
+    def check_betas(self, betas: object) -> Float[np.ndarray, " S"]:
+        """Betas this body accepts, as float64: 1 to :attr:`num_betas` finite values within
+        :attr:`beta_limit` (:func:`fite_core.body.shape_space.check_betas`)."""
         if self.shape_dirs is None:
             raise InvalidInputError(
                 f"betas given, but body {self.name!r} has no shape blendshapes", "no betas (omit them for this body)"
             )
-        num = int(self.shape_dirs.shape[2])
-        accepted = f"a 1-D array of 1 to {num} finite shape coefficients (body {self.name!r} has {num})"
-        try:
-            b = np.asarray(betas, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise InvalidInputError(f"betas are not numbers ({type(betas).__name__})", accepted) from None
-        if b.ndim != 1:
-            raise ShapeError(f"betas have shape {b.shape}", accepted)
-        if not 1 <= b.shape[0] <= num:
-            raise InvalidInputError(f"{b.shape[0]} betas", accepted)
-        if not np.isfinite(b).all():
-            raise InvalidInputError("betas contain NaN or Inf", accepted)
-        dirs = np.asarray(self.shape_dirs[..., : b.shape[0]], dtype=np.float64)
-        verts = np.asarray(self.vertices, dtype=np.float64) + np.einsum("vcs,s->vc", dirs, b)
-        joints = self.joints
-        if self.joint_regressor is not None:
-            joints = np.asarray(self.joint_regressor, dtype=np.float64) @ verts
+        return check_betas(betas, self.num_betas, self.beta_limit, self.name)
+
+    def shaped_rest(self, betas: Float[np.ndarray, " S"] | Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """Rest vertices (V x 3) and joints (J x 3) of the shape ``betas`` (float64, checked)."""
+        b = self.check_betas(betas)
+        offsets = shape_offsets_np(np.asarray(self.shape_dirs), b)
+        verts = np.asarray(self.vertices, dtype=np.float64) + offsets
+        return verts, shaped_joints_np(self.joints, self.joint_regressor, offsets)
+
+    def shaped(self, betas: Float[np.ndarray, " S"] | Sequence[float]) -> BodyModel:
+        """A new body in the shape ``betas``: rest vertices ``vertices + shape_dirs[..., :S] @ betas``.
+
+        Its joints follow the shape (``joints + joint_regressor @ offsets``; kept as they are
+        when the body has no regressor); its ``shape_dirs`` are dropped, so that
+        :meth:`fingerprint` identifies the shape and the result is posed without betas. Pose
+        blendshapes, weights, faces, skeleton and joint regressor are kept; the name is
+        ``f"{name}-shaped"``. At zero pose, ``shaped(b).pose(0).vertices == pose(0, betas=b).vertices``.
+
+        Raises:
+            InvalidInputError: the body has no shape blendshapes, or ``betas`` is not a 1-D
+                array of 1 to S finite numbers (S: the body's shape coefficients) within the
+                shape space's range (when the body states one).
+        """
+        verts, joints = self.shaped_rest(betas)
         return BodyModel(
             vertices=verts.astype(self.vertices.dtype, copy=False),
             faces=self.faces,
@@ -218,16 +247,14 @@ class BodyModel:
         transl_t = None
         if transl is not None:
             transl_t = torch.as_tensor(transl, dtype=dtype, device=device).reshape(batch, 3)
-        shape_offsets = None
+        offsets = None
         joints = tz["joints"]
         if betas is not None:
             if tz["shape_dirs"] is None:
                 raise InvalidInputError(f"betas given to body {self.name!r} without shape blendshapes", "betas=None")
             betas_t = torch.as_tensor(betas, dtype=dtype, device=device).reshape(batch, -1)
-            dirs = tz["shape_dirs"][..., : betas_t.shape[1]]
-            shape_offsets = torch.einsum("vcs,bs->bvc", dirs, betas_t)
-            if tz["joint_regressor"] is not None:
-                joints = torch.einsum("jv,bvc->bjc", tz["joint_regressor"], tz["vertices"] + shape_offsets)
+            offsets = shape_offsets(tz["shape_dirs"], betas_t)
+            joints = shaped_joints(joints, tz["joint_regressor"], offsets)
         return lbs(
             pose_t,
             tz["vertices"],
@@ -236,7 +263,7 @@ class BodyModel:
             self.parents.tolist(),
             transl=transl_t,
             pose_dirs=tz["pose_dirs"] if use_pose_blendshapes else None,
-            shape_offsets=shape_offsets,
+            shape_offsets=offsets,
         )
 
     # ------------------------------------------------------------------ files
@@ -257,6 +284,8 @@ class BodyModel:
             out["posedirs"] = self.pose_dirs.astype(np.float32)
         if self.joint_regressor is not None:
             out["J_regressor"] = self.joint_regressor.astype(np.float32)
+        if self.shape_space is not None:
+            out.update(self.shape_space.to_npz_dict())
         return out
 
     def save(self, path: str | Path) -> Path:

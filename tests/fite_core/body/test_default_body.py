@@ -61,7 +61,7 @@ def test_skeleton_is_smpl(body: BodyModel) -> None:
     assert body.num_joints == 24
     assert body.joint_names == SMPL_JOINT_NAMES
     assert body.parents.tolist() == list(SMPL_PARENTS)
-    assert body.shape_dirs is None and body.pose_dirs is None
+    assert body.pose_dirs is None  # the shape space: tests/fite_core/body/test_shape_space.py
 
 
 def test_mesh_is_one_closed_outward_component(body: BodyModel) -> None:

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 import torch
 
-from fite_core.body import load_body
 from fite_core.body.loaders import body_from_arrays
 from fite_core.errors import InvalidInputError
 from tests.fite_core.body.synthetic_smpl import make_smpl_arrays
@@ -59,7 +58,9 @@ def test_shaped_body_without_a_regressor_keeps_its_joints():
 
 
 def test_betas_on_a_body_without_shape_blendshapes_are_refused():
-    body = load_body("default")
+    arrays = make_smpl_arrays()
+    del arrays["shapedirs"]
+    body = body_from_arrays(arrays, "no-shape")
     assert body.shape_dirs is None
     with pytest.raises(InvalidInputError, match="has no shape blendshapes") as info:
         body.shaped(np.zeros(10))
