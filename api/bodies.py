@@ -45,7 +45,7 @@ def _shaped(spec: str, betas: tuple[float, ...]) -> BodyModel:
 
 
 def num_betas(body: BodyModel) -> int:
-    return 0 if body.shape_dirs is None else int(body.shape_dirs.shape[2])
+    return body.num_betas
 
 
 def subject_body(settings: Settings, name: str, betas: list[float] | None) -> BodyModel:
@@ -59,7 +59,18 @@ def subject_body(settings: Settings, name: str, betas: list[float] | None) -> Bo
             422, f"body {name!r} has no shape blendshapes, but {len(betas)} betas were given", "betas omitted (null)"
         )
     if len(betas) > count:
-        raise ApiError(422, f"{len(betas)} betas for body {name!r}", f"at most {count} betas")
+        raise ApiError(422, f"{len(betas)} betas for body {name!r}", f"at most {count} betas", extra={"field": "betas"})
+    limit = base.beta_limit
+    if limit is not None:
+        outside = [(k, b) for k, b in enumerate(betas) if abs(b) > limit]
+        if outside:
+            k, b = outside[0]
+            raise ApiError(
+                422,
+                f"beta {k} is {b:g}, outside the shape space of body {name!r}",
+                f"at most {count} betas, each in [-{limit:g}, {limit:g}]",
+                extra={"field": "betas"},
+            )
     return _shaped(body_spec(settings, name), tuple(float(b) for b in betas))
 
 

@@ -23,6 +23,7 @@ async def list_bodies(services: ServicesDep) -> list[BodyOut]:
                     vertices=body.num_vertices,
                     joints=body.num_joints,
                     shape_blendshapes=num_betas(body),
+                    beta_limit=body.beta_limit,
                     fingerprint=body.fingerprint(),
                 )
             )

@@ -12,6 +12,9 @@ class BodyOut(BaseModel):
     vertices: int
     joints: int
     shape_blendshapes: int = Field(description="number of betas the model accepts (0: none)")
+    beta_limit: float | None = Field(
+        default=None, description="each beta must lie in [-beta_limit, beta_limit] (null: no stated range)"
+    )
     fingerprint: str
 
 
@@ -19,7 +22,10 @@ class SubjectCreate(BaseModel):
     name: str = Field(min_length=1, max_length=200)
     body: str = Field(default="default", description="a body name from GET /v1/bodies")
     betas: list[FiniteFloat] | None = Field(
-        default=None, max_length=300, description="shape coefficients, for bodies with shape blendshapes"
+        default=None,
+        max_length=300,
+        description="shape coefficients, for bodies with shape blendshapes: at most shape_blendshapes of them, "
+        "each within the body's beta_limit (GET /v1/bodies)",
     )
 
 

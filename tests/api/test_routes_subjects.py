@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from datetime import datetime
 
 import pytest
 from fastapi.testclient import TestClient
 
 from api.db.models import Animation, Artefact, Avatar, Outfit, Scan, Subject
+from api.main import create_app
 from api.services import Services
 from tests.api.test_routes_support import (  # noqa: F401
     add_animation,
@@ -22,6 +24,7 @@ from tests.api.test_routes_support import (  # noqa: F401
     stored_files,
     subject_fixture,
 )
+from tests.service_fixtures import auth_headers, make_services  # noqa: F401
 
 BOTH_DATABASES = pytest.mark.parametrize("db_url", ["sqlite", "postgresql"], indirect=True)
 # a deletion that deletes rows twice (or misses some) is a bug here, not a warning
@@ -40,7 +43,7 @@ def test_list_bodies(client: TestClient) -> None:
     (body,) = r.json()
     assert body["name"] == "default"
     assert body["joints"] == 24 and body["vertices"] > 1000
-    assert body["shape_blendshapes"] == 0
+    assert body["shape_blendshapes"] == 10 and body["beta_limit"] == 2.0  # the built-in shape space
     assert len(body["fingerprint"]) >= 8
 
 
@@ -60,14 +63,51 @@ def test_create_and_read_subject(client: TestClient) -> None:
     assert listed == [created]
 
 
-def test_subject_betas_on_a_body_without_shape_blendshapes(client: TestClient, services: Services) -> None:
-    before = snapshot(services)
-    r = client.post("/v1/subjects", json={"name": "bob", "body": "default", "betas": [0.5, -0.2]})
-    assert_problem(r, 422, "no shape blendshapes", "2 betas")
-    assert_nothing_kept(services, before)
+def test_subject_betas_of_the_default_body(client: TestClient, services: Services) -> None:
+    r = client.post("/v1/subjects", json={"name": "tall", "body": "default", "betas": [1.5, 0.0, -0.5]})
+    assert r.status_code == 201, r.text
+    created = r.json()
+    assert created["betas"] == [1.5, 0.0, -0.5]
+    from fite_core.body import load_body
+
+    assert created["body_fingerprint"] == load_body("default").shaped([1.5, 0.0, -0.5]).fingerprint()
+    assert created["body_fingerprint"] != client.get("/v1/bodies").json()[0]["fingerprint"]
     # no betas, or an empty list, is the unshaped body
     r = client.post("/v1/subjects", json={"name": "bob", "betas": []})
     assert r.status_code == 201 and r.json()["betas"] is None
+
+
+@pytest.mark.parametrize(
+    ("betas", "says"),
+    [
+        ([2.5], ("beta 0 is 2.5, outside the shape space", "each in [-2, 2]")),
+        ([0.0, -2.01], ("beta 1 is -2.01", "each in [-2, 2]")),
+        ([0.0] * 11, ("11 betas", "at most 10 betas")),
+    ],
+)
+def test_subject_betas_outside_the_shape_space(client: TestClient, services: Services, betas, says) -> None:
+    before = snapshot(services)
+    r = client.post("/v1/subjects", json={"name": "bob", "body": "default", "betas": betas})
+    detail, accepted = says
+    body = assert_problem(r, 422, detail)
+    assert accepted in body["accepted"] and body["field"] == "betas"
+    assert_nothing_kept(services, before)
+
+
+def test_subject_betas_on_a_body_without_shape_blendshapes(make_services, tmp_path) -> None:  # noqa: F811
+    from fite_core.body import load_body
+
+    plain = load_body("default")
+    path = tmp_path / "plain.npz"
+    dataclasses.replace(plain, shape_dirs=None, joint_regressor=None, shape_space=None, _cache={}).save(path)
+    services = make_services(auth_mode="keys", body_models={"plain": path})
+    with TestClient(create_app(services=services), raise_server_exceptions=False, headers=auth_headers(services)) as c:
+        before = snapshot(services)
+        r = c.post("/v1/subjects", json={"name": "bob", "body": "plain", "betas": [0.5, -0.2]})
+        assert_problem(r, 422, "no shape blendshapes", "2 betas")
+        assert_nothing_kept(services, before)
+        listed = {b["name"]: b for b in c.get("/v1/bodies").json()}
+        assert listed["plain"]["shape_blendshapes"] == 0 and listed["plain"]["beta_limit"] is None
 
 
 def test_subject_on_an_unknown_body(client: TestClient, services: Services) -> None:
