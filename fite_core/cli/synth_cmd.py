@@ -11,6 +11,21 @@ import typer
 from fite_core.cli.common import library_errors, print_json, progress_bar
 
 
+def parse_betas(text: str | None) -> list[float] | None:
+    """``"0.5,-1,0"`` as floats; refused (InvalidInputError) when an item is not a number."""
+    from fite_core.errors import InvalidInputError
+
+    if text is None:
+        return None
+    items = [t.strip() for t in text.split(",")]
+    try:
+        return [float(t) for t in items]
+    except ValueError:
+        raise InvalidInputError(
+            f"--betas {text!r} is not a list of numbers", "comma-separated numbers, e.g. 1.5,-0.5"
+        ) from None
+
+
 def synth(
     out: Annotated[Path, typer.Argument(help="output folder (one sub-folder per outfit)")],
     outfits: Annotated[
@@ -48,12 +63,26 @@ def synth(
             help="frame 0 is a calibration scan in the canonical pose (default) or a motion frame",
         ),
     ] = None,
+    betas: Annotated[
+        str | None,
+        typer.Option(
+            "--betas",
+            help="the subject's shape: comma-separated betas of the body (the built-in body: up to 10, "
+            "each in ±2, see `fite body info`)",
+        ),
+    ] = None,
+    shape: Annotated[
+        str,
+        typer.Option("--shape", help="'default' (the body's own shape, or --betas) or 'random' (seeded betas)"),
+    ] = "default",
     show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show a progress bar")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
 ) -> None:
     """Build outfits (tight, skirt, dress) on a body, pose them by a real motion and write FITE scans.
 
     Writes OUT/<outfit>/train/*.npz, test/*.npz, gt_canonical.ply, body.npz and manifest.json.
+    With --betas or --shape random, the subject has that shape: the frames carry the betas, the
+    manifest the true betas, body.npz is the shaped body.
     """
     from fite_core.synthetic import SynthConfig, generate
 
@@ -70,13 +99,25 @@ def synth(
         overrides["skirt_model"] = skirt_model
     with library_errors():
         config = SynthConfig.from_preset(preset, **overrides)
+        shape_betas = parse_betas(betas)
         with progress_bar(show_progress and not as_json) as progress:
-            result = generate(out, outfits, frames=frames, seed=seed, body=body, config=config, progress=progress)
+            result = generate(
+                out,
+                outfits,
+                frames=frames,
+                seed=seed,
+                body=body,
+                config=config,
+                progress=progress,
+                betas=shape_betas,
+                shape=shape,
+            )
     summary = {
         "out": str(result.out_dir),
         "config": dataclasses.asdict(config),
         "seed": seed,
         "motion_frames": list(result.motion_frames),
+        "betas": None if result.betas is None else list(result.betas),
         "outfits": [
             {
                 "name": o.name,

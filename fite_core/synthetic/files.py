@@ -38,9 +38,13 @@ def write_npz_reproducible(path: str | Path, arrays: dict[str, np.ndarray], comp
     return path
 
 
-def write_scan(path: str | Path, scan: Scan) -> Path:
-    """A FITE scan npz (the keys of :func:`fite_core.data.scan.save_scan`), byte-reproducible."""
-    return write_npz_reproducible(path, scan.to_npz_dict())
+def write_scan(path: str | Path, scan: Scan, betas: np.ndarray | None = None) -> Path:
+    """A FITE scan npz (the keys of :func:`fite_core.data.scan.save_scan`, plus the fit's ``betas``
+    when given), byte-reproducible."""
+    arrays = scan.to_npz_dict()
+    if betas is not None:
+        arrays["betas"] = np.asarray(betas, dtype=np.float64)  # the true shape, exactly
+    return write_npz_reproducible(path, arrays)
 
 
 def write_json(path: str | Path, obj: Any) -> Path:

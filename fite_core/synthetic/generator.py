@@ -12,8 +12,15 @@ Output, per outfit, under ``OUT/<outfit>/``::
                                                 deformation (hem swing, wrinkles), not skinned:
                                                 ``files`` (N, as in the manifest), ``vertices``
                                                 (N x M x 3 float32); faces as gt_canonical.ply
-    body.npz                                    the minimal body (BodyModel.save layout)
-    manifest.json                               outfit, seed, frames, split, parameters, body
+    body.npz                                    the minimal body (BodyModel.save layout), in the
+                                                subject's shape (the base body shaped by the betas)
+    manifest.json                               outfit, seed, frames, split, parameters, body,
+                                                shape (the true betas of the base body)
+
+Subjects of other shapes: ``betas`` (or ``shape="random"``: seeded unit-normal betas within the
+body's stated range) shape the base body before anything else; every frame npz then carries the
+betas beside its pose and translation (a fit of the base body: posing it with those betas gives
+the body inside the clothing, equal to posing body.npz).
 
 Every file is written atomically and its bytes depend only on the inputs (seed, outfits, frames,
 body, config): every random number comes from a generator seeded by the seed, nothing depends on
@@ -26,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,6 +68,9 @@ FRAME_NAME = "frame_{:04d}.npz"
 # Independent random streams derived from the seed (numpy SeedSequence spawn keys).
 POSE_STREAM = 0
 SAMPLE_STREAM = 1
+SHAPE_STREAM = 2
+SHAPE_DEFAULT, SHAPE_RANDOM = "default", "random"
+SHAPES = (SHAPE_DEFAULT, SHAPE_RANDOM)
 SPLITS = ("train", "test")  # frame k goes to SPLITS[k % 2]
 MIN_RESOLUTION = 16
 # Above this the grid (about resolution^3 / 4 samples of 3 float64 and their distances) needs GBs.
@@ -149,6 +160,7 @@ class SynthResult:
     out_dir: Path
     outfits: tuple[OutfitResult, ...]
     motion_frames: tuple[int, ...]
+    betas: tuple[float, ...] | None = None
 
 
 def _resolve_config(config: SynthConfig | str) -> SynthConfig:
@@ -197,6 +209,7 @@ def _manifest(
     config: SynthConfig,
     seed: int,
     motion_name: str,
+    shape: SubjectShape,
 ) -> dict[str, object]:
     body = canon.body
     skirt = None
@@ -232,6 +245,7 @@ def _manifest(
             "faces": int(body.faces.shape[0]),
             "file": "body.npz",
         },
+        "shape": shape.manifest(),
         "canonical_pose": canon.pose,
         "canonical_frames": {
             "file": CANONICAL_FRAMES_FILE,
@@ -272,9 +286,11 @@ def write_outfit(
     seed: int,
     motion_name: str,
     progress: Progress = NULL_PROGRESS,
+    shape: SubjectShape | None = None,
 ) -> OutfitResult:
     """Write one outfit's data set (frames, canonical mesh, body, manifest) under ``out_dir``."""
     directory = out_dir / co.outfit.name
+    shape = shape if shape is not None else SubjectShape.unshaped(canon.body)
     save_mesh_ply(directory / CANONICAL_MESH_FILE, co.vertices, co.faces)
     write_npz_reproducible(directory / "body.npz", canon.body.to_npz_dict(), compress=True)
     frames = poses.poses.shape[0]
@@ -285,7 +301,7 @@ def write_outfit(
         progress.check_cancelled()
         rel = f"{SPLITS[k % 2]}/{FRAME_NAME.format(k)}"
         canonical_k = deformed_canonical(co, canon, poses.poses[k])
-        write_scan(directory / rel, frame_scan(co, canon, poses, k, config, seed, canonical_k))
+        write_scan(directory / rel, frame_scan(co, canon, poses, k, config, seed, canonical_k), shape.betas)
         deformed[k] = canonical_k
         files.append(rel)
         progress.update(stage, k + 1, frames)
@@ -293,7 +309,7 @@ def write_outfit(
     write_npz_reproducible(
         directory / CANONICAL_FRAMES_FILE, {"files": np.array(files), "vertices": deformed}, compress=True
     )
-    write_json(directory / "manifest.json", _manifest(co, canon, poses, files, config, seed, motion_name))
+    write_json(directory / "manifest.json", _manifest(co, canon, poses, files, config, seed, motion_name, shape))
     return OutfitResult(
         name=co.outfit.name,
         directory=directory,
@@ -302,6 +318,50 @@ def write_outfit(
         canonical_vertices=int(co.vertices.shape[0]),
         canonical_faces=int(co.faces.shape[0]),
     )
+
+
+@dataclass(frozen=True)
+class SubjectShape:
+    """The subject's shape: the base body and the betas it was shaped by (``None``: its own shape)."""
+
+    base_name: str
+    base_fingerprint: str
+    betas: Float[np.ndarray, " S"] | None
+    beta_limit: float | None
+    how: str
+
+    @classmethod
+    def unshaped(cls, body: BodyModel) -> SubjectShape:
+        return cls(body.name, body.fingerprint(), None, body.beta_limit, SHAPE_DEFAULT)
+
+    def manifest(self) -> dict[str, object]:
+        return {
+            "how": self.how,
+            "betas": None if self.betas is None else [float(b) for b in self.betas],
+            "base_body": {"name": self.base_name, "fingerprint": self.base_fingerprint},
+            "beta_limit": self.beta_limit,
+        }
+
+
+def subject_shape(
+    base: BodyModel, betas: Sequence[float] | np.ndarray | None, shape: str, seed: int
+) -> tuple[BodyModel, SubjectShape]:
+    """The body the outfits are built on and its :class:`SubjectShape`: ``base`` itself
+    (``shape="default"``, no betas), shaped by ``betas``, or by seeded random betas
+    (``shape="random"``: unit normal, clipped to the body's range; stream ``SHAPE_STREAM``)."""
+    from fite_core.body.shape_space import random_betas
+
+    if shape not in SHAPES:
+        raise InvalidInputError(f"shape = {shape!r}", " | ".join(SHAPES))
+    if shape == SHAPE_RANDOM:
+        if betas is not None:
+            raise InvalidInputError("both betas and shape='random' given", "betas or shape='random', not both")
+        rng = np.random.default_rng(np.random.SeedSequence([seed, SHAPE_STREAM]))
+        betas = random_betas(base.num_betas, base.beta_limit, rng)
+    if betas is None:
+        return base, SubjectShape.unshaped(base)
+    checked = base.check_betas(betas)
+    return base.shaped(checked), SubjectShape(base.name, base.fingerprint(), checked, base.beta_limit, shape)
 
 
 _FIELD_CACHE: dict[tuple[str, bytes, int], SkinningField] = {}
@@ -358,6 +418,8 @@ def generate(
     body: str | Path | BodyModel = "default",
     config: SynthConfig | str = "default",
     progress: Progress = NULL_PROGRESS,
+    betas: Sequence[float] | np.ndarray | None = None,
+    shape: str = SHAPE_DEFAULT,
 ) -> SynthResult:
     """Build the synthetic data set (see the module docstring).
 
@@ -370,6 +432,10 @@ def generate(
         body: ``"default"`` (the built-in body), a body model file, or a :class:`BodyModel`.
         config: a :class:`SynthConfig` or a preset name (``"default"``, ``"test"``).
         progress: progress and cancellation.
+        betas: the subject's shape, betas of ``body`` (which must have shape blendshapes; within
+            its stated range); the frames and the manifest carry them.
+        shape: ``"default"`` (``body`` as it is, or shaped by ``betas``) or ``"random"`` (seeded
+            betas, see :func:`subject_shape`).
     """
     cfg = _resolve_config(config)
     chosen = resolve_outfits(outfits)
@@ -378,12 +444,18 @@ def generate(
     if isinstance(frames, bool) or not isinstance(frames, int | np.integer):
         raise InvalidInputError(f"frames = {frames!r}", "an integer number of frames (at least 2)")
     rng = np.random.default_rng(np.random.SeedSequence([seed, POSE_STREAM]))
-    model = body if isinstance(body, BodyModel) else load_body(body)
+    base = body if isinstance(body, BodyModel) else load_body(body)
+    model, subject = subject_shape(base, betas, shape, seed)
     canon, _, built = canonical_outfits(model, chosen, cfg, progress)
     poses = choose_poses(motion, int(frames), cfg.pose_noise_rad, rng, canon.pose if cfg.rest_frame else None)
     out = Path(out_dir)
     results = []
     for co in built:
         log.info("outfit %s: %d vertices, %d faces", co.outfit.name, co.vertices.shape[0], co.faces.shape[0])
-        results.append(write_outfit(out, co, canon, poses, cfg, seed, motion.name, progress))
-    return SynthResult(out_dir=out, outfits=tuple(results), motion_frames=tuple(int(i) for i in poses.motion_frames))
+        results.append(write_outfit(out, co, canon, poses, cfg, seed, motion.name, progress, subject))
+    return SynthResult(
+        out_dir=out,
+        outfits=tuple(results),
+        motion_frames=tuple(int(i) for i in poses.motion_frames),
+        betas=None if subject.betas is None else tuple(float(b) for b in subject.betas),
+    )
