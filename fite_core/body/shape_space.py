@@ -114,14 +114,20 @@ class ShapeSpace:
         def floats(key: str) -> np.ndarray:
             return np.asarray(arrays[key], dtype=np.float64)
 
+        def scalar(key: str) -> np.ndarray:  # 0-d, or 1-d of one (writers that make arrays at least 1-d)
+            value = np.asarray(arrays[key])
+            if value.size != 1:
+                raise ShapeError(f"{key} has shape {value.shape}", accepted="one number")
+            return value.reshape(())
+
         return cls(
-            beta_limit=float(floats("shape_beta_limit")),
+            beta_limit=float(scalar("shape_beta_limit")),
             explained_variance=floats("shape_explained_variance"),
             phenotype_labels=tuple(str(x) for x in np.asarray(arrays["shape_phenotype_labels"]).reshape(-1)),
             phenotype_default=floats("shape_phenotype_default"),
             phenotype_range=floats("shape_phenotype_range"),
             phenotype_per_beta=floats("shape_phenotype_per_beta"),
-            num_samples=int(np.asarray(arrays["shape_num_samples"])),
+            num_samples=int(scalar("shape_num_samples")),
         )
 
 

@@ -209,3 +209,11 @@ def test_shape_space_arrays_round_trip() -> None:
     assert back is not None and back.phenotype_labels == space.phenotype_labels
     np.testing.assert_array_equal(back.explained_variance, space.explained_variance)
     assert ShapeSpace.from_arrays({}) is None
+
+
+def test_scalars_written_as_one_element_arrays_are_read() -> None:
+    arrays = _asset_arrays()
+    ones = dict(arrays, shape_beta_limit=arrays["shape_beta_limit"].reshape(1))
+    assert body_from_arrays(ones, "one").beta_limit == LIMIT
+    with pytest.raises(ShapeError, match="shape_beta_limit has shape"):
+        body_from_arrays(dict(arrays, shape_beta_limit=np.array([2.0, 3.0])), "two")
