@@ -26,6 +26,7 @@ from fite_core.errors import FiteError
 from fite_core.progress import Progress, ProgressEvent
 
 if TYPE_CHECKING:
+    from fite_core.body.model import BodyModel
     from fite_core.data.pose_sequence import PoseSequence
 
 err_console = Console(stderr=True)
@@ -50,6 +51,32 @@ def load_motion(poses: Path) -> PoseSequence:
     if str(poses) in BUILTIN_MOTIONS and not poses.exists():
         return builtin_motion(str(poses))
     return load_pose_sequence(poses)
+
+
+BETAS_HELP = "the body's shape: comma-separated betas (the built-in body: up to 10, each in ±2; `fite body info`)"
+
+
+def parse_betas(text: str | None) -> list[float] | None:
+    """``"0.5,-1,0"`` as floats (``None`` stays ``None``); InvalidInputError when an item is not a number."""
+    from fite_core.errors import InvalidInputError
+
+    if text is None:
+        return None
+    try:
+        return [float(t.strip()) for t in text.split(",")]
+    except ValueError:
+        raise InvalidInputError(
+            f"--betas {text!r} is not a list of numbers", "comma-separated numbers, e.g. 1.5,-0.5"
+        ) from None
+
+
+def load_shaped_body(spec: str | Path, betas: str | None) -> BodyModel:
+    """The body ``spec`` (``default`` or a model file), shaped by ``--betas`` when given."""
+    from fite_core.body import load_body
+
+    model = load_body(spec)
+    shape = parse_betas(betas)
+    return model if shape is None else model.shaped(shape)
 
 
 def fail(message: str, code: int = EXIT_ERROR) -> None:

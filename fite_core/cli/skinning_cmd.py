@@ -8,12 +8,13 @@ from typing import Annotated
 
 import typer
 
-from fite_core.cli.common import library_errors, print_json, progress_bar
+from fite_core.cli.common import BETAS_HELP, library_errors, load_shaped_body, print_json, progress_bar
 
 
 def skinning(
     body: Annotated[str, typer.Argument(help="'default' (built-in body) or a .npz/.pkl body model file")],
     out: Annotated[Path, typer.Argument(help="skinning field to write (.npz)")],
+    betas: Annotated[str | None, typer.Option("--betas", help=BETAS_HELP)] = None,
     res: Annotated[int, typer.Option("--res", help="grid resolution: 64 or 128 (presets); any m·2^k >= 16")] = 128,
     margin: Annotated[float, typer.Option("--margin", help="cube side = body extent x margin")] = 1.1,
     float16: Annotated[bool, typer.Option("--float16", help="store the grid as float16 (half the size)")] = False,
@@ -25,12 +26,12 @@ def skinning(
     With --json it also measures the field against the body (surface error, normal-offset
     change, shell smoothness vs the nearest-point baseline, mirror symmetry) and prints it all.
     """
-    from fite_core.body import canonical_pose, load_body
+    from fite_core.body import canonical_pose
     from fite_core.skinning import SKINNING_PRESETS, SkinningConfig, compute_diffused_skinning, pose_canonical
     from fite_core.skinning.metrics import evaluate_field
 
     with library_errors():
-        model = load_body(body)
+        model = load_shaped_body(body, betas)
         base = SKINNING_PRESETS.get(str(res), SkinningConfig())
         config = base.replace(resolution=res, margin=margin)
         pose = canonical_pose()

@@ -8,22 +8,7 @@ from typing import Annotated
 
 import typer
 
-from fite_core.cli.common import library_errors, print_json, progress_bar
-
-
-def parse_betas(text: str | None) -> list[float] | None:
-    """``"0.5,-1,0"`` as floats; refused (InvalidInputError) when an item is not a number."""
-    from fite_core.errors import InvalidInputError
-
-    if text is None:
-        return None
-    items = [t.strip() for t in text.split(",")]
-    try:
-        return [float(t) for t in items]
-    except ValueError:
-        raise InvalidInputError(
-            f"--betas {text!r} is not a list of numbers", "comma-separated numbers, e.g. 1.5,-0.5"
-        ) from None
+from fite_core.cli.common import BETAS_HELP, library_errors, parse_betas, print_json, progress_bar
 
 
 def synth(
@@ -67,8 +52,7 @@ def synth(
         str | None,
         typer.Option(
             "--betas",
-            help="the subject's shape: comma-separated betas of the body (the built-in body: up to 10, "
-            "each in ±2, see `fite body info`)",
+            help=f"{BETAS_HELP}; the subject is shaped by them",
         ),
     ] = None,
     shape: Annotated[

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from fite_core.cli.common import library_errors, print_json, progress_bar
+from fite_core.cli.common import BETAS_HELP, library_errors, load_shaped_body, print_json, progress_bar
 
 
 def template(
@@ -15,6 +15,7 @@ def template(
     out: Annotated[Path, typer.Option("--out", help="template artefact to write (.npz)")],
     skinning: Annotated[Path, typer.Option("--skinning", help="skinning field of the body (`fite skinning`)")],
     body: Annotated[str, typer.Option("--body", help="'default' or a .npz/.pkl body model")] = "default",
+    betas: Annotated[str | None, typer.Option("--betas", help=BETAS_HELP)] = None,
     preset: Annotated[
         str, typer.Option("--preset", help="cpu | paper | tiny (smoke tests only; quality is poor)")
     ] = "cpu",
@@ -31,14 +32,13 @@ def template(
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
 ) -> None:
     """Learn the outfit's implicit template (stage one) and extract it as a mesh plus points."""
-    from fite_core.body import load_body
     from fite_core.jobs import template_config, template_job
     from fite_core.skinning import load_skinning_field
     from fite_core.template.inputs import load_outfit_scans
 
     with library_errors():
         config = template_config(preset, steps, threads, mode)
-        model = load_body(body)
+        model = load_shaped_body(body, betas)
         field = load_skinning_field(skinning)
         scans = load_outfit_scans(outfit_dir, model)
         ckpt = checkpoint or out.with_suffix(".ckpt.pt")
