@@ -71,6 +71,7 @@ SAMPLE_STREAM = 1
 SHAPE_STREAM = 2
 SHAPE_DEFAULT, SHAPE_RANDOM = "default", "random"
 SHAPES = (SHAPE_DEFAULT, SHAPE_RANDOM)
+SHAPE_GIVEN = "betas"  # the manifest's shape.how when the caller gave the betas
 SPLITS = ("train", "test")  # frame k goes to SPLITS[k % 2]
 MIN_RESOLUTION = 16
 # Above this the grid (about resolution^3 / 4 samples of 3 float64 and their distances) needs GBs.
@@ -322,7 +323,8 @@ def write_outfit(
 
 @dataclass(frozen=True)
 class SubjectShape:
-    """The subject's shape: the base body and the betas it was shaped by (``None``: its own shape)."""
+    """The subject's shape: the base body and the betas it was shaped by (``None``: its own shape);
+    ``how``: ``"default"`` (no betas), ``"betas"`` (given) or ``"random"`` (seeded)."""
 
     base_name: str
     base_fingerprint: str
@@ -361,7 +363,8 @@ def subject_shape(
     if betas is None:
         return base, SubjectShape.unshaped(base)
     checked = base.check_betas(betas)
-    return base.shaped(checked), SubjectShape(base.name, base.fingerprint(), checked, base.beta_limit, shape)
+    how = SHAPE_RANDOM if shape == SHAPE_RANDOM else SHAPE_GIVEN
+    return base.shaped(checked), SubjectShape(base.name, base.fingerprint(), checked, base.beta_limit, how)
 
 
 _FIELD_CACHE: dict[tuple[str, bytes, int], SkinningField] = {}

@@ -37,7 +37,7 @@ def test_the_manifest_and_the_fits_carry_the_true_betas(shaped_set):
     directory, result = shaped_set
     manifest = json.loads((directory / "manifest.json").read_text())
     base = default_body()
-    assert manifest["shape"]["betas"] == BETAS and manifest["shape"]["how"] == "default"
+    assert manifest["shape"]["betas"] == BETAS and manifest["shape"]["how"] == "betas"
     assert manifest["shape"]["base_body"] == {"name": base.name, "fingerprint": base.fingerprint()}
     assert manifest["shape"]["beta_limit"] == 2.0
     assert result.betas == tuple(BETAS)
@@ -90,6 +90,13 @@ def test_bad_shapes_are_refused_before_anything_is_written(tmp_path, extra, mess
     assert res.exit_code == 2, res.output
     assert message in res.output and "Traceback" not in res.output
     assert not (tmp_path / "s").exists() or not any((tmp_path / "s").iterdir())
+
+
+def test_the_default_shape_is_recorded_as_such(tmp_path):
+    generate(tmp_path, "tight", frames=2, seed=0, body=default_body(), config="test")
+    manifest = json.loads((tmp_path / "tight" / "manifest.json").read_text())
+    assert manifest["shape"]["how"] == "default" and manifest["shape"]["betas"] is None
+    assert read_fit_betas(tmp_path / "tight" / "train" / "frame_0000.npz") is None
 
 
 def test_betas_of_a_body_without_shape_blendshapes_are_refused(tmp_path):
