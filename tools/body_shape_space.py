@@ -18,6 +18,13 @@
    ``±BETA_LIMIT``: watertight, consistently wound, positive volume, no self-intersection, its
    regressed phenotype inside the sampled interval.
 
+Measured on the committed asset (400 bodies, seed 20): the components explain 98.3, 1.1, 0.5,
+0.1 % ... of the variance (99.99 % together; beta 0 is height: 1.36 m at -2, 2.10 m at +2); the
+samples projected on them are 0.47 mm RMS off; the phenotypes regressed on the betas have R^2 1.00
+(gender, height, proportions), 0.95 (muscle), 0.94 (weight); float16 shapedirs are at most
+0.07 mm off at |beta| = 2; the asset grew from 0.34 to 1.07 MB. The pipeline's default body equals
+the stored one to 6e-8 m (``--shape-only``) and 0 (full build, same fingerprint).
+
 Plain numpy/scipy plus Anny (through tools/build_default_body.py). Dimension legend: N samples,
 V vertices, J joints, S shape components, P phenotype parameters.
 """
