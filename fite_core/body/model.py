@@ -238,7 +238,13 @@ class BodyModel:
         device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
     ) -> LBSOutput:
-        """Pose the body (batched). A single pose of shape (72,) is accepted as a batch of one."""
+        """Pose the body (batched). A single pose of shape (72,) is accepted as a batch of one.
+
+        ``betas`` (B x s, s <= S) shape the rest body first (``shape_dirs``), and the joints follow
+        (``joints + joint_regressor @ offsets``); ``betas = 0`` gives exactly the unshaped result.
+        They are not range-checked here (differentiable, for fitting); :meth:`check_betas` checks
+        them against the body's shape space.
+        """
         tz = self.tensors(device, dtype)
         pose_t = torch.as_tensor(pose, dtype=dtype, device=device)
         if pose_t.ndim == 1:
