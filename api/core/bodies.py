@@ -47,7 +47,7 @@ def _shaped(spec: str, betas: tuple[float, ...]) -> BodyModel:
 
 
 def num_betas(body: BodyModel) -> int:
-    return 0 if body.shape_dirs is None else int(body.shape_dirs.shape[2])
+    return body.num_betas
 
 
 def subject_body(settings: Settings, name: str, betas: list[float] | None) -> BodyModel:
@@ -61,7 +61,17 @@ def subject_body(settings: Settings, name: str, betas: list[float] | None) -> Bo
             f"body {name!r} has no shape blendshapes, but {len(betas)} betas were given", "betas omitted (null)"
         )
     if len(betas) > count:
-        raise InvalidRequestError(f"{len(betas)} betas for body {name!r}", f"at most {count} betas")
+        raise InvalidRequestError(f"{len(betas)} betas for body {name!r}", f"at most {count} betas", field="betas")
+    limit = base.beta_limit
+    if limit is not None:
+        outside = [(k, b) for k, b in enumerate(betas) if abs(b) > limit]
+        if outside:
+            k, b = outside[0]
+            raise InvalidRequestError(
+                f"beta {k} is {b:g}, outside the shape space of body {name!r}",
+                f"at most {count} betas, each in [-{limit:g}, {limit:g}]",
+                field="betas",
+            )
     return _shaped(body_spec(settings, name), tuple(float(b) for b in betas))
 
 

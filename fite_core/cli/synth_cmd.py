@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from fite_core.cli.common import library_errors, print_json, progress_bar
+from fite_core.cli.common import BETAS_HELP, library_errors, parse_betas, print_json, progress_bar
 
 
 def synth(
@@ -48,6 +48,17 @@ def synth(
             help="frame 0 is a calibration scan in the canonical pose (default) or a motion frame",
         ),
     ] = None,
+    betas: Annotated[
+        str | None,
+        typer.Option(
+            "--betas",
+            help=f"{BETAS_HELP}; the subject is shaped by them",
+        ),
+    ] = None,
+    shape: Annotated[
+        str,
+        typer.Option("--shape", help="'default' (the body's own shape, or --betas) or 'random' (seeded betas)"),
+    ] = "default",
     capture_views: Annotated[
         int,
         typer.Option(
@@ -70,7 +81,8 @@ def synth(
     """Build outfits (tight, skirt, dress) on a body, pose them by a real motion and write FITE scans.
 
     Writes OUT/<outfit>/train/*.npz, test/*.npz, gt_canonical.ply, body.npz and manifest.json
-    (and OUT/<outfit>-captured/ with --capture-views).
+    (and OUT/<outfit>-captured/ with --capture-views). With --betas or --shape random, the subject has
+    that shape: the frames carry the betas, the manifest the true betas, body.npz is the shaped body.
     """
     from fite_core.synthetic import SynthConfig, generate
     from fite_core.synthetic.capture import CaptureConfig, capture_outfit
@@ -88,8 +100,19 @@ def synth(
         overrides["skirt_model"] = skirt_model
     with library_errors():
         config = SynthConfig.from_preset(preset, **overrides)
+        shape_betas = parse_betas(betas)
         with progress_bar(show_progress and not as_json) as progress:
-            result = generate(out, outfits, frames=frames, seed=seed, body=body, config=config, progress=progress)
+            result = generate(
+                out,
+                outfits,
+                frames=frames,
+                seed=seed,
+                body=body,
+                config=config,
+                progress=progress,
+                betas=shape_betas,
+                shape=shape,
+            )
             captured = []
             if capture_views:
                 noise = capture_noise_mm / 1000.0
@@ -102,6 +125,7 @@ def synth(
         "config": dataclasses.asdict(config),
         "seed": seed,
         "motion_frames": list(result.motion_frames),
+        "betas": None if result.betas is None else list(result.betas),
         "outfits": [
             {
                 "name": o.name,
