@@ -8,25 +8,41 @@ then goes down the layers once and comes back once.
 
 - :func:`template_job`: stage one of an outfit (the implicit template) on the body's skinning field;
 - :func:`avatar_job`: stage two over outfits of a subject, FITE or the ``pop`` baseline;
-- :func:`fit_scan_job`: a new outfit fitted to one scan, networks frozen (paper 4.4).
+- :func:`fit_scan_job`: a new outfit fitted to one scan, networks frozen (paper 4.4);
+- :func:`skinning_job`: the diffused skinning field of a body in its canonical pose (Eq. 4-6);
+- :func:`animation_job`: an outfit of an avatar in a pose sequence, one PLY per frame;
+- :func:`export_job`: the same as an animated mesh file (glb, PLY mesh zip, Poisson PLY zip);
+- :func:`preview_job`: a picture of an outfit, canonical or in a frame of a pose sequence.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
+from jaxtyping import UInt8
+
+from fite_core.avatar.animate import DEFAULT_BATCH, AnimationFrames, animate, write_animation
 from fite_core.avatar.artefact import Avatar
 from fite_core.avatar.config import AvatarTrainConfig
 from fite_core.avatar.fit_scan import FitScanConfig, FitScanResult, fit_scan
 from fite_core.avatar.train import AvatarTrainResult, TaskMonitor, train_avatar
+from fite_core.body.canonical import canonical_pose, pose_canonical
 from fite_core.body.model import BodyModel
+from fite_core.data.pose_sequence import PoseSequence
 from fite_core.data.scan import Scan
 from fite_core.errors import InvalidInputError
-from fite_core.eval.baselines import check_trained_baseline, pop_points_for_preset, train_pop_baseline
+from fite_core.eval.baselines import animate_lbs, check_trained_baseline, pop_points_for_preset, train_pop_baseline
+from fite_core.export.formats import METHODS, ExportResult, export_motion
+from fite_core.export.mesh import animate_mesh, canonical_mesh
+from fite_core.export.preview import PreviewConfig, render_mesh
 from fite_core.progress import NULL_PROGRESS, Progress
+from fite_core.skinning.config import SKINNING_PRESETS, SkinningConfig
 from fite_core.skinning.field import SkinningField
+from fite_core.skinning.metrics import SkinningFigures, evaluate_field
+from fite_core.skinning.solver import compute_diffused_skinning
 from fite_core.template.artefact import Template
 from fite_core.template.config import StageOneConfig
 from fite_core.template.inputs import OutfitScans
@@ -152,11 +168,151 @@ def fit_scan_job(
     return fit_scan(avatar, scan, outfit, name, config, progress)
 
 
+@dataclass(frozen=True)
+class SkinningJobResult:
+    """What :func:`skinning_job` made: the ``field`` and, when asked for, its ``figures`` against the body."""
+
+    field: SkinningField
+    figures: SkinningFigures | None = None
+
+
+def skinning_config(resolution: int, margin: float | None = None) -> SkinningConfig:
+    """The skinning field's config: the resolution's preset (64, 128; else the defaults) at ``resolution``,
+    with the cube ``margin`` replaced when given."""
+    _positive("resolution", resolution)
+    changes: dict[str, float | int] = {"resolution": resolution}
+    if margin is not None:
+        changes["margin"] = margin
+    return SKINNING_PRESETS.get(str(resolution), SkinningConfig()).replace(**changes)
+
+
+def skinning_job(
+    body: BodyModel, config: SkinningConfig, progress: Progress = NULL_PROGRESS, figures: bool = False
+) -> SkinningJobResult:
+    """The diffused skinning field of ``body`` in its canonical pose; with ``figures`` also measured
+    against the body (surface error, normal-offset change, shells, mirror symmetry)."""
+    pose = canonical_pose()
+    field = compute_diffused_skinning(body, pose, config, progress)
+    measured = evaluate_field(field, pose_canonical(body, pose)) if figures else None
+    return SkinningJobResult(field, measured)
+
+
+def _check_method(method: str) -> None:
+    if method not in METHODS:
+        raise InvalidInputError(f"unknown method {method!r}", " | ".join(METHODS))
+
+
+@dataclass(frozen=True)
+class AnimationJobResult:
+    """What :func:`animation_job` made: the ``frames`` and the PLY ``paths`` they were written to, in order."""
+
+    frames: AnimationFrames
+    paths: list[Path]
+    method: str
+
+
+def animation_job(
+    avatar: Avatar,
+    outfit: str,
+    motion: PoseSequence,
+    out_dir: str | Path,
+    method: str = "fite",
+    batch_size: int = DEFAULT_BATCH,
+    progress: Progress = NULL_PROGRESS,
+) -> AnimationJobResult:
+    """``outfit`` of ``avatar`` in every frame of ``motion``, by the avatar (``method="fite"``) or by LBS
+    of its template only (``"lbs"``), written as ``frame_0000.ply`` ... into ``out_dir`` at the end."""
+    _check_method(method)
+    _positive("batch_size", batch_size)
+    avatar.outfit(outfit)  # an unknown outfit: the error lists the avatar's
+    if method == "lbs":
+        frames = animate_lbs(avatar, outfit, motion.poses, motion.transl, batch_size=batch_size, progress=progress)
+    else:
+        frames = animate(avatar, outfit, motion.poses, motion.transl, batch_size, progress)
+    paths = write_animation(out_dir, frames, progress)
+    return AnimationJobResult(frames, paths, method)
+
+
+def export_job(
+    avatar: Avatar,
+    outfit: str,
+    motion: PoseSequence,
+    fmt: str,
+    path: str | Path,
+    method: str = "fite",
+    normals: bool = True,
+    fps: float | None = None,
+    batch_size: int = DEFAULT_BATCH,
+    progress: Progress = NULL_PROGRESS,
+) -> ExportResult:
+    """``outfit`` of ``avatar`` in ``motion`` written to ``path`` as ``fmt`` (``fps``: the file's frame rate,
+    default the motion's; ``normals``: per-frame normals in a glb)."""
+    _check_method(method)
+    _positive("batch_size", batch_size)
+    if fps is not None and not fps > 0:
+        raise InvalidInputError(f"fps {fps}", "a positive frame rate, or leave it out for the sequence's")
+    avatar.outfit(outfit)
+    return export_motion(
+        avatar,
+        outfit,
+        motion.poses,
+        motion.transl,
+        float(fps or motion.fps),
+        fmt,
+        path,
+        method=method,
+        normals=normals,
+        batch_size=batch_size,
+        progress=progress,
+    )
+
+
+@dataclass(frozen=True)
+class PreviewResult:
+    """What :func:`preview_job` drew: the ``image``, the ``outfit``, the ``frame`` of the motion (None: the
+    canonical pose) and the mesh's vertex count."""
+
+    image: UInt8[np.ndarray, "H W 3"]
+    outfit: str
+    frame: int | None
+    vertices: int
+
+
+def preview_job(
+    avatar: Avatar,
+    outfit: str | None = None,
+    motion: PoseSequence | None = None,
+    frame: int = 0,
+    config: PreviewConfig | None = None,
+) -> PreviewResult:
+    """A shaded picture of ``outfit`` (default: the avatar's first) decoded in the canonical pose, or in
+    ``frame`` of ``motion`` when one is given."""
+    name = outfit if outfit is not None else avatar.outfit_names[0]
+    avatar.outfit(name)
+    if motion is None:
+        mesh = canonical_mesh(avatar, name)
+    else:
+        if isinstance(frame, bool) or not isinstance(frame, int) or not 0 <= frame < motion.num_frames:
+            raise InvalidInputError(f"frame {frame!r}", f"a frame of the sequence, 0..{motion.num_frames - 1}")
+        poses, transl = motion.poses[frame : frame + 1], motion.transl[frame : frame + 1]
+        mesh = animate_mesh(avatar, name, poses, transl, motion.fps)
+    image = render_mesh(mesh.vertices[0], mesh.faces, config)
+    return PreviewResult(image, name, None if motion is None else frame, mesh.num_vertices)
+
+
 __all__ = [
+    "AnimationJobResult",
+    "PreviewResult",
+    "SkinningJobResult",
+    "animation_job",
     "avatar_config",
     "avatar_job",
+    "export_job",
     "fit_scan_job",
     "pop_point_counts",
+    "preview_job",
+    "skinning_config",
+    "skinning_job",
     "template_config",
     "template_job",
 ]

@@ -150,8 +150,8 @@ def store_artefact(
 def skinning_field(ctx: JobContext, subject: Subject, body, resolution: int):  # -> SkinningField
     """The subject's diffused skinning field: computed once per tenant, shaped body and resolution (the
     artefact rows are the tenant's own, and so is the stored file, named by body, resolution and job)."""
-    from fite_core.body import canonical_pose
-    from fite_core.skinning import SKINNING_PRESETS, SkinningConfig, compute_diffused_skinning, load_skinning_field
+    from fite_core.jobs import skinning_config, skinning_job
+    from fite_core.skinning import load_skinning_field
 
     cache_key = f"skinning:{body.fingerprint()}:{resolution}"
     with ctx.services.db.session() as s:
@@ -162,8 +162,7 @@ def skinning_field(ctx: JobContext, subject: Subject, body, resolution: int):  #
         log.info("skinning field of body %s at %d³ from the cache", body.fingerprint(), resolution)
         return load_skinning_field(ctx.services.store.local_path(art.key))
     log.info("computing the skinning field of body %s at %d³", body.fingerprint(), resolution)
-    config = SKINNING_PRESETS.get(str(resolution), SkinningConfig()).replace(resolution=resolution)
-    field = compute_diffused_skinning(body, canonical_pose(), config, ctx.progress)
+    field = skinning_job(body, skinning_config(resolution), ctx.progress).field
     path = field.save(ctx.scratch / "skinning.npz", float16=True)
     key = f"skinning/{body.fingerprint()}_{resolution}/{ctx.job_id}.npz"  # per job: a twin never overwrites it
     store_artefact(

@@ -158,10 +158,8 @@ def animate(
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
 ) -> None:
     """Animate an outfit of an avatar with a pose sequence: one binary PLY (x y z nx ny nz) per frame."""
-    from fite_core.avatar.animate import animate as run_animate
-    from fite_core.avatar.animate import write_animation
     from fite_core.avatar.artefact import load_avatar
-    from fite_core.eval.baselines import animate_lbs
+    from fite_core.jobs import animation_job
 
     if method not in METHODS:
         fail(f"unknown method {method!r}; accepted: {' | '.join(METHODS)}")
@@ -170,11 +168,7 @@ def animate(
         model.outfit(outfit)
         seq = load_motion(poses)
         with progress_bar(show_progress and not as_json) as progress:
-            if method == "lbs":
-                frames = animate_lbs(model, outfit, seq.poses, seq.transl, batch_size=batch_size, progress=progress)
-            else:
-                frames = run_animate(model, outfit, seq.poses, seq.transl, batch_size, progress)
-            write_animation(out, frames, progress)
+            frames = animation_job(model, outfit, seq, out, method, batch_size, progress).frames
     summary = {"out": str(out), "frames": frames.num_frames, "points": int(frames.points.shape[1]), "method": method}
     if as_json:
         print_json(summary)

@@ -45,7 +45,7 @@ def export(
 ) -> None:
     """Export an outfit of an avatar in a pose sequence as an animated mesh (the template mesh decoded per frame)."""
     from fite_core.avatar.artefact import load_avatar
-    from fite_core.export import export_motion
+    from fite_core.jobs import export_job
 
     if fmt not in FORMATS:
         fail(f"unknown format {fmt!r}; accepted: {' | '.join(FORMATS)}")
@@ -60,19 +60,7 @@ def export(
         model.outfit(outfit)
         seq = load_motion(poses)
         with progress_bar(show_progress and not as_json) as progress:
-            result = export_motion(
-                model,
-                outfit,
-                seq.poses,
-                seq.transl,
-                fps or seq.fps,
-                fmt,
-                out,
-                method=method,
-                normals=normals,
-                batch_size=batch_size,
-                progress=progress,
-            )
+            result = export_job(model, outfit, seq, fmt, out, method, normals, fps, batch_size, progress)
     summary = {
         "out": str(result.path),
         "format": result.format,
@@ -103,25 +91,21 @@ def preview(
 ) -> None:
     """A PNG picture of an avatar's outfit: its template mesh decoded in the canonical pose (or a frame of a motion)."""
     from fite_core.avatar.artefact import load_avatar
-    from fite_core.export import animate_mesh, canonical_mesh
-    from fite_core.export.preview import PreviewConfig, render_mesh, save_png
+    from fite_core.export.preview import PreviewConfig, save_png
+    from fite_core.jobs import preview_job
 
     with library_errors():
         config = PreviewConfig(width=size, height=size)
         model = load_avatar(avatar)
         name = outfit if outfit is not None else model.outfit_names[0]
         model.outfit(name)
-        if poses is None:
-            mesh = canonical_mesh(model, name)
-            k = 0
-        else:
-            seq = load_motion(poses)
-            if not 0 <= frame < seq.num_frames:
-                fail(f"--frame {frame}; accepted: a frame of the sequence, 0..{seq.num_frames - 1}")
-            mesh = animate_mesh(model, name, seq.poses[frame : frame + 1], seq.transl[frame : frame + 1], seq.fps)
-            k = frame
-        save_png(out, render_mesh(mesh.vertices[0], mesh.faces, config))
-    summary = {"out": str(out), "outfit": name, "frame": k if poses is not None else None, "size": size}
+        seq = None if poses is None else load_motion(poses)
+        if seq is not None and not 0 <= frame < seq.num_frames:
+            fail(f"--frame {frame}; accepted: a frame of the sequence, 0..{seq.num_frames - 1}")
+        result = preview_job(model, name, seq, frame, config)
+        save_png(out, result.image)
+        k = result.frame
+    summary = {"out": str(out), "outfit": name, "frame": k, "size": size}
     if as_json:
         print_json(summary)
     else:

@@ -25,17 +25,15 @@ def skinning(
     With --json it also measures the field against the body (surface error, normal-offset
     change, shell smoothness vs the nearest-point baseline, mirror symmetry) and prints it all.
     """
-    from fite_core.body import canonical_pose, load_body
-    from fite_core.skinning import SKINNING_PRESETS, SkinningConfig, compute_diffused_skinning, pose_canonical
-    from fite_core.skinning.metrics import evaluate_field
+    from fite_core.body import load_body
+    from fite_core.jobs import skinning_config, skinning_job
 
     with library_errors():
         model = load_body(body)
-        base = SKINNING_PRESETS.get(str(res), SkinningConfig())
-        config = base.replace(resolution=res, margin=margin)
-        pose = canonical_pose()
+        config = skinning_config(res, margin)
         with progress_bar(show_progress) as progress:
-            field = compute_diffused_skinning(model, pose, config, progress)
+            result = skinning_job(model, config, progress, figures=as_json)
+        field = result.field
         t0 = time.perf_counter()
         path = field.save(out, float16=float16)
         save_seconds = time.perf_counter() - t0
@@ -49,8 +47,8 @@ def skinning(
             "save_seconds": round(save_seconds, 2),
             **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in field.solve_info.items()},
         }
-        if as_json:
-            summary["figures"] = evaluate_field(field, pose_canonical(model, pose)).to_dict()
+        if result.figures is not None:
+            summary["figures"] = result.figures.to_dict()
     if as_json:
         print_json(summary)
     else:

@@ -207,10 +207,10 @@ def test_another_tenants_exports_and_previews_answer_404(client, services, subje
 def test_an_animation_deleted_during_its_export_leaves_no_export_behind(
     client, services, redis_url, dance_animation, monkeypatch
 ):
-    import fite_core.export
+    import fite_core.jobs
     from api.db.models import Animation
 
-    real = fite_core.export.export_motion
+    real = fite_core.jobs.export_job
 
     def export_then_delete(*args, **kwargs):
         result = real(*args, **kwargs)
@@ -218,7 +218,7 @@ def test_an_animation_deleted_during_its_export_leaves_no_export_behind(
             s.delete(s.get(Animation, dance_animation))
         return result
 
-    monkeypatch.setattr(fite_core.export, "export_motion", export_then_delete)
+    monkeypatch.setattr(fite_core.jobs, "export_job", export_then_delete)
     r = client.post(f"/v1/animations/{dance_animation}/exports", json={"format": "ply_mesh"})
     job = run_queued(services, redis_url, r.json()["id"], run_export)
     assert job["state"] == "failed" and "deleted while it was exported" in job["error"]

@@ -27,18 +27,13 @@ BATCH = 8
 def run_animation(ctx: JobContext) -> dict[str, Any]:
     import torch
 
-    from fite_core.avatar.animate import animate, write_animation
-    from fite_core.eval.baselines import animate_lbs
+    from fite_core.jobs import animation_job
 
     torch.set_num_threads(ctx.services.settings.animate_torch_threads)
     inputs = animation_inputs(ctx, "the uploaded pose sequence")
     ani, model, seq = inputs.animation, inputs.model, inputs.poses
-    if ani.method == "lbs":
-        frames = animate_lbs(model, ani.outfit, seq.poses, seq.transl, batch_size=BATCH, progress=ctx.progress)
-    else:
-        frames = animate(model, ani.outfit, seq.poses, seq.transl, BATCH, ctx.progress)
-    folder = ctx.scratch / "frames"
-    paths = write_animation(folder, frames, ctx.progress)
+    result = animation_job(model, ani.outfit, seq, ctx.scratch / "frames", ani.method, BATCH, ctx.progress)
+    frames, paths = result.frames, result.paths
     prefix = f"animations/{ani.id}"
     shas = []
     archive = ctx.scratch / "frames.zip"

@@ -22,26 +22,17 @@ def run_export(ctx: JobContext) -> dict[str, Any]:
     """The export job: the animation's poses through the avatar, written in the requested format."""
     import torch
 
-    from fite_core.export import export_format, export_motion
+    from fite_core.export import export_format
+    from fite_core.jobs import export_job
 
     torch.set_num_threads(ctx.services.settings.animate_torch_threads)
     spec = export_format(str(ctx.params.get("format")))
     inputs = animation_inputs(ctx, "the animation's pose sequence")
     ani, model, seq = inputs.animation, inputs.model, inputs.poses
     fps = float(ani.fps or seq.fps)
-    result = export_motion(
-        model,
-        ani.outfit,
-        seq.poses,
-        seq.transl,
-        fps,
-        spec.name,
-        ctx.scratch / f"export{spec.suffix}",
-        method=ani.method,
-        normals=bool(ctx.params.get("normals", True)),
-        batch_size=BATCH,
-        progress=ctx.progress,
-    )
+    normals = bool(ctx.params.get("normals", True))
+    path = ctx.scratch / f"export{spec.suffix}"
+    result = export_job(model, ani.outfit, seq, spec.name, path, ani.method, normals, fps, BATCH, ctx.progress)
     ctx.progress.check_cancelled()
     meta = {
         "format": spec.name,
@@ -112,14 +103,12 @@ def avatar_preview(ctx: JobContext, avatar_id: str, model: Any) -> dict[str, Any
     """The avatar's first outfit decoded in the canonical pose, shaded (one forward pass and one picture)."""
 
     def make() -> Artefact:
-        from fite_core.export import canonical_mesh
-        from fite_core.export.preview import render_mesh
+        from fite_core.jobs import preview_job
 
-        outfit = model.outfit_names[0]
-        mesh = canonical_mesh(model, outfit)
-        image = render_mesh(mesh.vertices[0], mesh.faces)
-        meta = {"outfit": outfit, "pose": "canonical", "vertices": mesh.num_vertices}
-        return store_preview(ctx, image, f"avatars/{avatar_id}/{ctx.job_id}_preview.png", "avatar", avatar_id, meta)
+        drawn = preview_job(model)
+        meta = {"outfit": drawn.outfit, "pose": "canonical", "vertices": drawn.vertices}
+        key = f"avatars/{avatar_id}/{ctx.job_id}_preview.png"
+        return store_preview(ctx, drawn.image, key, "avatar", avatar_id, meta)
 
     return _safely(f"avatar {avatar_id}", make)
 
