@@ -48,27 +48,22 @@ def _with_suffix(path: Path, filename: str, allowed: tuple[str, ...], field: str
     return target
 
 
-def _zip_members(path: Path, limit_bytes: int) -> list[zipfile.ZipInfo]:
-    try:
-        archive = zipfile.ZipFile(path)
-    except (OSError, zipfile.BadZipFile) as err:
-        raise ApiError(422, f"cannot be read as a zip archive ({err})", ACCEPTED) from None
+def _zip_members(archive: zipfile.ZipFile, limit_bytes: int) -> list[zipfile.ZipInfo]:
     from fite_core.data.npz import check_ratio
     from fite_core.data.zips import check_member_names
     from fite_core.errors import InvalidInputError
 
-    with archive:
-        try:
-            check_member_names(archive, ACCEPTED, None)
-            for info in archive.infolist():
-                check_ratio(info, ACCEPTED, None)
-        except InvalidInputError as err:
-            raise ApiError(422, err.problem, err.accepted) from None
-        members = [
-            m
-            for m in archive.infolist()
-            if not m.is_dir() and not m.filename.startswith("__MACOSX/") and not Path(m.filename).name.startswith(".")
-        ]
+    try:
+        check_member_names(archive, ACCEPTED, None)
+        for info in archive.infolist():
+            check_ratio(info, ACCEPTED, None)
+    except InvalidInputError as err:
+        raise ApiError(422, err.problem, err.accepted) from None
+    members = [
+        m
+        for m in archive.infolist()
+        if not m.is_dir() and not m.filename.startswith("__MACOSX/") and not Path(m.filename).name.startswith(".")
+    ]
     bad = [m.filename for m in members if not m.filename.lower().endswith(".npz")]
     if bad:
         raise ApiError(422, f"the zip holds files that are not .npz scans: {bad[:5]}", ACCEPTED)
@@ -87,13 +82,16 @@ def _zip_members(path: Path, limit_bytes: int) -> list[zipfile.ZipInfo]:
 def _zip_scans(
     path: Path, workdir: Path, limit_bytes: int, subject_betas: list[float] | None, budget: DecompressionBudget
 ) -> list[IntakeScan]:
-    from fite_core.data import load_scan
-    from fite_core.data.fit import read_fit_betas
+    from fite_core.data import read_scan_file
     from fite_core.errors import InvalidInputError
 
-    members = _zip_members(path, limit_bytes)
+    try:
+        archive = zipfile.ZipFile(path)
+    except (OSError, zipfile.BadZipFile) as err:
+        raise ApiError(422, f"cannot be read as a zip archive ({err})", ACCEPTED) from None
     out = []
-    with zipfile.ZipFile(path) as archive:
+    with archive:
+        members = _zip_members(archive, limit_bytes)
         for i, m in enumerate(sorted(members, key=lambda m: m.filename)):
             tmp = workdir / f"member_{i}.npz"
             try:
@@ -103,12 +101,11 @@ def _zip_scans(
             except (OSError, zipfile.BadZipFile, RuntimeError) as err:
                 raise ApiError(422, f"{m.filename}: cannot be extracted ({err})", ACCEPTED) from None
             try:
-                scan = load_scan(tmp, budget=budget)
-                betas = read_fit_betas(tmp)
+                read = read_scan_file(tmp, budget=budget)  # the scan and its betas, in one read
             except InvalidInputError as err:
                 raise ApiError(422, f"{m.filename}: {err.problem}", err.accepted) from None
-            check_fit_betas(subject_betas, betas, m.filename)
-            out.append(IntakeScan(Path(m.filename).name, scan))
+            check_fit_betas(subject_betas, read.betas, m.filename)
+            out.append(IntakeScan(Path(m.filename).name, read.scan))
             tmp.unlink()
     return out
 
@@ -131,8 +128,7 @@ def read_scans(
 def _read_scans(
     files: dict[str, tuple[Path, str]], workdir: Path, limit_bytes: int, subject_betas: list[float] | None
 ) -> list[IntakeScan]:
-    from fite_core.data import load_scan, load_scan_from_mesh
-    from fite_core.data.fit import read_fit_betas
+    from fite_core.data import load_fit, load_scan_from_mesh, read_scan_file
     from fite_core.data.npz import DecompressionBudget
 
     budget = DecompressionBudget(BUDGET_FACTOR * limit_bytes)  # every scan of this upload together
@@ -144,24 +140,27 @@ def _read_scans(
         path = _with_suffix(path, name, (".npz", ".zip"), "file")
         if path.suffix == ".zip":
             return _zip_scans(path, workdir, limit_bytes, subject_betas, budget)
-        scan = load_scan(path, budget=budget)
-        check_fit_betas(subject_betas, read_fit_betas(path), name)
-        return [IntakeScan(name, scan)]
+        read = read_scan_file(path, budget=budget)  # the scan and its betas, in one read
+        check_fit_betas(subject_betas, read.betas, name)
+        return [IntakeScan(name, read.scan)]
     if "mesh" in files and "fit" in files:
         mesh_path, mesh_name = files["mesh"]
         fit_path, fit_name = files["fit"]
         mesh_path = _with_suffix(mesh_path, mesh_name, (".ply", ".obj"), "mesh")
         fit_path = _with_suffix(fit_path, fit_name, (".json", ".npz"), "fit")
-        check_fit_betas(subject_betas, read_fit_betas(fit_path), fit_name)
-        return [IntakeScan(mesh_name, load_scan_from_mesh(mesh_path, fit_path, MESH_POINTS))]
+        fit = load_fit(fit_path)  # pose, translation and betas, in one read
+        check_fit_betas(subject_betas, fit.betas, fit_name)
+        return [IntakeScan(mesh_name, load_scan_from_mesh(mesh_path, fit, MESH_POINTS))]
     sent = sorted(files) or "nothing"
     raise ApiError(422, f"the upload holds {sent}", ACCEPTED)
 
 
-def check_against_body(body: BodyModel, scans: list[IntakeScan]) -> None:
-    """Closed meshes whose fits put the scan on the subject's body (fite_core's stage-one check)."""
+def check_against_body(body: BodyModel, scans: list[IntakeScan]) -> str:
+    """Closed meshes whose fits put the scan on the subject's body (fite_core's stage-one check); returns
+    the body's fingerprint (stored with each scan: its jobs do not check it again)."""
     from fite_core.template.inputs import FitCheckConfig, check_scan
 
     config = FitCheckConfig()
     for item in scans:
         check_scan(body, item.scan, item.filename, config)
+    return body.fingerprint()

@@ -44,6 +44,10 @@ class IncompatibleArtefactError(InvalidInputError):
     """An artefact (skinning field, template, avatar) was made for another body or outfit."""
 
 
+class ValidatedFileChangedError(InvalidInputError):
+    """A file that was validated once (an upload) is not the same any more: its digest differs."""
+
+
 class ResourceLimitError(InvalidInputError):
     """A requested size would exceed what the machine can do (e.g. memory)."""
 

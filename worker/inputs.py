@@ -10,15 +10,20 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from api.bodies import subject_body
 from api.db.models import Animation, Artefact, Avatar, Base, Outfit, Scan, Subject
-from api.storage import StoredObject
+from api.storage import StoredObject, file_sha256
 from worker.runner import InputMissingError, JobContext
+
+if TYPE_CHECKING:
+    from fite_core.body.model import BodyModel
+    from fite_core.data.scan import Scan as FiteScan
+    from fite_core.template.inputs import OutfitScans
 
 log = logging.getLogger(__name__)
 
@@ -78,22 +83,89 @@ def link_into(src: Path, dest: Path) -> None:
         os.symlink(src, dest)
 
 
-def outfit_folder(ctx: JobContext, outfit: Outfit) -> Path:
+@dataclass(frozen=True)
+class OutfitFolder:
+    """An outfit's training scans linked into the job's scratch folder.
+
+    Attributes:
+        path: ``scratch/outfits/NAME`` (its ``train/`` holds the files, as fite_core reads an outfit).
+        scans: the file name of each scan row in ``train/``.
+    """
+
+    path: Path
+    scans: dict[str, Scan]
+
+    def validated(self, body_fingerprint: str) -> dict[str, str]:
+        """File name -> digest of the files their upload validated against this body (read after only a
+        digest check); the other files (uploaded before migration 0003, or checked on another body) are
+        validated by fite_core."""
+        return {
+            name: scan.validated_sha256
+            for name, scan in self.scans.items()
+            if scan.validated_sha256 is not None and scan.validated_body == body_fingerprint
+        }
+
+
+def outfit_folder(ctx: JobContext, outfit: Outfit) -> OutfitFolder:
     """``scratch/outfits/NAME/train/*.npz``: the outfit's training scans (links to the store's local files)."""
     with ctx.services.db.session() as s:
         scans = s.scalars(
             select(Scan).where(Scan.outfit_id == outfit.id, Scan.split == "train").order_by(Scan.id)
         ).all()
+        for scan in scans:
+            s.expunge(scan)
     if not scans:
         raise InputMissingError(f"outfit {outfit.id} ({outfit.name}) has no training scans any more")
     folder = ctx.scratch / "outfits" / outfit.name / "train"
     folder.mkdir(parents=True, exist_ok=True)
     for old in folder.iterdir():
         old.unlink()
+    names = {}
     for i, scan in enumerate(scans):
         src = local_file(ctx, scan.key, f"scan {scan.id} of outfit {outfit.name}")
-        link_into(src, folder / f"{i:05d}_{scan.id}.npz")
-    return folder.parent
+        name = f"{i:05d}_{scan.id}.npz"
+        link_into(src, folder / name)
+        names[name] = scan
+    return OutfitFolder(folder.parent, names)
+
+
+def record_validated(ctx: JobContext, folder: OutfitFolder, body_fingerprint: str) -> None:
+    """Record on the scans that fite_core has just validated (uploaded before their upload stored a
+    validation) the digest of the file it validated and the body, so no later job validates them again."""
+    done = set(folder.validated(body_fingerprint))
+    pending = {name: scan for name, scan in folder.scans.items() if name not in done}
+    if not pending:
+        return
+    digests = {scan.id: file_sha256(folder.path / "train" / name) for name, scan in pending.items()}
+    with ctx.services.db.transaction() as s:
+        for scan_id, digest in digests.items():
+            live = s.get(Scan, scan_id)
+            if live is not None and live.sha256 == digest:  # the file of the row, not a replaced one
+                live.validated_sha256, live.validated_body = digest, body_fingerprint
+    log.info("recorded the validation of %d scan(s) uploaded before scans kept theirs", len(digests))
+
+
+def outfit_scans(ctx: JobContext, outfit: Outfit, body: BodyModel, min_scans: int) -> OutfitScans:
+    """The outfit's training scans for fite_core: those validated at upload (against ``body``) read after a
+    digest check only, the others validated once here (and recorded as validated)."""
+    from fite_core.template.inputs import load_outfit_scans
+
+    folder = outfit_folder(ctx, outfit)
+    fingerprint = body.fingerprint()
+    validated = folder.validated(fingerprint)
+    scans = load_outfit_scans(folder.path, body, name=outfit.name, min_scans=min_scans, validated=validated)
+    record_validated(ctx, folder, fingerprint)
+    return scans
+
+
+def uploaded_scan(ctx: JobContext, scan: Scan) -> FiteScan:
+    """One uploaded scan's file: after a digest check only when its upload validated it, else validated."""
+    from fite_core.data import load_scan, load_validated_scan
+
+    path = local_file(ctx, scan.key, f"scan {scan.id}")
+    if scan.validated_sha256 is not None:
+        return load_validated_scan(path, scan.validated_sha256)
+    return load_scan(path)
 
 
 def subject_model(ctx: JobContext, subject: Subject):  # fite_core BodyModel

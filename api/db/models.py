@@ -123,6 +123,14 @@ class Outfit(Base):
 
 
 class Scan(Base):
+    """An uploaded scan, stored normalised (a FITE scan npz) and content-addressed.
+
+    ``validated_sha256`` and ``validated_body``: the digest of the stored file as the upload validated it
+    (fite_core's scan checks) and the fingerprint of the body its fit was checked against; a job reads
+    such a file after checking only its digest. Rows from before migration 0003 have neither: the
+    worker validates their file once and records both.
+    """
+
     __tablename__ = "scans"
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=lambda: new_id("scn"))
@@ -133,6 +141,8 @@ class Scan(Base):
     size: Mapped[int] = mapped_column(BigInteger)
     filename: Mapped[str] = mapped_column(String(300))
     summary: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    validated_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    validated_body: Mapped[str | None] = mapped_column(String(64), nullable=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
     outfit: Mapped[Outfit] = relationship(back_populates="scans")

@@ -70,14 +70,17 @@ def _summary(item: IntakeScan) -> dict:
     }
 
 
-def _validate(services: Services, outfit: Outfit, form_files: dict, workdir: Path) -> list[tuple[IntakeScan, Path]]:
-    """Validate everything first and write the normalised npz files (nothing is stored yet)."""
+def _validate(
+    services: Services, outfit: Outfit, form_files: dict, workdir: Path
+) -> tuple[list[tuple[IntakeScan, Path]], str]:
+    """Validate everything first and write the normalised npz files (nothing is stored yet); also the
+    fingerprint of the body the fits were checked against."""
     from fite_core.data import save_scan
 
     subject = outfit.subject
     items = read_scans(form_files, workdir, services.settings.upload_limit_bytes, subject.betas)
-    check_against_body(subject_body(services.settings, subject.body, subject.betas), items)
-    return [(item, save_scan(workdir / f"normalised_{i}.npz", item.scan)) for i, item in enumerate(items)]
+    body = check_against_body(subject_body(services.settings, subject.body, subject.betas), items)
+    return [(item, save_scan(workdir / f"normalised_{i}.npz", item.scan)) for i, item in enumerate(items)], body
 
 
 def _store(services: Services, normalised: list[tuple[IntakeScan, Path]]) -> list[tuple]:
@@ -118,7 +121,7 @@ async def upload_scans(
             raise ApiError(422, f"split {split!r}", "train or test")
         files = {name: (f.path, f.filename) for name, f in form.files.items()}
         with tempfile.TemporaryDirectory(dir=form.directory) as work:
-            normalised = await run_in_threadpool(_validate, services, outfit, files, Path(work))
+            normalised, body = await run_in_threadpool(_validate, services, outfit, files, Path(work))
             check_storage(session, tenant, sum(p.stat().st_size for _, p in normalised), services.settings)
             stored = await run_in_threadpool(_store, services, normalised)
     finally:
@@ -133,6 +136,8 @@ async def upload_scans(
             size=obj.size,
             filename=item.filename,
             summary=_summary(item),
+            validated_sha256=obj.sha256,  # the normalised file, as validated: jobs check only this digest
+            validated_body=body,
         )
         session.add(row)
         rows.append(row)

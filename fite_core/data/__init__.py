@@ -17,7 +17,16 @@ from fite_core.data.mesh_io import (
 from fite_core.data.pose_sequence import DEFAULT_FPS, PoseSequence, resolve_up_axis
 from fite_core.data.poses import builtin_motion, load_pose_sequence, save_pose_sequence
 from fite_core.data.sampling import SurfaceSamples, resample_points, sample_surface
-from fite_core.data.scan import Scan, load_scan, load_scan_from_mesh, save_scan, scan_from_mesh
+from fite_core.data.scan import (
+    Scan,
+    ScanFile,
+    load_scan,
+    load_scan_from_mesh,
+    load_validated_scan,
+    read_scan_file,
+    save_scan,
+    scan_from_mesh,
+)
 from fite_core.data.validate import MESH_CHECK_PRESETS, MeshCheckConfig, ValidMesh, validate_mesh
 
 __all__ = [
@@ -41,6 +50,9 @@ __all__ = [
     "load_points_ply",
     "load_pose_sequence",
     "load_scan",
+    "load_validated_scan",
+    "read_scan_file",
+    "ScanFile",
     "load_scan_from_mesh",
     "points_ply_bytes",
     "read_fit_betas",

@@ -16,7 +16,7 @@ coefficients, a flat list / 1-D array), read by :func:`read_fit_betas`.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -49,10 +49,12 @@ SCAN_ARRAYS_ACCEPTED = (
 
 @dataclass(frozen=True, eq=False)
 class Fit:
-    """An SMPL body fit: pose (72 axis-angle values, radians) and translation (metres)."""
+    """An SMPL body fit: pose (72 axis-angle values, radians) and translation (metres); ``betas``: the
+    body's shape when the fit's file holds one (:func:`load_fit` reads it in the same pass), else None."""
 
     pose: Float[np.ndarray, " 72"]
     transl: Float[np.ndarray, " 3"]
+    betas: Float[np.ndarray, " S"] | None = None
 
     def to_json_dict(self) -> dict[str, list[float]]:
         return {"pose": [float(x) for x in self.pose], "transl": [float(x) for x in self.transl]}
@@ -69,7 +71,9 @@ def _from_mapping(obj: dict[str, Any], source: str) -> Fit:
     key = next((k for k in TRANSL_KEYS if k in obj), None)
     if key is None:
         raise InvalidInputError(f"no 'transl' key (keys: {sorted(obj)[:10]})", FIT_ACCEPTED, source)
-    return fit_from_arrays(obj["pose"], obj[key], source)
+    fit = fit_from_arrays(obj["pose"], obj[key], source)
+    betas = obj.get(BETAS_KEY)
+    return fit if betas is None else replace(fit, betas=check_betas(betas, source))
 
 
 def missing_scan_keys(keys: tuple[str, ...] | list[str]) -> list[str]:
@@ -91,12 +95,13 @@ def incomplete_scan_error(keys: tuple[str, ...] | list[str], source: str | None)
 
 
 def load_fit(path: str | Path) -> Fit:
-    """Read a fit from JSON or npz (see the module docstring); raises one :class:`InvalidInputError`."""
+    """Read a fit from JSON or npz (see the module docstring), its optional betas too (checked by
+    :func:`check_betas`), in one read of the file; raises one :class:`InvalidInputError`."""
     path = Path(path)
     source = str(path)
     suffix = path.suffix.lower()
     if suffix == ".npz":
-        contents = read_npz(path, FIT_ACCEPTED, source, keys=("pose", *TRANSL_KEYS))
+        contents = read_npz(path, FIT_ACCEPTED, source, keys=("pose", *TRANSL_KEYS, BETAS_KEY))
         incomplete = incomplete_scan_error(contents.keys, source)
         if incomplete is not None:
             raise incomplete

@@ -10,6 +10,7 @@ Scans are also built from a PLY/OBJ mesh plus a fit (:func:`load_scan_from_mesh`
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -17,7 +18,7 @@ import numpy as np
 from jaxtyping import Float, Int
 
 from fite_core.atomic import save_npz_atomic
-from fite_core.data.fit import BETAS_KEY, SCAN_ARRAY_KEYS, Fit, load_fit
+from fite_core.data.fit import BETAS_KEY, SCAN_ARRAY_KEYS, Fit, check_betas, load_fit
 from fite_core.data.mesh_io import load_mesh
 from fite_core.data.npz import DecompressionBudget, read_npz
 from fite_core.data.sampling import NormalMode, sample_surface
@@ -31,7 +32,7 @@ from fite_core.data.validate import (
     orient_normals,
     validate_mesh,
 )
-from fite_core.errors import InvalidInputError, ShapeError
+from fite_core.errors import InvalidInputError, ShapeError, ValidatedFileChangedError
 
 SCAN_KEYS = ("pose", "transl", *SCAN_ARRAY_KEYS)
 # every key a scan npz may hold: an unknown one refuses the file before anything is inflated
@@ -79,6 +80,15 @@ def save_scan(path: str | Path, scan: Scan) -> Path:
     return save_npz_atomic(path, **scan.to_npz_dict())
 
 
+@dataclass(frozen=True, eq=False)
+class ScanFile:
+    """A scan npz as :func:`read_scan_file` read it, in one pass: the validated ``scan`` and the fit's
+    optional ``betas`` (the body's shape; None when the file has none)."""
+
+    scan: Scan
+    betas: Float[np.ndarray, " S"] | None = None
+
+
 def load_scan(
     path: str | Path, config: MeshCheckConfig | None = None, budget: DecompressionBudget | None = None
 ) -> Scan:
@@ -98,8 +108,17 @@ def load_scan(
     :data:`SCAN_ALLOWED_KEYS` is refused before anything is inflated; ``budget`` bounds what the arrays
     may unpack to (shared by the files of one upload, see :class:`~fite_core.data.npz.DecompressionBudget`).
     """
+    return read_scan_file(path, config, budget).scan
+
+
+def read_scan_file(
+    path: str | Path, config: MeshCheckConfig | None = None, budget: DecompressionBudget | None = None
+) -> ScanFile:
+    """:func:`load_scan`, and the file's optional ``betas`` (checked by
+    :func:`~fite_core.data.fit.check_betas`) from the same read of the file."""
     src = str(path)
-    arrays = read_npz(path, _ACCEPTED, src, keys=SCAN_KEYS, allowed=SCAN_ALLOWED_KEYS, budget=budget).arrays
+    keys = (*SCAN_KEYS, BETAS_KEY)
+    arrays = read_npz(path, _ACCEPTED, src, keys=keys, allowed=SCAN_ALLOWED_KEYS, budget=budget).arrays
     missing = [k for k in SCAN_KEYS if k not in arrays]
     if missing:
         raise InvalidInputError(f"missing keys {missing} (keys: {sorted(arrays)[:12]})", _ACCEPTED, source=src)
@@ -113,7 +132,7 @@ def load_scan(
     check_normals(normals, src, "scan_n normals")
     check_points_near_mesh(points, mesh.vertices, src, "scan_pc points")
     normals, flipped = orient_normals(points, normals, mesh, arrays["scan_v"], arrays["scan_f"], src, "scan_n normals")
-    return Scan(
+    scan = Scan(
         pose=pose,
         transl=transl,
         vertices=mesh.vertices,
@@ -121,6 +140,54 @@ def load_scan(
         points=points,
         normals=normals,
         repairs=mesh.repairs + flipped,
+    )
+    betas = arrays.get(BETAS_KEY)
+    return ScanFile(scan, None if betas is None else check_betas(betas, src))
+
+
+def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
+    """The SHA-256 of a file's bytes (hex), read in ``chunk``-byte blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _float64_or_float32(arr: np.ndarray) -> np.ndarray:
+    """As :func:`load_scan` keeps a scan's point arrays: float32 as they are, anything else as float64."""
+    return arr if arr.dtype == np.float32 else arr.astype(np.float64, copy=False)
+
+
+def load_validated_scan(path: str | Path, sha256: str) -> Scan:
+    """A scan npz that :func:`load_scan` validated before (an upload's, stored as :func:`save_scan` wrote
+    it): checked only to be that very file, by its SHA-256 ``sha256``, then read (never unpickling) into
+    the arrays :func:`load_scan` gives for it, without validating or repairing it again.
+
+    Raises:
+        ValidatedFileChangedError: the file's digest is not ``sha256`` (it changed since it was validated).
+        InvalidInputError: the file is not an npz with the scan's keys (it cannot be one that was validated).
+    """
+    src = str(path)
+    digest = file_sha256(path)
+    if digest != sha256:
+        raise ValidatedFileChangedError(
+            f"the file's SHA-256 is {digest[:12]}..., not the validated file's {sha256[:12]}...: it changed "
+            "after it was validated",
+            "the scan file exactly as it was validated (upload it again)",
+            source=src,
+        )
+    arrays = read_npz(path, _ACCEPTED, src, keys=SCAN_KEYS, allowed=SCAN_ALLOWED_KEYS).arrays
+    missing = [k for k in SCAN_KEYS if k not in arrays]
+    if missing:
+        raise InvalidInputError(f"missing keys {missing} (keys: {sorted(arrays)[:12]})", _ACCEPTED, source=src)
+    return Scan(
+        pose=np.asarray(arrays["pose"], np.float64).reshape(-1),
+        transl=np.asarray(arrays["transl"], np.float64).reshape(-1),
+        vertices=np.asarray(arrays["scan_v"], np.float64),
+        faces=np.asarray(arrays["scan_f"]).astype(np.int64),
+        points=_float64_or_float32(arrays["scan_pc"]),
+        normals=_float64_or_float32(arrays["scan_n"]),
     )
 
 
@@ -151,15 +218,15 @@ def scan_from_mesh(
 
 def load_scan_from_mesh(
     mesh_path: str | Path,
-    fit_path: str | Path,
+    fit: str | Path | Fit,
     num_points: int,
     seed: int = 0,
     normals: NormalMode = "face",
     config: MeshCheckConfig | None = None,
 ) -> Scan:
-    """A :class:`Scan` from a PLY/OBJ mesh file and a fit file (JSON or npz), sampled as
-    :func:`scan_from_mesh` does."""
+    """A :class:`Scan` from a PLY/OBJ mesh file and a fit (a JSON or npz fit file, or a :class:`Fit`
+    already read by :func:`~fite_core.data.fit.load_fit`), sampled as :func:`scan_from_mesh` does."""
     mesh = load_mesh(mesh_path, config)
-    fit = load_fit(fit_path)
+    fit = fit if isinstance(fit, Fit) else load_fit(fit)
     scan = scan_from_mesh(mesh.vertices, mesh.faces, fit, num_points, seed, normals, config, str(mesh_path))
     return replace(scan, repairs=mesh.repairs + scan.repairs)

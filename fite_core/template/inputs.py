@@ -11,6 +11,7 @@ Dimension legend: S scans, N points per scan.
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +22,7 @@ from jaxtyping import Float
 from scipy.spatial import cKDTree
 
 from fite_core.body.model import BodyModel
-from fite_core.data.scan import Scan, load_scan
+from fite_core.data.scan import Scan, load_scan, load_validated_scan
 from fite_core.errors import IncompatibleArtefactError, InvalidInputError
 
 log = logging.getLogger(__name__)
@@ -144,12 +145,18 @@ def load_outfit_scans(
     config: FitCheckConfig | None = None,
     name: str | None = None,
     min_scans: int = MIN_SCANS,
+    validated: Mapping[str, str] | None = None,
 ) -> OutfitScans:
     """Load and check the training scans of an outfit folder (its ``train/`` subfolder if present).
 
     Raises :class:`InvalidInputError` (naming the file) for fewer than ``min_scans`` scans (stage
     one: :data:`MIN_SCANS`, a template needs several poses; stage two: :data:`STAGE_TWO_MIN_SCANS`), a
     scan that is not watertight or whose fit does not match ``body``.
+
+    ``validated`` maps file names (of the folder) to the SHA-256 of the file as it was validated and
+    checked against this ``body`` before (a service's upload): such a file is only checked to be that
+    file (:func:`~fite_core.data.scan.load_validated_scan`; :class:`~fite_core.errors.ValidatedFileChangedError`
+    when it changed), not validated again; every other file is.
     """
     config = config or FitCheckConfig()
     files = scan_files(outfit_dir)
@@ -158,8 +165,12 @@ def load_outfit_scans(
             f"found {len(files)} scan file(s) in {str(outfit_dir)!r}",
             f"at least {min_scans} FITE scan npz files (in the folder or its {TRAIN_SUBDIR}/ subfolder)",
         )
+    known = validated or {}
     scans = []
     for path in files:
+        if path.name in known:
+            scans.append(load_validated_scan(path, known[path.name]))
+            continue
         scan = load_scan(path)
         check_scan(body, scan, str(path), config)
         scans.append(scan)

@@ -111,6 +111,48 @@ def test_upload_a_mesh_with_an_npz_fit(client: TestClient, outfit: dict, base_sc
     assert r.status_code == 201, r.text
 
 
+def _count_reads(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The names of the files fite_core.data reads as npz or JSON (scan and fit readers), in order."""
+    import fite_core.data.fit as fit_module
+    import fite_core.data.scan as scan_module
+
+    reads: list[str] = []
+
+    def counting(module: object, name: str) -> None:
+        real = getattr(module, name)
+
+        def read(path: object, *args: object, **kwargs: object) -> object:
+            reads.append(Path(str(path)).name)
+            return real(path, *args, **kwargs)
+
+        monkeypatch.setattr(module, name, read)
+
+    counting(scan_module, "read_npz")
+    counting(fit_module, "read_npz")
+    counting(fit_module, "read_json")
+    return reads
+
+
+def test_each_uploaded_file_is_read_once_and_stored_with_its_validation(
+    client: TestClient, services: Services, outfit: dict, subject: dict, base_scan: dict, monkeypatch
+) -> None:
+    from api.bodies import subject_body
+
+    reads = _count_reads(monkeypatch)
+    r = upload(client, outfit["id"], {"file": ("one.npz", npz_bytes(base_scan, betas=np.zeros(10)))})
+    assert r.status_code == 201, r.text
+    assert reads == ["file.npz"]  # the scan and its betas in one read
+    reads.clear()
+    files = {"mesh": ("scan.ply", mesh_bytes(base_scan, "ply")), "fit": ("scan.json", fit_json(base_scan))}
+    assert upload(client, outfit["id"], files).status_code == 201
+    assert reads == ["fit.json"]  # the fit (and its betas) once; the mesh by the mesh reader
+    body = subject_body(services.settings, subject["body"], subject.get("betas")).fingerprint()
+    with services.db.session() as s:
+        rows = s.query(Scan).filter(Scan.outfit_id == outfit["id"]).all()
+        assert len(rows) == 2 and all(row.validated_sha256 == row.sha256 for row in rows)
+        assert {row.validated_body for row in rows} == {body}
+
+
 def test_a_small_hole_is_repaired_and_said(client: TestClient, outfit: dict, base_scan: dict) -> None:
     r = upload(client, outfit["id"], {"file": ("holey.npz", npz_bytes(base_scan, scan_f=base_scan["scan_f"][:-3]))})
     assert r.status_code == 201, r.text

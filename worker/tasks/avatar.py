@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from api.db.models import Artefact, Avatar, Outfit, Scan, Subject
-from worker.inputs import local_file, outfit_folder, row, store_artefact, subject_model
+from worker.inputs import local_file, outfit_scans, row, store_artefact, subject_model, uploaded_scan
 from worker.runner import InputMissingError, JobContext
 from worker.tasks.export import avatar_preview
 
@@ -37,7 +37,7 @@ def publish_avatar(ctx: JobContext, avatar: Avatar, model: Any, meta: dict[str, 
 def run_avatar(ctx: JobContext) -> dict[str, Any]:
     from fite_core.jobs import avatar_config, avatar_job
     from fite_core.template.artefact import load_template
-    from fite_core.template.inputs import STAGE_TWO_MIN_SCANS, load_outfit_scans
+    from fite_core.template.inputs import STAGE_TWO_MIN_SCANS
 
     avatar = row(ctx, Avatar, ctx.target_id, "avatar")
     subject = row(ctx, Subject, avatar.subject_id, "subject")
@@ -46,9 +46,7 @@ def run_avatar(ctx: JobContext) -> dict[str, Any]:
     preset = ctx.params.get("preset", "cpu")
     config = avatar_config(preset, steps, ctx.services.settings.torch_threads or None)
     outfits = [row(ctx, Outfit, oid, "outfit") for oid in avatar.outfit_ids]
-    scans = [
-        load_outfit_scans(outfit_folder(ctx, o), body, name=o.name, min_scans=STAGE_TWO_MIN_SCANS) for o in outfits
-    ]
+    scans = [outfit_scans(ctx, o, body, STAGE_TWO_MIN_SCANS) for o in outfits]
     ckpt, resume = ctx.checkpoint()
     templates = []
     for o in outfits:
@@ -77,7 +75,6 @@ def run_avatar(ctx: JobContext) -> dict[str, Any]:
 
 def run_fit_scan(ctx: JobContext) -> dict[str, Any]:
     from fite_core.avatar.artefact import load_avatar
-    from fite_core.data import load_scan
     from fite_core.jobs import fit_scan_job
 
     avatar = row(ctx, Avatar, ctx.target_id, "avatar")
@@ -86,7 +83,7 @@ def run_fit_scan(ctx: JobContext) -> dict[str, Any]:
     base_art = row(ctx, Artefact, avatar.artefact_id, "avatar artefact")
     scan = row(ctx, Scan, ctx.params["scan_id"], "scan")
     model = load_avatar(local_file(ctx, base_art.key, "the avatar file"))
-    data = load_scan(local_file(ctx, scan.key, f"scan {scan.id}"))
+    data = uploaded_scan(ctx, scan)
     steps = int(ctx.params["steps"]) if ctx.params.get("steps") else None
     name = ctx.params["name"]
     result = fit_scan_job(model, data, ctx.params["outfit"], name, steps, ctx.progress)

@@ -5,13 +5,13 @@ from __future__ import annotations
 from typing import Any
 
 from api.db.models import Outfit, Subject
-from worker.inputs import outfit_folder, row, skinning_field, store_artefact, subject_model
+from worker.inputs import outfit_scans, row, skinning_field, store_artefact, subject_model
 from worker.runner import JobContext
 
 
 def run_template(ctx: JobContext) -> dict[str, Any]:
     from fite_core.jobs import template_config, template_job
-    from fite_core.template.inputs import load_outfit_scans
+    from fite_core.template.inputs import MIN_SCANS
 
     outfit = row(ctx, Outfit, ctx.target_id, "outfit")
     subject = row(ctx, Subject, outfit.subject_id, "subject")
@@ -20,7 +20,7 @@ def run_template(ctx: JobContext) -> dict[str, Any]:
     config = template_config(ctx.params.get("preset", "cpu"), steps)
     resolution = int(ctx.params.get("resolution") or ctx.services.settings.skinning_resolution)
     field = skinning_field(ctx, subject, body, resolution)
-    scans = load_outfit_scans(outfit_folder(ctx, outfit), body, name=outfit.name)
+    scans = outfit_scans(ctx, outfit, body, MIN_SCANS)
     ckpt, resume = ctx.checkpoint()
     result = template_job(scans, body, field, config, ctx.progress, checkpoint_path=ckpt, resume_from=resume)
     ctx.progress.check_cancelled()

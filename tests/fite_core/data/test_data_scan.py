@@ -204,3 +204,67 @@ def test_blockwise_checks_report_as_whole_array_checks(tmp_path, monkeypatch):
         load_scan(_write(tmp_path, num_points=60, scan_pc=pc))
     with pytest.raises(InvalidInputError, match=r"contains 1 NaN/Inf value\(s\) \(first at index \(\)\)"):
         validate.check_finite("x", np.array(np.nan))
+
+
+# ---- a scan validated once: read again after a digest check only --------------------------------
+
+
+def _normalised(tmp_path):
+    """A scan as an upload stores it: validated by load_scan, then written by save_scan."""
+    return save_scan(tmp_path / "normalised.npz", load_scan(_write(tmp_path)))
+
+
+def test_a_validated_scan_reads_as_load_scan_reads_it(tmp_path):
+    from fite_core.data.scan import file_sha256, load_validated_scan
+
+    path = _normalised(tmp_path)
+    checked, trusted = load_scan(path), load_validated_scan(path, file_sha256(path))
+    for name in ("pose", "transl", "vertices", "faces", "points", "normals"):
+        a, b = getattr(checked, name), getattr(trusted, name)
+        assert a.dtype == b.dtype and a.shape == b.shape, name
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    assert trusted.repairs == checked.repairs == ()
+
+
+def test_a_validated_scan_that_changed_is_refused_by_its_digest(tmp_path, monkeypatch):
+    from fite_core.data import scan as scan_module
+    from fite_core.data.scan import file_sha256, load_validated_scan
+    from fite_core.errors import ValidatedFileChangedError
+
+    path = _normalised(tmp_path)
+    digest = file_sha256(path)
+    calls = []
+    monkeypatch.setattr(scan_module, "validate_mesh", lambda *a, **k: calls.append(a))
+    load_validated_scan(path, digest)
+    assert calls == []  # no validation on this path
+    a = _arrays()
+    np.savez(path, **{**a, "scan_pc": a["scan_pc"] + 1e-3})
+    with pytest.raises(ValidatedFileChangedError, match=r"normalised\.npz: the file's SHA-256 is .* not the valid"):
+        load_validated_scan(path, digest)
+
+
+def test_the_betas_of_a_scan_and_of_a_fit_come_with_the_same_read(tmp_path, monkeypatch):
+    from fite_core.data import fit as fit_module
+    from fite_core.data import scan as scan_module
+    from fite_core.data.fit import load_fit
+    from fite_core.data.scan import read_scan_file
+
+    reads = []
+
+    def counting(real):
+        def read(path, *args, **kwargs):
+            reads.append(str(path))
+            return real(path, *args, **kwargs)
+
+        return read
+
+    monkeypatch.setattr(scan_module, "read_npz", counting(scan_module.read_npz))
+    monkeypatch.setattr(fit_module, "read_npz", counting(fit_module.read_npz))
+    path = _write(tmp_path, betas=np.array([0.5, -0.25]))
+    read = read_scan_file(path)
+    assert read.betas.tolist() == [0.5, -0.25] and read.scan.points.shape == (400, 3)
+    assert load_fit(path).betas.tolist() == [0.5, -0.25]
+    assert reads == [str(path)] * 2  # one read each
+    assert read_scan_file(_write(tmp_path)).betas is None
+    with pytest.raises(InvalidInputError, match="betas has shape"):
+        read_scan_file(_write(tmp_path, betas=np.zeros((2, 2))))

@@ -272,3 +272,20 @@ def test_template_consistency_poses_the_canonical_mesh_to_every_scan(data):
     assert unposed < good[idx] - 0.1 and shrunk.mean() < good.mean() - 0.1, (good, unposed, shrunk)
     # the evaluation set is drawn once: the same mesh scores the same
     np.testing.assert_array_equal(template_consistency(task, at_pose, gt.faces), good)
+
+
+def test_scans_validated_before_are_not_checked_again_only_their_digest(data, tmp_path):
+    from fite_core.data.scan import file_sha256
+    from fite_core.errors import ValidatedFileChangedError
+
+    folder = _copy_outfit(data, tmp_path)
+    path = sorted(folder.glob("*.npz"))[0]
+    scan = load_scan(path)
+    moved = scan.__class__(scan.pose, scan.transl, scan.vertices + [0, 0, 1.0], scan.faces, scan.points, scan.normals)
+    save_scan(path, moved)  # its fit no longer matches the body: refused when checked
+    validated = {path.name: file_sha256(path)}
+    scans = load_outfit_scans(folder, fx.body(), validated=validated)
+    np.testing.assert_allclose(scans.scans[0].vertices, moved.vertices, atol=1e-6)  # saved as float32
+    save_scan(path, scan)
+    with pytest.raises(ValidatedFileChangedError, match=r"frame_0000\.npz: the file's SHA-256"):
+        load_outfit_scans(folder, fx.body(), validated=validated)
