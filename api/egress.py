@@ -8,7 +8,8 @@ link-local (169.254/16, fe80::/10, cloud metadata services), CGNAT (100.64/10), 
 unspecified, reserved and other not globally routable ranges, and IPv6 forms that embed such an IPv4
 address (v4-mapped ``::ffff:a.b.c.d``, v4-compatible ``::a.b.c.d``, 6to4, Teredo). Hosts written as
 numbers in the forms ``inet_aton`` accepts (``2130706433``, ``0x7f.1``, ``127.1``, ``0177.0.0.1``) are
-read as the address they denote, never handed to a resolver. Only http and https, no user info.
+read as the address they denote, never handed to a resolver. Only http and https, no user info, at
+most :data:`MAX_URL_LENGTH` characters.
 
 ``FITE_WEBHOOK_ALLOW_HOSTS`` names hosts allowed whatever they resolve to; ``FITE_WEBHOOK_ALLOW_PRIVATE``
 (local development only) allows loopback, private, link-local and CGNAT addresses for every host.
@@ -35,9 +36,10 @@ import httpx
 IPAddress = ipaddress.IPv4Address | ipaddress.IPv6Address
 Resolver = Callable[[str, int], list[str]]
 
+MAX_URL_LENGTH = 2000  # what a job row keeps (jobs.webhook_url)
 ACCEPTED = (
-    "an http:// or https:// URL without user info whose host resolves only to public (globally routable) "
-    "addresses; FITE_WEBHOOK_ALLOW_HOSTS names hosts allowed anyway"
+    f"an http:// or https:// URL of at most {MAX_URL_LENGTH} characters without user info whose host resolves "
+    "only to public (globally routable) addresses; FITE_WEBHOOK_ALLOW_HOSTS names hosts allowed anyway"
 )
 _NAME = re.compile(r"^[a-z0-9]([a-z0-9-]{0,62})(\.[a-z0-9]([a-z0-9-]{0,62}))*$")
 _NUMERIC_PART = re.compile(r"^(0[xX][0-9a-fA-F]*|0[0-7]*|[1-9][0-9]*)$")
@@ -137,6 +139,8 @@ def address_class(ip: IPAddress) -> str | None:
 
 
 def _parse(url: str) -> tuple[httpx.URL, str, int]:
+    if len(url) > MAX_URL_LENGTH:
+        raise EgressRefused(f"webhook_url has {len(url)} characters, more than {MAX_URL_LENGTH}")
     try:
         parsed = httpx.URL(url)
     except (httpx.InvalidURL, ValueError, TypeError) as err:

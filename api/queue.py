@@ -35,7 +35,7 @@ def make_celery(settings: Settings) -> Celery:
     app.conf.update(
         task_queues=[Queue(name) for name in QUEUES],
         task_default_queue=TRAIN_QUEUE,
-        task_routes={"fite.animation": {"queue": ANIMATE_QUEUE}, POSE_TASK: {"queue": ANIMATE_QUEUE}},
+        # no task_routes: every send names its queue (JobKind.queue for the jobs; posing: ANIMATE_QUEUE)
         task_serializer="json",
         result_serializer="json",
         accept_content=["json"],

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import AnyHttpUrl, BaseModel, Field
+from pydantic import BaseModel, Field, StringConstraints, WithJsonSchema
 
 from api.db.models import Job, JobKind, JobState
 from api.schemas.common import UtcDateTime
@@ -47,8 +47,17 @@ class JobOut(BaseModel):
     result: dict[str, Any]
 
 
+# A webhook URL as sent: checked in one place, api.webhooks.require_webhook_url (api.egress.check_url), for
+# the JSON bodies and the multipart upload alike, and kept as written (no second parser normalising it).
+WebhookUrl = Annotated[
+    str,
+    StringConstraints(min_length=1),
+    WithJsonSchema({"format": "uri", "minLength": 1, "type": "string"}),
+]
+
+
 class JobCommon(BaseModel):
-    webhook_url: AnyHttpUrl | None = Field(
+    webhook_url: WebhookUrl | None = Field(
         default=None, description="POSTed the job (JSON) on its terminal state, signed (X-Fite-Signature)"
     )
 

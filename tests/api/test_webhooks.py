@@ -153,6 +153,25 @@ def test_job_creation_refuses_internal_webhooks(client: TestClient, services: Se
     assert client.get("/v1/jobs").json()["items"] == []
 
 
+def test_one_validator_for_every_body_and_the_url_kept_as_written(
+    client: TestClient, services: Services, outfit: dict, monkeypatch
+) -> None:
+    """A JSON body's URL is refused with check_url's own words (the one validator, which the multipart
+    upload and the sender use too; no second parser), and a job keeps its URL exactly as it was sent."""
+    monkeypatch.setattr(services.settings, "webhook_allow_private", True)
+    add_scan_rows(services, outfit["id"], 2)
+    long = "http://127.0.0.1/" + "a" * 2000
+    for url, needle in (("ftp://127.0.0.1/", "scheme 'ftp'"), (long, "2017 characters, more than 2000")):
+        json_body = assert_problem(template_job(client, outfit["id"], webhook_url=url), 422, needle)
+        assert json_body["field"] == "webhook_url"
+        with pytest.raises(EgressRefused, match=needle.replace("(", r"\(")):
+            check_url(url, EgressPolicy(allow_private=True), NAMES)
+    job = template_job(client, outfit["id"], webhook_url="http://127.0.0.1:9").json()
+    assert job["webhook_url"] == "http://127.0.0.1:9"  # not normalised to ".../" by a URL type
+    client.post(f"/v1/jobs/{job['id']}/cancel")
+    assert services.webhooks.join(10)
+
+
 # ---- sending: loopback listeners only ------------------------------------------------------------
 
 
