@@ -10,19 +10,22 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from api.bodies import subject_body
 from api.db.models import Animation, Artefact, Avatar, Base, Outfit, Scan, Subject
-from api.storage import StoredObject, file_sha256
+from api.storage import StoredObject
 from worker.runner import InputMissingError, JobContext
 
 if TYPE_CHECKING:
+    from fite_core.avatar.artefact import Avatar as TrainedAvatar
     from fite_core.body.model import BodyModel
+    from fite_core.data.pose_sequence import PoseSequence
     from fite_core.data.scan import Scan as FiteScan
+    from fite_core.skinning.field import SkinningField
     from fite_core.template.inputs import OutfitScans
 
 log = logging.getLogger(__name__)
@@ -51,8 +54,8 @@ class AnimationInputs:
     """What an animation's job (frames or a mesh export) runs on."""
 
     animation: Animation
-    model: Any  # fite_core.avatar.Avatar (the trained artefact)
-    poses: Any  # fite_core PoseSequence
+    model: TrainedAvatar
+    poses: PoseSequence
 
 
 def animation_inputs(ctx: JobContext, poses_what: str) -> AnimationInputs:
@@ -136,6 +139,8 @@ def record_validated(ctx: JobContext, folder: OutfitFolder, body_fingerprint: st
     pending = {name: scan for name, scan in folder.scans.items() if name not in done}
     if not pending:
         return
+    from fite_core.data.scan import file_sha256
+
     digests = {scan.id: file_sha256(folder.path / "train" / name) for name, scan in pending.items()}
     with ctx.services.db.transaction() as s:
         for scan_id, digest in digests.items():
@@ -168,7 +173,7 @@ def uploaded_scan(ctx: JobContext, scan: Scan) -> FiteScan:
     return load_scan(path)
 
 
-def subject_model(ctx: JobContext, subject: Subject):  # fite_core BodyModel
+def subject_model(ctx: JobContext, subject: Subject) -> BodyModel:
     return subject_body(ctx.services.settings, subject.body, subject.betas)
 
 
@@ -219,7 +224,7 @@ def store_artefact(
     return art
 
 
-def skinning_field(ctx: JobContext, subject: Subject, body, resolution: int):  # -> SkinningField
+def skinning_field(ctx: JobContext, subject: Subject, body: BodyModel, resolution: int) -> SkinningField:
     """The subject's diffused skinning field: computed once per tenant, shaped body and resolution (the
     artefact rows are the tenant's own, and so is the stored file, named by body, resolution and job)."""
     from fite_core.jobs import skinning_config, skinning_job

@@ -30,13 +30,14 @@ import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import timedelta
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import func, select, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
+from sqlalchemy.sql.elements import ColumnElement
 
 from api.auth import effective_limit, touch_tenant
 from api.db.models import Job, JobKind, JobState, Tenant, utcnow
@@ -49,6 +50,7 @@ from fite_core.progress import Progress
 from worker.progress import JobReporter, TimeLimit
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 WAIT_RETRY_S = 5.0  # a job waiting for its tenant's training limit is looked at again after this long
 WORKER_NAME = f"{socket.gethostname()}:{os.getpid()}"
@@ -56,7 +58,7 @@ FINAL_WRITE_DELAYS_S = (0.5, 1.0, 2.0, 4.0, 8.0, 15.0)  # waits between tries of
 CLAIM_DELAYS_S = (0.5, 1.0, 2.0)
 
 
-def retried(what: str, fn: Callable[[], Any], delays: tuple[float, ...]) -> Any:
+def retried(what: str, fn: Callable[[], T], delays: tuple[float, ...]) -> T:
     """``fn()``, tried again after each of ``delays`` seconds while it raises a database error."""
     for wait in (*delays, None):
         try:
@@ -69,7 +71,7 @@ def retried(what: str, fn: Callable[[], Any], delays: tuple[float, ...]) -> Any:
     raise AssertionError("unreachable")
 
 
-def fenced(job_id: str, attempt: int):  # noqa: ANN201 (an SQL condition)
+def fenced(job_id: str, attempt: int) -> ColumnElement[bool]:
     """The row of ``job_id`` while it is ``running`` under ``attempt`` (the fence of a delivery's writes)."""
     return (Job.id == job_id) & (Job.attempts == attempt) & (Job.state == JobState.RUNNING.value)
 
@@ -117,13 +119,12 @@ class JobContext:
         return path, path
 
 
-def _now_minus(seconds: float):
+def _now_minus(seconds: float) -> datetime:
     return utcnow() - timedelta(seconds=seconds)
 
 
-def _aware(dt):
-    from datetime import UTC
-
+def _aware(dt: datetime | None) -> datetime | None:
+    """``dt`` with UTC as its zone when it has none (SQLite gives naive datetimes back)."""
     return dt if dt is None or dt.tzinfo else dt.replace(tzinfo=UTC)
 
 

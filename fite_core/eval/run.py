@@ -99,9 +99,9 @@ def load_test_set(
     scans = [load_scan(f) for f in files]
     return OutfitTestSet(
         name=name or d.name,
-        poses=np.stack([s.pose for s in scans]),
-        transl=np.stack([s.transl for s in scans]),
-        meshes=[(s.vertices, s.faces) for s in scans],
+        poses=np.stack([scan.pose for scan in scans]),
+        transl=np.stack([scan.transl for scan in scans]),
+        meshes=[(scan.vertices, scan.faces) for scan in scans],
         files=files,
     )
 

@@ -65,21 +65,21 @@ class OutfitScans:
 
     @property
     def poses(self) -> Float[np.ndarray, "S 72"]:
-        return np.stack([s.pose for s in self.scans])
+        return np.stack([scan.pose for scan in self.scans])
 
     @property
     def transl(self) -> Float[np.ndarray, "S 3"]:
-        return np.stack([s.transl for s in self.scans])
+        return np.stack([scan.transl for scan in self.scans])
 
     @property
     def points(self) -> list[Float[np.ndarray, "N 3"]]:
         """Each scan's surface samples, float32."""
-        return [np.asarray(s.points, np.float32) for s in self.scans]
+        return [np.asarray(scan.points, np.float32) for scan in self.scans]
 
     @property
     def normals(self) -> list[Float[np.ndarray, "N 3"]]:
         """Each scan's unit normals, float32."""
-        return [np.asarray(s.normals, np.float32) for s in self.scans]
+        return [np.asarray(scan.normals, np.float32) for scan in self.scans]
 
     @property
     def num_scans(self) -> int:

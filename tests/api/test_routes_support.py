@@ -284,11 +284,6 @@ def train_paths_fixture(synth_root: Path) -> list[Path]:
     return paths
 
 
-@pytest.fixture(scope="session", name="test_paths")
-def test_paths_fixture(synth_root: Path) -> list[Path]:
-    return sorted((synth_root / "skirt" / "test").glob("*.npz"))
-
-
 @pytest.fixture(scope="session", name="base_scan")
 def base_scan_fixture(train_paths: list[Path]) -> dict[str, np.ndarray]:
     return read_arrays(train_paths[0])

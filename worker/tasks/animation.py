@@ -8,8 +8,10 @@ import logging
 import threading
 import zipfile
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
 
 from api import pointbin
 from api.db.models import Animation
@@ -17,6 +19,10 @@ from api.storage import file_sha256
 from worker.inputs import animation_inputs
 from worker.runner import InputMissingError, JobContext
 from worker.tasks.export import animation_preview
+
+if TYPE_CHECKING:
+    from fite_core.avatar.artefact import Avatar as TrainedAvatar
+    from fite_core.avatar.model import PointAvatar
 
 log = logging.getLogger(__name__)
 
@@ -56,10 +62,16 @@ def run_animation(ctx: JobContext) -> dict[str, Any]:
     return {"frames": frames.num_frames, "points": int(frames.points.shape[1]), "fps": float(seq.fps), **preview}
 
 
+class LocalFiles(Protocol):
+    """What posing needs of the artefact store: a local file holding an object (api.storage's stores)."""
+
+    def local_path(self, key: str) -> Path: ...
+
+
 @dataclass
 class _Loaded:
-    avatar: Any  # fite_core Avatar
-    model: Any  # its PointAvatar, built once
+    avatar: TrainedAvatar
+    model: PointAvatar  # the avatar's networks, built once
 
 
 class AvatarCache:
@@ -72,7 +84,7 @@ class AvatarCache:
         self.hits = 0
         self.misses = 0
 
-    def get(self, sha: str, load: Any) -> _Loaded:
+    def get(self, sha: str, load: Callable[[], _Loaded]) -> _Loaded:
         with self._lock:
             if sha in self._items:
                 self._items.move_to_end(sha)
@@ -89,12 +101,12 @@ class AvatarCache:
 
 def pose_points(
     cache: AvatarCache,
-    store: Any,
+    store: LocalFiles,
     key: str,
     sha: str,
     outfit: str,
-    poses: list,
-    transl: list | None,
+    poses: list[list[float]],
+    transl: list[list[float]] | None,
     encoding: str,
     threads: int = 1,
 ) -> dict[str, Any]:

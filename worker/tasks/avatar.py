@@ -2,18 +2,21 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from api.db.models import Artefact, Avatar, Outfit, Scan, Subject
 from worker.inputs import local_file, outfit_scans, row, store_artefact, subject_model, uploaded_scan
 from worker.runner import InputMissingError, JobContext
 from worker.tasks.export import avatar_preview
 
+if TYPE_CHECKING:
+    from fite_core.avatar.artefact import Avatar as TrainedAvatar
+
 AVATAR_MEDIA = "application/octet-stream"
 
 
-def publish_avatar(ctx: JobContext, avatar: Avatar, model: Any, meta: dict[str, Any]) -> Artefact:
-    """Store the avatar file (``model``: a fite_core Avatar) as a new version and point the row at it."""
+def publish_avatar(ctx: JobContext, avatar: Avatar, model: TrainedAvatar, meta: dict[str, Any]) -> Artefact:
+    """Store the trained avatar file (``model``) as a new version of ``avatar`` and point the row at it."""
     path = model.save(ctx.scratch / "avatar.pt")
     art = store_artefact(
         ctx,

@@ -4,11 +4,18 @@ leave behind: all kept as artefacts (kind ``export`` / ``preview``)."""
 from __future__ import annotations
 
 import logging
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 from api.db.models import Animation, Artefact
 from worker.inputs import animation_inputs, store_artefact
 from worker.runner import InputMissingError, JobContext
+
+if TYPE_CHECKING:
+    import numpy as np
+    from jaxtyping import Float, UInt8
+
+    from fite_core.avatar.artefact import Avatar as TrainedAvatar
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +73,9 @@ def run_export(ctx: JobContext) -> dict[str, Any]:
     return {"artefact_id": stored.id, "size": stored.size, **meta}
 
 
-def store_preview(ctx: JobContext, image: Any, key: str, owner_kind: str, owner_id: str, meta: dict) -> Artefact:
+def store_preview(
+    ctx: JobContext, image: UInt8[np.ndarray, "H W 3"], key: str, owner_kind: str, owner_id: str, meta: dict
+) -> Artefact:
     """Store a rendered picture (uint8 H x W x 3) as the owner's ``preview`` artefact."""
     from fite_core.export.preview import save_png
 
@@ -84,7 +93,7 @@ def store_preview(ctx: JobContext, image: Any, key: str, owner_kind: str, owner_
     )
 
 
-def _safely(what: str, make: Any) -> dict[str, Any]:
+def _safely(what: str, make: Callable[[], Artefact]) -> dict[str, Any]:
     """A preview is a picture for people, not part of the result: a failure is logged and reported in the
     job's result (``preview_error``), never fails the job."""
     from fite_core.errors import CancelledError
@@ -99,7 +108,7 @@ def _safely(what: str, make: Any) -> dict[str, Any]:
     return {"preview_id": art.id}
 
 
-def avatar_preview(ctx: JobContext, avatar_id: str, model: Any) -> dict[str, Any]:
+def avatar_preview(ctx: JobContext, avatar_id: str, model: TrainedAvatar) -> dict[str, Any]:
     """The avatar's first outfit decoded in the canonical pose, shaded (one forward pass and one picture)."""
 
     def make() -> Artefact:
@@ -113,7 +122,9 @@ def avatar_preview(ctx: JobContext, avatar_id: str, model: Any) -> dict[str, Any
     return _safely(f"avatar {avatar_id}", make)
 
 
-def animation_preview(ctx: JobContext, animation_id: str, points: Any, normals: Any) -> dict[str, Any]:
+def animation_preview(
+    ctx: JobContext, animation_id: str, points: Float[np.ndarray, "N 3"], normals: Float[np.ndarray, "N 3"]
+) -> dict[str, Any]:
     """The animation's first frame: its points coloured by normal."""
 
     def make() -> Artefact:
