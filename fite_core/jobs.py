@@ -35,7 +35,7 @@ from fite_core.data.pose_sequence import PoseSequence
 from fite_core.data.scan import Scan
 from fite_core.errors import InvalidInputError
 from fite_core.eval.baselines import animate_lbs, check_trained_baseline, pop_points_for_preset, train_pop_baseline
-from fite_core.export.formats import METHODS, ExportResult, export_motion
+from fite_core.export.formats import METHODS, ExportResult, export_format, export_motion
 from fite_core.export.mesh import animate_mesh, canonical_mesh
 from fite_core.export.preview import PreviewConfig, render_mesh
 from fite_core.progress import NULL_PROGRESS, Progress
@@ -203,6 +203,39 @@ def _check_method(method: str) -> None:
 
 
 @dataclass(frozen=True)
+class AnimationConfig:
+    """How :func:`animation_job` runs: ``method`` (``"fite"``: the avatar; ``"lbs"``: its template posed by
+    LBS only) and ``batch_size`` (frames per forward pass). Checked when made."""
+
+    method: str = "fite"
+    batch_size: int = DEFAULT_BATCH
+
+    def __post_init__(self) -> None:
+        _check_method(self.method)
+        _positive("batch_size", self.batch_size)
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """How :func:`export_job` writes: ``fmt`` (``glb``, ``ply_mesh``, ``poisson_ply``), ``method`` (as
+    :class:`AnimationConfig`'s), ``normals`` (per-frame normals in a glb), ``fps`` (the file's frame rate;
+    None: the motion's) and ``batch_size``. Checked when made."""
+
+    fmt: str = "glb"
+    method: str = "fite"
+    normals: bool = True
+    fps: float | None = None
+    batch_size: int = DEFAULT_BATCH
+
+    def __post_init__(self) -> None:
+        export_format(self.fmt)
+        _check_method(self.method)
+        _positive("batch_size", self.batch_size)
+        if self.fps is not None and not self.fps > 0:
+            raise InvalidInputError(f"fps {self.fps}", "a positive frame rate, or leave it out for the sequence's")
+
+
+@dataclass(frozen=True)
 class AnimationJobResult:
     """What :func:`animation_job` made: the ``frames`` and the PLY ``paths`` they were written to, in order."""
 
@@ -216,53 +249,42 @@ def animation_job(
     outfit: str,
     motion: PoseSequence,
     out_dir: str | Path,
-    method: str = "fite",
-    batch_size: int = DEFAULT_BATCH,
+    config: AnimationConfig = AnimationConfig(),  # noqa: B008 (frozen, checked once)
     progress: Progress = NULL_PROGRESS,
 ) -> AnimationJobResult:
-    """``outfit`` of ``avatar`` in every frame of ``motion``, by the avatar (``method="fite"``) or by LBS
-    of its template only (``"lbs"``), written as ``frame_0000.ply`` ... into ``out_dir`` at the end."""
-    _check_method(method)
-    _positive("batch_size", batch_size)
+    """``outfit`` of ``avatar`` in every frame of ``motion`` (by ``config.method``), written as
+    ``frame_0000.ply`` ... into ``out_dir`` at the end."""
     avatar.outfit(outfit)  # an unknown outfit: the error lists the avatar's
-    if method == "lbs":
-        frames = animate_lbs(avatar, outfit, motion.poses, motion.transl, batch_size=batch_size, progress=progress)
+    poses, transl, batch = motion.poses, motion.transl, config.batch_size
+    if config.method == "lbs":
+        frames = animate_lbs(avatar, outfit, poses, transl, batch_size=batch, progress=progress)
     else:
-        frames = animate(avatar, outfit, motion.poses, motion.transl, batch_size, progress)
+        frames = animate(avatar, outfit, poses, transl, batch, progress)
     paths = write_animation(out_dir, frames, progress)
-    return AnimationJobResult(frames, paths, method)
+    return AnimationJobResult(frames, paths, config.method)
 
 
 def export_job(
     avatar: Avatar,
     outfit: str,
     motion: PoseSequence,
-    fmt: str,
     path: str | Path,
-    method: str = "fite",
-    normals: bool = True,
-    fps: float | None = None,
-    batch_size: int = DEFAULT_BATCH,
+    config: ExportConfig = ExportConfig(),  # noqa: B008 (frozen, checked once)
     progress: Progress = NULL_PROGRESS,
 ) -> ExportResult:
-    """``outfit`` of ``avatar`` in ``motion`` written to ``path`` as ``fmt`` (``fps``: the file's frame rate,
-    default the motion's; ``normals``: per-frame normals in a glb)."""
-    _check_method(method)
-    _positive("batch_size", batch_size)
-    if fps is not None and not fps > 0:
-        raise InvalidInputError(f"fps {fps}", "a positive frame rate, or leave it out for the sequence's")
+    """``outfit`` of ``avatar`` in ``motion`` written to ``path`` as ``config`` says."""
     avatar.outfit(outfit)
     return export_motion(
         avatar,
         outfit,
         motion.poses,
         motion.transl,
-        float(fps or motion.fps),
-        fmt,
+        float(config.fps or motion.fps),
+        config.fmt,
         path,
-        method=method,
-        normals=normals,
-        batch_size=batch_size,
+        method=config.method,
+        normals=config.normals,
+        batch_size=config.batch_size,
         progress=progress,
     )
 
@@ -301,7 +323,9 @@ def preview_job(
 
 
 __all__ = [
+    "AnimationConfig",
     "AnimationJobResult",
+    "ExportConfig",
     "PreviewResult",
     "SkinningJobResult",
     "animation_job",

@@ -159,7 +159,7 @@ def animate(
 ) -> None:
     """Animate an outfit of an avatar with a pose sequence: one binary PLY (x y z nx ny nz) per frame."""
     from fite_core.avatar.artefact import load_avatar
-    from fite_core.jobs import animation_job
+    from fite_core.jobs import AnimationConfig, animation_job
 
     if method not in METHODS:
         fail(f"unknown method {method!r}; accepted: {' | '.join(METHODS)}")
@@ -168,7 +168,7 @@ def animate(
         model.outfit(outfit)
         seq = load_motion(poses)
         with progress_bar(show_progress and not as_json) as progress:
-            frames = animation_job(model, outfit, seq, out, method, batch_size, progress).frames
+            frames = animation_job(model, outfit, seq, out, AnimationConfig(method, batch_size), progress).frames
     summary = {"out": str(out), "frames": frames.num_frames, "points": int(frames.points.shape[1]), "method": method}
     if as_json:
         print_json(summary)

@@ -45,7 +45,7 @@ def export(
 ) -> None:
     """Export an outfit of an avatar in a pose sequence as an animated mesh (the template mesh decoded per frame)."""
     from fite_core.avatar.artefact import load_avatar
-    from fite_core.jobs import export_job
+    from fite_core.jobs import ExportConfig, export_job
 
     if fmt not in FORMATS:
         fail(f"unknown format {fmt!r}; accepted: {' | '.join(FORMATS)}")
@@ -60,7 +60,8 @@ def export(
         model.outfit(outfit)
         seq = load_motion(poses)
         with progress_bar(show_progress and not as_json) as progress:
-            result = export_job(model, outfit, seq, fmt, out, method, normals, fps, batch_size, progress)
+            config = ExportConfig(fmt, method, normals, fps, batch_size)
+            result = export_job(model, outfit, seq, out, config, progress)
     summary = {
         "out": str(result.path),
         "format": result.format,

@@ -58,10 +58,10 @@ def two_poses():
 def test_animation_job_writes_what_the_stage_functions_compute(trained, two_poses, tmp_path, method):
     from fite_core.avatar.animate import animate
     from fite_core.eval.baselines import animate_lbs
-    from fite_core.jobs import animation_job
+    from fite_core.jobs import AnimationConfig, animation_job
 
     avatar = trained.avatar
-    result = animation_job(avatar, "skirt", two_poses, tmp_path / "frames", method, batch_size=1)
+    result = animation_job(avatar, "skirt", two_poses, tmp_path / "frames", AnimationConfig(method, batch_size=1))
     if method == "lbs":
         direct = animate_lbs(avatar, "skirt", two_poses.poses, two_poses.transl)
     else:
@@ -72,17 +72,19 @@ def test_animation_job_writes_what_the_stage_functions_compute(trained, two_pose
 
 
 def test_the_animation_entries_refuse_bad_choices_before_any_work(trained, two_poses, tmp_path):
-    from fite_core.jobs import animation_job, export_job, preview_job
+    from fite_core.jobs import AnimationConfig, ExportConfig, animation_job, preview_job
 
     avatar = trained.avatar
     with pytest.raises(InvalidInputError, match="unknown method 'magic'"):
-        animation_job(avatar, "skirt", two_poses, tmp_path / "a", "magic")
+        AnimationConfig(method="magic")
     with pytest.raises(InvalidInputError, match="no outfit 'cape'"):
         animation_job(avatar, "cape", two_poses, tmp_path / "a")
     with pytest.raises(InvalidInputError, match="batch_size = 0"):
-        export_job(avatar, "skirt", two_poses, "glb", tmp_path / "a.glb", batch_size=0)
+        ExportConfig(batch_size=0)
     with pytest.raises(InvalidInputError, match="fps -1"):
-        export_job(avatar, "skirt", two_poses, "glb", tmp_path / "a.glb", fps=-1.0)
+        ExportConfig(fps=-1.0)
+    with pytest.raises(InvalidInputError, match="unknown export format 'fbx'"):
+        ExportConfig("fbx")
     with pytest.raises(InvalidInputError, match=r"frame 2; accepted: a frame of the sequence, 0\.\.1"):
         preview_job(avatar, "skirt", two_poses, frame=2)
     assert not any(tmp_path.iterdir())
@@ -91,14 +93,14 @@ def test_the_animation_entries_refuse_bad_choices_before_any_work(trained, two_p
 def test_export_job_takes_the_motions_frame_rate_unless_told(trained, two_poses, tmp_path):
     import pygltflib
 
-    from fite_core.jobs import export_job
+    from fite_core.jobs import ExportConfig, export_job
 
     def fps(path):
         return pygltflib.GLTF2().load(str(path)).asset.extras["fps"]
 
-    result = export_job(trained.avatar, "skirt", two_poses, "glb", tmp_path / "a.glb", normals=False)
+    result = export_job(trained.avatar, "skirt", two_poses, tmp_path / "a.glb", ExportConfig(normals=False))
     assert result.frames == 2 and fps(result.path) == 24.0
-    faster = export_job(trained.avatar, "skirt", two_poses, "glb", tmp_path / "b.glb", normals=False, fps=48.0)
+    faster = export_job(trained.avatar, "skirt", two_poses, tmp_path / "b.glb", ExportConfig(normals=False, fps=48.0))
     assert fps(faster.path) == 48.0
 
 

@@ -33,12 +33,13 @@ BATCH = 8
 def run_animation(ctx: JobContext) -> dict[str, Any]:
     import torch
 
-    from fite_core.jobs import animation_job
+    from fite_core.jobs import AnimationConfig, animation_job
 
     torch.set_num_threads(ctx.services.settings.animate_torch_threads)
     inputs = animation_inputs(ctx, "the uploaded pose sequence")
     ani, model, seq = inputs.animation, inputs.model, inputs.poses
-    result = animation_job(model, ani.outfit, seq, ctx.scratch / "frames", ani.method, BATCH, ctx.progress)
+    config = AnimationConfig(ani.method, BATCH)
+    result = animation_job(model, ani.outfit, seq, ctx.scratch / "frames", config, ctx.progress)
     frames, paths = result.frames, result.paths
     prefix = f"animations/{ani.id}"
     shas = []

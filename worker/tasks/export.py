@@ -30,7 +30,7 @@ def run_export(ctx: JobContext) -> dict[str, Any]:
     import torch
 
     from fite_core.export import export_format
-    from fite_core.jobs import export_job
+    from fite_core.jobs import ExportConfig, export_job
 
     torch.set_num_threads(ctx.services.settings.animate_torch_threads)
     spec = export_format(str(ctx.params.get("format")))
@@ -39,7 +39,8 @@ def run_export(ctx: JobContext) -> dict[str, Any]:
     fps = float(ani.fps or seq.fps)
     normals = bool(ctx.params.get("normals", True))
     path = ctx.scratch / f"export{spec.suffix}"
-    result = export_job(model, ani.outfit, seq, spec.name, path, ani.method, normals, fps, BATCH, ctx.progress)
+    config = ExportConfig(spec.name, ani.method, normals, fps, BATCH)
+    result = export_job(model, ani.outfit, seq, path, config, ctx.progress)
     ctx.progress.check_cancelled()
     meta = {
         "format": spec.name,
