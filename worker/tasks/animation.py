@@ -8,8 +8,10 @@ import logging
 import threading
 import zipfile
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
 
 from api.core import pointbin
 from api.core.db.models import Animation
@@ -17,6 +19,10 @@ from api.core.storage import file_sha256
 from worker.inputs import animation_inputs
 from worker.runner import InputMissingError, JobContext
 from worker.tasks.export import animation_preview
+
+if TYPE_CHECKING:
+    from fite_core.avatar.artefact import Avatar as TrainedAvatar
+    from fite_core.avatar.model import PointAvatar
 
 log = logging.getLogger(__name__)
 
@@ -27,18 +33,14 @@ BATCH = 8
 def run_animation(ctx: JobContext) -> dict[str, Any]:
     import torch
 
-    from fite_core.avatar.animate import animate, write_animation
-    from fite_core.eval.baselines import animate_lbs
+    from fite_core.jobs import AnimationConfig, animation_job
 
     torch.set_num_threads(ctx.services.settings.animate_torch_threads)
     inputs = animation_inputs(ctx, "the uploaded pose sequence")
     ani, model, seq = inputs.animation, inputs.model, inputs.poses
-    if ani.method == "lbs":
-        frames = animate_lbs(model, ani.outfit, seq.poses, seq.transl, batch_size=BATCH, progress=ctx.progress)
-    else:
-        frames = animate(model, ani.outfit, seq.poses, seq.transl, BATCH, ctx.progress)
-    folder = ctx.scratch / "frames"
-    paths = write_animation(folder, frames, ctx.progress)
+    config = AnimationConfig(ani.method, BATCH)
+    result = animation_job(model, ani.outfit, seq, ctx.scratch / "frames", config, ctx.progress)
+    frames, paths = result.frames, result.paths
     prefix = f"animations/{ani.id}"
     shas = []
     archive = ctx.scratch / "frames.zip"
@@ -61,10 +63,16 @@ def run_animation(ctx: JobContext) -> dict[str, Any]:
     return {"frames": frames.num_frames, "points": int(frames.points.shape[1]), "fps": float(seq.fps), **preview}
 
 
+class LocalFiles(Protocol):
+    """What posing needs of the artefact store: a local file holding an object (api.core.storage's stores)."""
+
+    def local_path(self, key: str) -> Path: ...
+
+
 @dataclass
 class _Loaded:
-    avatar: Any  # fite_core Avatar
-    model: Any  # its PointAvatar, built once
+    avatar: TrainedAvatar
+    model: PointAvatar  # the avatar's networks, built once
 
 
 class AvatarCache:
@@ -77,7 +85,7 @@ class AvatarCache:
         self.hits = 0
         self.misses = 0
 
-    def get(self, sha: str, load: Any) -> _Loaded:
+    def get(self, sha: str, load: Callable[[], _Loaded]) -> _Loaded:
         with self._lock:
             if sha in self._items:
                 self._items.move_to_end(sha)
@@ -94,12 +102,12 @@ class AvatarCache:
 
 def pose_points(
     cache: AvatarCache,
-    store: Any,
+    store: LocalFiles,
     key: str,
     sha: str,
     outfit: str,
-    poses: list,
-    transl: list | None,
+    poses: list[list[float]],
+    transl: list[list[float]] | None,
     encoding: str,
     threads: int = 1,
 ) -> dict[str, Any]:

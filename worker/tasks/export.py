@@ -4,11 +4,18 @@ leave behind: all kept as artefacts (kind ``export`` / ``preview``)."""
 from __future__ import annotations
 
 import logging
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 from api.core.db.models import Animation, Artefact
 from worker.inputs import animation_inputs, store_artefact
 from worker.runner import InputMissingError, JobContext
+
+if TYPE_CHECKING:
+    import numpy as np
+    from jaxtyping import Float, UInt8
+
+    from fite_core.avatar.artefact import Avatar as TrainedAvatar
 
 log = logging.getLogger(__name__)
 
@@ -22,26 +29,18 @@ def run_export(ctx: JobContext) -> dict[str, Any]:
     """The export job: the animation's poses through the avatar, written in the requested format."""
     import torch
 
-    from fite_core.export import export_format, export_motion
+    from fite_core.export import export_format
+    from fite_core.jobs import ExportConfig, export_job
 
     torch.set_num_threads(ctx.services.settings.animate_torch_threads)
     spec = export_format(str(ctx.params.get("format")))
     inputs = animation_inputs(ctx, "the animation's pose sequence")
     ani, model, seq = inputs.animation, inputs.model, inputs.poses
     fps = float(ani.fps or seq.fps)
-    result = export_motion(
-        model,
-        ani.outfit,
-        seq.poses,
-        seq.transl,
-        fps,
-        spec.name,
-        ctx.scratch / f"export{spec.suffix}",
-        method=ani.method,
-        normals=bool(ctx.params.get("normals", True)),
-        batch_size=BATCH,
-        progress=ctx.progress,
-    )
+    normals = bool(ctx.params.get("normals", True))
+    path = ctx.scratch / f"export{spec.suffix}"
+    config = ExportConfig(spec.name, ani.method, normals, fps, BATCH)
+    result = export_job(model, ani.outfit, seq, path, config, ctx.progress)
     ctx.progress.check_cancelled()
     meta = {
         "format": spec.name,
@@ -75,7 +74,9 @@ def run_export(ctx: JobContext) -> dict[str, Any]:
     return {"artefact_id": stored.id, "size": stored.size, **meta}
 
 
-def store_preview(ctx: JobContext, image: Any, key: str, owner_kind: str, owner_id: str, meta: dict) -> Artefact:
+def store_preview(
+    ctx: JobContext, image: UInt8[np.ndarray, "H W 3"], key: str, owner_kind: str, owner_id: str, meta: dict
+) -> Artefact:
     """Store a rendered picture (uint8 H x W x 3) as the owner's ``preview`` artefact."""
     from fite_core.export.preview import save_png
 
@@ -93,7 +94,7 @@ def store_preview(ctx: JobContext, image: Any, key: str, owner_kind: str, owner_
     )
 
 
-def _safely(what: str, make: Any) -> dict[str, Any]:
+def _safely(what: str, make: Callable[[], Artefact]) -> dict[str, Any]:
     """A preview is a picture for people, not part of the result: a failure is logged and reported in the
     job's result (``preview_error``), never fails the job."""
     from fite_core.errors import CancelledError
@@ -108,23 +109,23 @@ def _safely(what: str, make: Any) -> dict[str, Any]:
     return {"preview_id": art.id}
 
 
-def avatar_preview(ctx: JobContext, avatar_id: str, model: Any) -> dict[str, Any]:
+def avatar_preview(ctx: JobContext, avatar_id: str, model: TrainedAvatar) -> dict[str, Any]:
     """The avatar's first outfit decoded in the canonical pose, shaded (one forward pass and one picture)."""
 
     def make() -> Artefact:
-        from fite_core.export import canonical_mesh
-        from fite_core.export.preview import render_mesh
+        from fite_core.jobs import preview_job
 
-        outfit = model.outfit_names[0]
-        mesh = canonical_mesh(model, outfit)
-        image = render_mesh(mesh.vertices[0], mesh.faces)
-        meta = {"outfit": outfit, "pose": "canonical", "vertices": mesh.num_vertices}
-        return store_preview(ctx, image, f"avatars/{avatar_id}/{ctx.job_id}_preview.png", "avatar", avatar_id, meta)
+        drawn = preview_job(model)
+        meta = {"outfit": drawn.outfit, "pose": "canonical", "vertices": drawn.vertices}
+        key = f"avatars/{avatar_id}/{ctx.job_id}_preview.png"
+        return store_preview(ctx, drawn.image, key, "avatar", avatar_id, meta)
 
     return _safely(f"avatar {avatar_id}", make)
 
 
-def animation_preview(ctx: JobContext, animation_id: str, points: Any, normals: Any) -> dict[str, Any]:
+def animation_preview(
+    ctx: JobContext, animation_id: str, points: Float[np.ndarray, "N 3"], normals: Float[np.ndarray, "N 3"]
+) -> dict[str, Any]:
     """The animation's first frame: its points coloured by normal."""
 
     def make() -> Artefact:

@@ -3,9 +3,9 @@ which the webhooks send too)."""
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import AnyHttpUrl, BaseModel, Field
+from pydantic import BaseModel, Field, StringConstraints, WithJsonSchema
 
 from api.core.db.models import JobKind, JobState
 from api.core.job_view import JobError as JobError
@@ -13,9 +13,18 @@ from api.core.job_view import JobOut as JobOut
 from api.core.job_view import Progress as Progress
 from api.core.job_view import job_out as job_out
 
+# A webhook URL as sent: checked in one place, api.core.webhooks.require_webhook_url
+# (api.core.egress.check_url), for the JSON bodies and the multipart upload alike, and kept as written (no
+# second parser normalising it).
+WebhookUrl = Annotated[
+    str,
+    StringConstraints(min_length=1),
+    WithJsonSchema({"format": "uri", "minLength": 1, "type": "string"}),
+]
+
 
 class JobCommon(BaseModel):
-    webhook_url: AnyHttpUrl | None = Field(
+    webhook_url: WebhookUrl | None = Field(
         default=None, description="POSTed the job (JSON) on its terminal state, signed (X-Fite-Signature)"
     )
 
