@@ -3,6 +3,7 @@
 # one per queue of api/queue.py (api/serve.py worker_args; docker-compose.yml runs them all):
 #   python -m celery -A worker.main worker -Q train --pool solo -n train@%h --loglevel INFO --without-gossip --without-mingle --without-heartbeat
 #   python -m celery -A worker.main worker -Q animate --pool solo -n animate@%h --loglevel INFO --without-gossip --without-mingle --without-heartbeat
+#   python -m celery -A worker.main worker -Q pose --pool solo -n pose@%h --loglevel INFO --without-gossip --without-mingle --without-heartbeat
 # The install steps are the Makefile's own targets: `make install` in
 # the build stage (CPU torch from PyTorch's CPU index, no dev extras, npm for the viewer's bundle),
 # `make system-deps` without the build tools in the runtime stage (OSMesa, libGL, libOpenGL), so the

@@ -1,4 +1,4 @@
-# The FITE service on one Docker host: the API, a training worker, an animation worker, Redis (broker,
+# The FITE service on one Docker host: the API, a training worker, an animation worker, a pose worker, Redis (broker,
 # append-only persistence), PostgreSQL (metadata) and SeaweedFS (an S3-compatible artefact store).
 #   cp .env.example .env   # then put real secrets in .env (never commit it)
 #   docker compose up -d --build
@@ -116,6 +116,19 @@ services:
     stop_grace_period: 30s
     restart: unless-stopped
 
+  # posing on demand (POST /v1/avatars/{id}/pose): short tasks with a deadline; the API admits a request
+  # only while a pose worker has room (FITE_POSE_SLOTS_PER_WORKER), else answers 503 with Retry-After
+  worker-pose:
+    <<: *fite-image
+    command: ["python", "-m", "celery", "-A", "worker.main", "worker", "-Q", "pose", "--pool", "solo", "-n", "pose@%h", "--loglevel", "INFO", "--without-gossip", "--without-mingle", "--without-heartbeat"]
+    volumes:
+      - pose-data:/data
+    depends_on: *fite-depends
+    healthcheck: *worker-healthcheck
+    stop_signal: SIGQUIT  # a posing task in flight is dropped; its request answers 503 at its deadline
+    stop_grace_period: 30s
+    restart: unless-stopped
+
   # One-shot, at every `docker compose up`: brings the database to the newest schema (Alembic), then
   # sends again the tasks of the jobs an earlier run left queued or running, as `fite serve` does at
   # start-up (a delivery of a job that a live worker runs, or that has finished, is ignored).
@@ -220,6 +233,7 @@ volumes:
   api-data:
   train-data:
   animate-data:
+  pose-data:
   redis-data:
   postgres-data:
   s3-data:

@@ -38,6 +38,9 @@ def serve(
     api_workers: Annotated[int, typer.Option("--api-workers", help="API (uvicorn) processes")] = 2,
     train_workers: Annotated[int, typer.Option("--train-workers", help="workers on the train queue")] = 1,
     animate_workers: Annotated[int, typer.Option("--animate-workers", help="workers on the animate queue")] = 1,
+    pose_workers: Annotated[
+        int, typer.Option("--pose-workers", min=0, help="workers on the pose queue (posing on demand; 0: none)")
+    ] = 1,
     auth: Annotated[
         Literal["open", "keys"],
         typer.Option(
@@ -83,7 +86,12 @@ def serve(
         )
     warn_default_secret(settings)
     config = ServeConfig(
-        host=host, port=port, api_workers=api_workers, train_workers=train_workers, animate_workers=animate_workers
+        host=host,
+        port=port,
+        api_workers=api_workers,
+        train_workers=train_workers,
+        animate_workers=animate_workers,
+        pose_workers=pose_workers,
     )
     try:
         stack = start(settings, config)

@@ -1,7 +1,9 @@
 """The Celery app shared by the API (which sends tasks by name) and the workers (which run them).
 
-Two queues: ``train`` (stage one, stage two, fit-scan) and ``animate`` (animations and posing
-on demand), so an animation never waits behind a training run. Tasks are acknowledged late and
+Three queues: ``train`` (stage one, stage two, fit-scan), ``animate`` (animation jobs) and ``pose``
+(posing on demand: short tasks with a deadline, served by workers of their own), so an animation
+never waits behind a training run and a posing request never waits behind an animation. The API
+admits posing requests only while the pose workers have room (api/pose_slots.py). Tasks are acknowledged late and
 rejected when their worker dies, so Redis delivers them again (after the visibility timeout)
 and the job resumes from its last checkpoint. The API's broker timeouts are short: with Redis
 down, job creation answers 503 in about a second instead of blocking.
@@ -18,7 +20,8 @@ from api.settings import Settings, get_settings
 
 TRAIN_QUEUE = "train"
 ANIMATE_QUEUE = "animate"
-QUEUES = (TRAIN_QUEUE, ANIMATE_QUEUE)
+POSE_QUEUE = "pose"
+QUEUES = (TRAIN_QUEUE, ANIMATE_QUEUE, POSE_QUEUE)
 POSE_TASK = "fite.pose"
 
 
@@ -35,7 +38,7 @@ def make_celery(settings: Settings) -> Celery:
     app.conf.update(
         task_queues=[Queue(name) for name in QUEUES],
         task_default_queue=TRAIN_QUEUE,
-        task_routes={"fite.animation": {"queue": ANIMATE_QUEUE}, POSE_TASK: {"queue": ANIMATE_QUEUE}},
+        task_routes={"fite.animation": {"queue": ANIMATE_QUEUE}, POSE_TASK: {"queue": POSE_QUEUE}},
         task_serializer="json",
         result_serializer="json",
         accept_content=["json"],

@@ -12,6 +12,7 @@ from celery import Celery
 
 from api.db.session import Database
 from api.errors import ApiError
+from api.pose_slots import PoseSlots
 from api.queue import make_celery
 from api.settings import Settings
 from api.storage import ArtefactStore, open_store
@@ -77,6 +78,11 @@ class Services:
         from api.queue import QUEUES
 
         return {q: int(self._redis.llen(q)) for q in QUEUES}
+
+    @cached_property
+    def pose_slots(self) -> PoseSlots:
+        """Admission of posing requests by the pose workers' room (counted in Redis: api/pose_slots.py)."""
+        return PoseSlots(self._redis, self.settings.pose_slots_per_worker, self.settings.pose_worker_ttl_s)
 
     @cached_property
     def webhooks(self) -> WebhookSender:

@@ -59,8 +59,14 @@ class Settings(BaseSettings):
             127.0.0.1, ::1) in open mode, any host in keys mode.
         body_models: extra body models by name (JSON object name -> .npz/.pkl path), e.g. SMPL files.
         skinning_resolution: grid resolution of the subjects' diffused skinning fields.
-        pose_cache_size: avatars an animation worker keeps loaded for posing on demand.
-        pose_timeout_s: how long a posing request waits for the animation worker.
+        pose_cache_size: avatars a pose worker keeps loaded for posing on demand.
+        pose_timeout_s: longest wait of a posing request for its answer from a pose worker (the ``pose``
+            queue); then it answers 503 with Retry-After (a task not taken by then is dropped unrun).
+        pose_slots_per_worker: posing requests admitted at once per live pose worker (the one it runs
+            and those waiting behind it); one more answers 503 at once, as when no pose worker is live
+            (api/pose_slots.py), so a burst of posing requests holds at most this many API threads per worker.
+        pose_worker_ttl_s: a pose worker counts as live while its last beat in Redis is younger than this
+            (it beats every third of it).
         max_poses_per_request: poses in one posing-on-demand request.
         log_tail_lines: lines of worker log kept per job.
         page_size_max: largest page of a list.
@@ -129,7 +135,9 @@ class Settings(BaseSettings):
     body_models: Annotated[dict[str, Path], NoDecode] = Field(default_factory=dict)
     skinning_resolution: int = Field(default=64, ge=16)
     pose_cache_size: int = Field(default=4, ge=1)
-    pose_timeout_s: float = Field(default=30.0, gt=0)
+    pose_timeout_s: float = Field(default=10.0, gt=0)
+    pose_slots_per_worker: int = Field(default=2, ge=1)
+    pose_worker_ttl_s: float = Field(default=15.0, gt=0)
     max_poses_per_request: int = Field(default=16, ge=1)
     log_tail_lines: int = Field(default=200, ge=1)
     page_size_max: int = Field(default=200, ge=1)

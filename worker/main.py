@@ -1,6 +1,8 @@
 """The worker process: api's Celery app with the tasks registered.
 
-Run: ``celery -A worker.main worker -Q train --pool solo`` (and another with ``-Q animate``).
+Run: ``celery -A worker.main worker -Q train --pool solo`` (and others with ``-Q animate`` and ``-Q pose``).
+A worker that serves the ``pose`` queue beats in Redis while it runs, so that the API admits
+posing requests only while such a worker has room (api/pose_slots.py).
 Each task takes a job id, loads its inputs, and runs fite_core through :func:`worker.runner.run_job`.
 """
 
@@ -15,7 +17,8 @@ from celery.signals import worker_process_init, worker_ready, worker_shutdown  #
 
 from api.db.models import JobKind  # noqa: E402
 from api.logcontext import WORKER_FORMAT  # noqa: E402
-from api.queue import POSE_TASK, make_celery  # noqa: E402
+from api.pose_slots import PoseBeat  # noqa: E402
+from api.queue import POSE_QUEUE, POSE_TASK, make_celery  # noqa: E402
 from api.reaper import Reaper, start_reaper  # noqa: E402
 from api.services import Services  # noqa: E402
 from api.settings import SettingsError, get_settings  # noqa: E402
@@ -36,6 +39,7 @@ except SettingsError as _err:
     raise SystemExit(f"fite worker: {_err}") from None
 _services: Services | None = None
 _reaper: Reaper | None = None
+_pose_beat: PoseBeat | None = None
 _pose_cache = AvatarCache(settings.pose_cache_size)
 
 BODIES = {
@@ -64,17 +68,29 @@ def _set_threads() -> None:
 worker_process_init.connect(lambda **_: _set_threads(), weak=False)
 
 
+def consumed_queues(consumer: object) -> set[str]:
+    """The queues a starting worker takes tasks from (its ``-Q``)."""
+    celery_app = getattr(consumer, "app", app)
+    return set(celery_app.amqp.queues.consume_from)
+
+
 @worker_ready.connect
-def _ready(**_: object) -> None:
-    global _reaper
+def _ready(sender: object = None, **_: object) -> None:
+    global _reaper, _pose_beat
     _set_threads()
-    log.info("worker ready (data dir %s)", settings.data_dir)
+    queues = consumed_queues(sender)
+    log.info("worker ready on %s (data dir %s)", ", ".join(sorted(queues)), settings.data_dir)
     warn_default_secret(settings)  # the worker signs the webhooks
     _reaper = start_reaper(services(), "worker")  # recovery runs wherever the service runs (api/reaper.py)
+    if POSE_QUEUE in queues:
+        name = str(getattr(sender, "hostname", None) or f"pose-{os.getpid()}")
+        _pose_beat = PoseBeat(lambda: services().pose_slots, name).start()
 
 
 @worker_shutdown.connect
 def _shutdown(**_: object) -> None:
+    if _pose_beat is not None:
+        _pose_beat.stop()
     if _reaper is not None:
         _reaper.stop()
 

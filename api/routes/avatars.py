@@ -17,7 +17,8 @@ from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
 from api.jobs import IDEMPOTENCY_HEADER, NewJob, submit_job
 from api.pagination import LimitQuery, OffsetQuery, paginate
-from api.queue import ANIMATE_QUEUE, POSE_TASK
+from api.pose_slots import Admission
+from api.queue import POSE_QUEUE, POSE_TASK
 from api.resources import delete_avatar_files
 from api.routes.subjects import get_subject
 from api.schemas.avatars import AvatarOut, PoseRequest
@@ -29,6 +30,9 @@ log = logging.getLogger(__name__)
 
 IdempotencyKey = Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER, description="repeat-safe job creation")]
 POSE_VALUES = 72
+RETRY_BUSY_S = 1  # Retry-After of a posing request refused while the pose workers are busy
+RETRY_ABSENT_S = 5  # ... while no pose worker is live
+RETRY = {"Retry-After": str(RETRY_BUSY_S)}
 
 
 def avatar_out(a: Avatar) -> AvatarOut:
@@ -171,20 +175,39 @@ def create_fit_scan_job(
     return submit_job(services, session, tenant, response, JobKind.FIT_SCAN, avatar.id, body, idempotency_key, new_job)
 
 
+def pose_refusal(admission: Admission) -> ApiError:
+    """503 at once: no live pose worker, or every one busy (no API thread waits for room)."""
+    if admission.workers == 0:
+        return ApiError(
+            503,
+            "no pose worker is running (posing on demand is served by the workers of the 'pose' queue)",
+            "a retry once a pose worker runs, or an animation job",
+            headers={"Retry-After": str(RETRY_ABSENT_S)},
+        )
+    return ApiError(
+        503,
+        f"the pose workers are busy ({admission.room} posing requests in flight for {admission.workers} worker(s))",
+        "a retry later, or an animation job for many poses",
+        headers=RETRY,
+    )
+
+
 @router.post(
     "/v1/avatars/{avatar_id}/pose",
     operation_id="poseAvatar",
     response_class=Response,
     responses={
         200: {"content": {pointbin.MEDIA_TYPE: {}}, "description": "the posed points (compact binary)"},
-        **problems(404, 409, 422, 503, 504),
+        **problems(404, 409, 422, 503),
     },
 )
 def pose_avatar(
     avatar_id: str, body: PoseRequest, services: ServicesDep, session: SessionDep, tenant: TenantDep
 ) -> Response:
     """Posing on demand: up to 16 poses in, the outfit's posed points and normals out (one frame per
-    pose, compact binary), computed by an animation worker that keeps recent avatars in memory."""
+    pose, compact binary), computed by a pose worker (the ``pose`` queue) that keeps recent avatars in
+    memory. Answers 503 with Retry-After at once when no pose worker is live or all are busy, and when
+    the answer takes longer than the server's posing timeout (FITE_POSE_TIMEOUT_S)."""
     avatar = get_avatar(session, tenant, avatar_id)
     art = trained_artefact(session, avatar)
     limit = services.settings.max_poses_per_request
@@ -199,21 +222,35 @@ def pose_avatar(
         raise ApiError(422, f"the avatar has no outfit {body.outfit!r}", f"one of {avatar.outfit_names}")
     services.require_broker()
     timeout = services.settings.pose_timeout_s
+    slots = services.pose_slots
+    try:
+        admission = slots.acquire(timeout)
+    except Exception as err:  # redis errors of the broker
+        raise ApiError(503, f"the posing queue failed ({type(err).__name__})", "a retry later", headers=RETRY) from None
+    if not admission.admitted:
+        raise pose_refusal(admission)
     try:
         result = services.celery.send_task(
             POSE_TASK,
             args=[art.key, art.sha256, body.outfit, body.poses, body.transl, body.encoding],
-            queue=ANIMATE_QUEUE,
+            queue=POSE_QUEUE,
             expires=timeout,
         )
         reply = result.get(timeout=timeout, propagate=False)
     except CeleryTimeoutError:
-        raise ApiError(504, f"no animation worker answered within {timeout:.0f} s", "a retry later") from None
+        raise ApiError(
+            503,
+            f"no pose worker answered within {timeout:g} s (the pose workers are busy)",
+            "a retry later, or an animation job for many poses",
+            headers=RETRY,
+        ) from None
     except Exception as err:  # kombu/redis errors of the broker or result backend
-        raise ApiError(503, f"the animation queue failed ({type(err).__name__})", "a retry later") from None
+        raise ApiError(503, f"the posing queue failed ({type(err).__name__})", "a retry later", headers=RETRY) from None
+    finally:
+        slots.release(admission.ticket)
     if isinstance(reply, BaseException) or not isinstance(reply, dict):
         log.error("posing task of avatar %s failed: %r", avatar.id, reply)
-        raise ApiError(500, "the animation worker failed while posing (it has been logged)")
+        raise ApiError(500, "the pose worker failed while posing (it has been logged)")
     if "data" not in reply:
         raise ApiError(422, f"posing failed: {reply.get('error')}", "poses the avatar can take (finite numbers)")
     return Response(base64.b64decode(reply["data"]), media_type=pointbin.MEDIA_TYPE)

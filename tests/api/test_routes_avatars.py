@@ -17,7 +17,8 @@ from fastapi.testclient import TestClient
 
 from api import pointbin
 from api.db.models import Animation, Artefact, Avatar
-from api.queue import ANIMATE_QUEUE, POSE_TASK
+from api.pose_slots import INFLIGHT_KEY
+from api.queue import ANIMATE_QUEUE, POSE_QUEUE, POSE_TASK
 from api.services import Services
 from tests.api.test_routes_support import (  # noqa: F401
     add_animation,
@@ -110,9 +111,10 @@ def test_pose_refusals(client: TestClient, trained, untrained) -> None:
 
 
 @pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)  # one in-process Celery worker per test process
-def test_pose_answered_by_an_animation_worker(client: TestClient, services: Services, trained) -> None:
-    """An in-process worker stands in for the animation worker: it gets the avatar's file and sha, the
-    outfit and the poses; its frames come back as the compact binary, its refusals as 422."""
+def test_pose_answered_by_a_pose_worker(client: TestClient, services: Services, trained) -> None:
+    """An in-process worker on the pose queue stands in for the pose worker (tests/worker/test_pose_worker.py
+    runs the real one): it gets the avatar's file and sha, the outfit and the poses; its frames come back
+    as the compact binary, its refusals as 422; each request's slot is given back."""
     from celery.contrib.testing.worker import start_worker
 
     avatar_id, art_id = trained
@@ -130,10 +132,9 @@ def test_pose_answered_by_an_animation_worker(client: TestClient, services: Serv
         return {"data": base64.b64encode(pointbin.encode_frames(pts, nrm, encoding=encoding)).decode()}
 
     url = f"/v1/avatars/{avatar_id}/pose"
+    services.pose_slots.beat("stand-in@test")  # as worker.main's PoseBeat does in a pose worker
     # loglevel: start_worker sets the root logger's level (to ERROR by default) and never puts it back
-    with start_worker(
-        services.celery, pool="solo", perform_ping_check=False, queues=[ANIMATE_QUEUE], loglevel="WARNING"
-    ):
+    with start_worker(services.celery, pool="solo", perform_ping_check=False, queues=[POSE_QUEUE], loglevel="WARNING"):
         r = client.post(url, json={"outfit": "skirt", "poses": [POSE] * 3, "transl": [[0, 0, 1]] * 3})
         refused = client.post(url, json={"outfit": "skirt", "poses": [[4.0] + POSE[1:]]})
     assert r.status_code == 200, r.text
@@ -145,21 +146,53 @@ def test_pose_answered_by_an_animation_worker(client: TestClient, services: Serv
         art = s.get(Artefact, art_id)
         assert calls[0] == (art.key, art.sha256, "skirt", 3, [[0, 0, 1]] * 3, "float32")
     assert_problem(refused, 422, "posing failed", "beyond reach")
+    assert services.redis.zcard(INFLIGHT_KEY) == 0
 
 
-def test_pose_without_an_animation_worker_is_504(make_services, redis_url: str) -> None:
-    services = make_services(pose_timeout_s=0.5)
+def test_pose_without_a_pose_worker_is_503_at_once(make_services, redis_url: str) -> None:
+    """No live pose worker (none ever beat, or its beat is older than the ttl): 503 with Retry-After
+    before anything is queued, however long the posing timeout."""
+    services = make_services(pose_timeout_s=600, pose_worker_ttl_s=15)
     with client_for(services) as c:
         sub = c.post("/v1/subjects", json={"name": "a"}).json()
-        avatar_id, art_id = add_avatar(services, sub["id"], [], ["skirt"])
-        t0 = time.monotonic()
-        r = c.post(f"/v1/avatars/{avatar_id}/pose", json={"outfit": "skirt", "poses": [POSE, POSE]})
-        elapsed = time.monotonic() - t0
-    assert_problem(r, 504, "no animation worker answered")
-    assert 0.4 < elapsed < 5
-    (message,) = queued(redis_url, "animate")
-    assert message["task"] == "fite.pose" and message["expires"] is not None
-    assert queued(redis_url, "train") == []
+        avatar_id, _ = add_avatar(services, sub["id"], [], ["skirt"])
+        url = f"/v1/avatars/{avatar_id}/pose"
+        never = c.post(url, json={"outfit": "skirt", "poses": [POSE]})
+        services.pose_slots.beat("gone@test", now=time.time() - 16)  # a worker that stopped beating
+        gone = c.post(url, json={"outfit": "skirt", "poses": [POSE]})
+    for r in (never, gone):
+        body = assert_problem(r, 503, "no pose worker is running")
+        assert "animation job" in body["accepted"]
+        assert r.headers["Retry-After"] == "5"
+    assert queued(redis_url, POSE_QUEUE) == [] and queued(redis_url, ANIMATE_QUEUE) == []
+    assert services.redis.zcard(INFLIGHT_KEY) == 0
+
+
+def test_pose_with_busy_pose_workers_is_503_at_once(make_services, redis_url: str) -> None:
+    """One live pose worker with two slots, both taken (by other requests, of any API process): 503
+    with Retry-After at once, nothing queued. With one slot free again the request is sent to the pose
+    queue and, when no answer comes within the posing timeout, answers 503 and gives its slot back."""
+    services = make_services(pose_timeout_s=0.5, pose_slots_per_worker=2)
+    slots = services.pose_slots
+    with client_for(services) as c:
+        sub = c.post("/v1/subjects", json={"name": "a"}).json()
+        avatar_id, _ = add_avatar(services, sub["id"], [], ["skirt"])
+        url = f"/v1/avatars/{avatar_id}/pose"
+        slots.beat("busy@test")
+        held = [slots.acquire(60), slots.acquire(60)]
+        assert [a.admitted for a in held] == [True, True]
+        busy = c.post(url, json={"outfit": "skirt", "poses": [POSE]})
+        assert queued(redis_url, POSE_QUEUE) == []
+        slots.release(held[0].ticket)
+        late = c.post(url, json={"outfit": "skirt", "poses": [POSE, POSE]})
+    body = assert_problem(busy, 503, "the pose workers are busy")
+    assert busy.headers["Retry-After"] == "1" and "2 posing requests in flight for 1 worker" in body["detail"]
+    assert_problem(late, 503, "no pose worker answered within 0.5 s")
+    assert late.headers["Retry-After"] == "1"
+    (message,) = queued(redis_url, POSE_QUEUE)
+    assert message["task"] == POSE_TASK and message["expires"] is not None  # dropped unrun once stale
+    assert queued(redis_url, ANIMATE_QUEUE) == [] and queued(redis_url, "train") == []
+    assert services.redis.zrange(INFLIGHT_KEY, 0, -1) == [held[1].ticket.encode()]
 
 
 # ---- animations --------------------------------------------------------------------------------

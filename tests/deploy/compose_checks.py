@@ -41,12 +41,13 @@ SERVICES = {
     "api": "the API",
     "worker-train": "the training worker",
     "worker-animate": "the animation worker",
+    "worker-pose": "the pose worker (posing on demand)",
     "redis": "Redis (broker)",
     "postgres": "PostgreSQL (metadata)",
     "s3": "the S3-compatible artefact store",
 }
-FITE_PROCESSES = ("api", "worker-train", "worker-animate")
-WORKERS = ("worker-train", "worker-animate")
+FITE_PROCESSES = ("api", "worker-train", "worker-animate", "worker-pose")
+WORKERS = ("worker-train", "worker-animate", "worker-pose")
 BACKING = ("redis", "postgres", "s3")
 STATEFUL_MOUNTS = {"redis": "/data", "postgres": "/var/lib/postgresql/data", "s3": "/data"}
 # Settings every deployed FITE process must be given (field names of api.settings.Settings): a

@@ -79,6 +79,7 @@ def run_pipeline(stack, synth_root: Path, webhook: tuple[str, list] | None = Non
     stack.start_api()
     stack.start_worker("train")
     stack.start_worker("animate")
+    stack.start_worker("pose")
     with FiteClient(stack.url, timeout=30) as c:
         assert c.ready()["status"] == "ready"
         subject, outfit = upload_outfit(c, synth_root)
@@ -98,7 +99,7 @@ def run_pipeline(stack, synth_root: Path, webhook: tuple[str, list] | None = Non
         assert decoded.points.shape == (1, ani["points"], 3) and np.isfinite(decoded.points).all()
         np.testing.assert_allclose(decoded.points[0], points[:, :3], atol=1e-6)
         assert np.allclose(np.linalg.norm(decoded.normals[0], axis=1), 1.0, atol=1e-3)
-        # posing on demand (the animation worker, its avatar cache warm after the first call)
+        # posing on demand (the pose worker, its avatar cache warm after the first call)
         poses = np.zeros((2, 72))
         poses[1, 3 * 18 + 2] = -1.2  # left elbow
         for _ in range(2):

@@ -25,7 +25,7 @@ def trained_live(tmp_path_factory: pytest.TempPathFactory, synth_root: Path) -> 
     """The live service on PostgreSQL with resources of every kind (a trained baseline avatar and its
     animation included). Its training worker is stopped once they are made, so the training jobs
     created later stay queued; its animation worker runs under a one-second job time limit, so it
-    answers posing requests and sheds the animation jobs it is sent. Its Redis is an embedded one of
+    sheds the animation jobs it is sent, and a pose worker answers posing requests. Its Redis is an embedded one of
     its own (as `fite serve` runs it), so that no other test's flush reaches it while it lives."""
     tmp = tmp_path_factory.mktemp("live")
     dbs = _fresh_db("postgresql", tmp)
@@ -42,6 +42,7 @@ def trained_live(tmp_path_factory: pytest.TempPathFactory, synth_root: Path) -> 
         stop_workers(live)
         live.stack.env_extra["FITE_TIME_LIMIT_ANIMATION_S"] = "1"
         live.stack.start_worker("animate")
+        live.stack.start_worker("pose")
         seed_doomed(live, synth_root)
         yield live
     finally:

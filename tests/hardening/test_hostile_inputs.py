@@ -55,6 +55,7 @@ def quiet_live(trained_live: Live) -> Iterator[Live]:
         yield trained_live
     finally:
         trained_live.stack.start_worker("animate")
+        trained_live.stack.start_worker("pose")
 
 
 def test_every_hostile_input_is_refused_4xx_with_nothing_stored(quiet_live: Live, synth_root: Path, tmp_path: Path):

@@ -8,7 +8,7 @@ made through the API before the run (a subject, an outfit and its scans, a train
 and its animation, jobs, artefacts): path ids come from those most of the time (schemathesis
 dictionaries), so the cases reach the routes' own logic rather than 404s. The training worker is
 stopped before the run, so the training jobs schemathesis creates stay queued; the animation worker
-runs under a one-second job time limit, so it answers posing requests and sheds the animation jobs.
+runs under a one-second job time limit, so it sheds the animation jobs; a pose worker answers posing requests.
 """
 
 from __future__ import annotations
