@@ -1,11 +1,14 @@
 """Deleting resources and the files they own (scan blobs and uploaded pose sequences are shared by
-content: a blob goes when no scan, or no animation, refers to it any more)."""
+content: a blob goes when no scan, or no animation, refers to it any more). Scan blobs are counted
+in the rows' transaction (api/blobs.py): the routes end with :func:`api.blobs.commit_and_release`,
+which deletes a scan file only after the commit and only when no reference is left."""
 
 from __future__ import annotations
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from api.blobs import drop_blob
 from api.db.models import Animation, Artefact, Avatar, Outfit, Scan, Subject
 from api.services import Services
 
@@ -21,11 +24,10 @@ def _delete_artefacts(services: Services, session: Session, owner_ids: list[str]
 
 
 def delete_scan_blob(services: Services, session: Session, scan: Scan) -> None:
-    """Remove ``scan``'s row; its blob too when no other scan has the same content."""
-    others = session.scalar(select(func.count()).where(Scan.key == scan.key, Scan.id != scan.id))
+    """Remove ``scan``'s row and its reference to its blob; the blob goes at
+    :func:`api.blobs.commit_and_release` when no other scan (of any tenant) refers to it."""
+    drop_blob(session, scan.key)
     session.delete(scan)
-    if not others:
-        services.store.delete(scan.key)
 
 
 def delete_avatar_files(services: Services, session: Session, avatar: Avatar) -> None:

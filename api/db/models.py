@@ -138,6 +138,20 @@ class Scan(Base):
     outfit: Mapped[Outfit] = relationship(back_populates="scans")
 
 
+class Blob(Base):
+    """A content-addressed scan file in the store and how many scan rows (of any tenant) refer to it.
+
+    Counted in the transaction that inserts or deletes those rows (api/blobs.py): an upload takes
+    its reference before it writes the file, and a file goes only after a delete committed its count
+    to 0, so a file another tenant is uploading is never deleted under it.
+    """
+
+    __tablename__ = "blobs"
+
+    key: Mapped[str] = mapped_column(String(300), primary_key=True)
+    refs: Mapped[int] = mapped_column(Integer, default=0)
+
+
 class Artefact(Base):
     """A file the service made (or derived from an upload), kept in the artefact store.
 

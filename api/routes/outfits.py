@@ -8,6 +8,7 @@ from fastapi import Header, Response
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from api.blobs import commit_and_release
 from api.db.models import JobKind, Outfit, Scan, Subject, Tenant
 from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
@@ -93,7 +94,7 @@ def delete_outfit(outfit_id: str, services: ServicesDep, session: SessionDep, te
     outfit = get_outfit(session, tenant, outfit_id)
     delete_outfit_files(services, session, outfit)
     session.delete(outfit)
-    session.commit()
+    commit_and_release(services, session)
     return Response(status_code=204)
 
 

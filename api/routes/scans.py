@@ -10,6 +10,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
+from api.blobs import commit_and_release, hold_blobs
 from api.bodies import subject_body
 from api.caps import check_storage
 from api.db.models import Outfit, Scan, Subject, Tenant
@@ -80,13 +81,14 @@ def _validate(services: Services, outfit: Outfit, form_files: dict, workdir: Pat
     return [(item, save_scan(workdir / f"normalised_{i}.npz", item.scan)) for i, item in enumerate(items)]
 
 
-def _store(services: Services, normalised: list[tuple[IntakeScan, Path]]) -> list[tuple]:
-    """Put the normalised npz files in the store (content-addressed); returns (item, stored) pairs."""
-    stored = []
-    for item, path in normalised:
-        digest = file_sha256(path)
-        stored.append((item, services.store.put_file(f"scans/{digest[:2]}/{digest}.npz", path, move=True)))
-    return stored
+def scan_key(digest: str) -> str:
+    """The store key of a normalised scan npz of sha256 ``digest`` (content-addressed, shared by tenants)."""
+    return f"scans/{digest[:2]}/{digest}.npz"
+
+
+def _store(services: Services, keyed: list[tuple[IntakeScan, Path, str]]) -> list[tuple]:
+    """Put the normalised npz files in the store under their keys; returns (item, stored) pairs."""
+    return [(item, services.store.put_file(key, path, move=True)) for item, path, key in keyed]
 
 
 @router.post(
@@ -120,7 +122,9 @@ async def upload_scans(
         with tempfile.TemporaryDirectory(dir=form.directory) as work:
             normalised = await run_in_threadpool(_validate, services, outfit, files, Path(work))
             check_storage(session, tenant, sum(p.stat().st_size for _, p in normalised), services.settings)
-            stored = await run_in_threadpool(_store, services, normalised)
+            keyed = [(item, path, scan_key(file_sha256(path))) for item, path in normalised]
+            hold_blobs(session, [key for _, _, key in keyed])  # before the files: no delete takes them meanwhile
+            stored = await run_in_threadpool(_store, services, keyed)
     finally:
         form.cleanup()
     rows = []
@@ -180,5 +184,5 @@ def read_scan(scan_id: str, session: SessionDep, tenant: TenantDep) -> ScanOut:
 @router.delete("/v1/scans/{scan_id}", operation_id="deleteScan", status_code=204, responses=problems(404))
 def delete_scan(scan_id: str, services: ServicesDep, session: SessionDep, tenant: TenantDep) -> Response:
     delete_scan_blob(services, session, get_scan(session, tenant, scan_id))
-    session.commit()
+    commit_and_release(services, session)
     return Response(status_code=204)

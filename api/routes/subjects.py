@@ -7,6 +7,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
+from api.blobs import commit_and_release
 from api.bodies import subject_body
 from api.db.models import Subject, Tenant
 from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
@@ -69,5 +70,5 @@ def delete_subject(subject_id: str, services: ServicesDep, session: SessionDep, 
     subject = get_subject(session, tenant, subject_id)
     delete_subject_files(services, session, subject)
     session.delete(subject)
-    session.commit()
+    commit_and_release(services, session)
     return Response(status_code=204)

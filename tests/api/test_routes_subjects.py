@@ -7,6 +7,7 @@ from datetime import datetime
 import pytest
 from fastapi.testclient import TestClient
 
+from api.blobs import hold_blobs
 from api.db.models import Animation, Artefact, Avatar, Outfit, Scan, Subject
 from api.services import Services
 from tests.api.test_routes_support import (  # noqa: F401
@@ -147,6 +148,7 @@ def test_delete_outfit_removes_its_scans_and_template_but_not_shared_blobs(
     # a scan of the other outfit with the same content (the same blob) as one of ours
     with services.db.transaction() as s:
         twin = s.get(Scan, own[0])
+        hold_blobs(s, [twin.key])
         s.add(
             Scan(
                 outfit_id=other["id"],

@@ -24,6 +24,7 @@ import redis
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
+from api.blobs import hold_blobs
 from api.db.models import Animation, Artefact, Avatar, Job, Outfit, Scan, Subject
 from api.main import create_app
 from api.services import Services
@@ -127,12 +128,14 @@ def hole_faces(arrays: dict[str, np.ndarray], radius: float = 0.15) -> np.ndarra
 
 
 def add_scan_rows(services: Services, outfit_id: str, n: int, split: str = "train") -> list[str]:
-    """Scan rows without an upload (for routes that only count scans)."""
+    """Scan rows (and their blobs' counts) without an upload (for routes that only count scans)."""
     ids = []
     with services.db.transaction() as s:
         for i in range(n):
             data = f"{outfit_id}-{split}-{i}".encode()
-            obj = services.store.put_bytes(f"scans/seeded/{hashlib.sha256(data).hexdigest()}.npz", data)
+            key = f"scans/seeded/{hashlib.sha256(data).hexdigest()}.npz"
+            hold_blobs(s, [key])  # as an upload counts its reference (api/blobs.py)
+            obj = services.store.put_bytes(key, data)
             row = Scan(
                 outfit_id=outfit_id, split=split, key=obj.key, sha256=obj.sha256, size=obj.size, filename=f"{i}.npz"
             )

@@ -1,0 +1,32 @@
+"""reference counts of the content-addressed scan files, shared by the scans of every tenant
+
+The count of each key starts as the number of scan rows that refer to it.
+
+Revision ID: 0003
+Revises: 0002
+Create Date: 2026-12-20 00:40:00
+"""
+
+from __future__ import annotations
+
+import sqlalchemy as sa
+from alembic import op
+
+revision = "0003"
+down_revision = "0002"
+branch_labels = None
+depends_on = None
+
+
+def upgrade() -> None:
+    op.create_table(
+        "blobs",
+        sa.Column("key", sa.String(length=300), nullable=False),
+        sa.Column("refs", sa.Integer(), nullable=False),
+        sa.PrimaryKeyConstraint("key"),
+    )
+    op.execute("INSERT INTO blobs (key, refs) SELECT key, COUNT(*) FROM scans GROUP BY key")
+
+
+def downgrade() -> None:
+    op.drop_table("blobs")
