@@ -1,5 +1,5 @@
 """Service figures on the real stack, started here on loopback: the API (uvicorn) and one Celery
-worker per queue (``train``, ``animate``, ``--pool solo``) as child processes, a SQLite database in a
+worker per queue (``train``, ``animate``, ``pose``, ``--pool solo``) as child processes, a SQLite database in a
 temporary FITE_DATA_DIR, and the machine's Redis (db ``service_stack.REDIS_DB``, flushed before and after).
 
 1. Status polling: :data:`POLL_CLIENTS` asyncio clients (httpx.AsyncClient, one connection each)
@@ -16,9 +16,9 @@ temporary FITE_DATA_DIR, and the machine's Redis (db ``service_stack.REDIS_DB``,
 3. Enqueue to running with an idle train worker: template jobs (preset ``tiny``) created, watched
    at 10 ms until ``running``, then cancelled and waited for; ``started_at - created_at`` and the wall
    time from the POST's answer.
-4. Posing one pose on demand with a warm animation worker (a ``tiny`` avatar trained through the
+4. Posing one pose on demand with a warm pose worker (a ``tiny`` avatar trained through the
    API first; its template with :data:`TEMPLATE_STEPS` steps): p50 / p95 of :data:`POSE_SAMPLES` calls
-   after :data:`POSE_WARMUP`, with the task's own run time from the animation worker's log.
+   after :data:`POSE_WARMUP`, with the task's own run time from the pose worker's log.
 
 Every child is stopped (and the Redis db flushed) whatever happens. The child processes' logs go to
 files in the temporary folder, never to this process's stdout (which carries the JSON figures).
@@ -506,10 +506,11 @@ def run() -> list[dict]:
             stack.prepare()
             train = stack.start_worker("train")
             animate = stack.start_worker("animate")
+            pose = stack.start_worker("pose")
             api, url = stack.start_api(workers=1)
             pid = api.popen.pid
             with httpx.Client(base_url=url, timeout=120, headers=AUTH) as c:
-                figures += _scenario(stack, c, url, pid, synth, big, (train, animate))
+                figures += _scenario(stack, c, url, pid, synth, big, (train, animate, pose))
         finally:
             stack.stop_all()
             flush_redis()
@@ -517,7 +518,7 @@ def run() -> list[dict]:
 
 
 def _scenario(
-    stack: Stack, c: httpx.Client, url: str, pid: int, synth: Path, big: Path, workers: tuple[Child, Child]
+    stack: Stack, c: httpx.Client, url: str, pid: int, synth: Path, big: Path, workers: tuple[Child, Child, Child]
 ) -> list[dict]:
     figures: list[dict] = []
     subject = _ok(c.post("/v1/subjects", json={"name": "bench", "body": "default"}))
@@ -575,7 +576,7 @@ def _scenario(
     figures.append(_fig("setup.avatar_tiny_job_s", time.perf_counter() - t0, "s", 1))
     avatar = _ok(c.get(f"/v1/avatars/{done['target_id']}"))
     _log("avatar trained; posing")
-    figures += _pose_figures(c, avatar["id"], avatar["outfits"][0], workers[1])
+    figures += _pose_figures(c, avatar["id"], avatar["outfits"][0], workers[2])
     return figures
 
 
