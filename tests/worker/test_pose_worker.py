@@ -74,8 +74,8 @@ def test_posing_through_the_real_pose_worker(
     make_services,
     db_url: str,
     redis_url: str,
-    synth_root: Path,
-    tmp_path: Path,  # noqa: F811
+    synth_root: Path,  # noqa: F811 (the fixture imported above)
+    tmp_path: Path,
 ) -> None:
     services = make_services(pose_timeout_s=60)
     path = tiny_avatar(synth_root / "skirt", tmp_path / "tiny.pt")
