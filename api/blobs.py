@@ -1,5 +1,6 @@
-"""Reference counts of the content-addressed scan files (the ``blobs`` table), kept in the same
-transaction as the scan rows that refer to them.
+"""Reference counts of the content-addressed files (the ``blobs`` table): scans, referred to by scan
+rows, and uploaded pose sequences, referred to by animation rows; kept in the same transaction as
+the rows that refer to them.
 
 The same scan content uploaded by two tenants is one file in the store (``scans/ab/<sha256>.npz``)
 and two rows. Counting the rows at delete time is racy: an upload writes the file, then commits

@@ -1,7 +1,7 @@
 """Deleting resources and the files they own (scan blobs and uploaded pose sequences are shared by
-content: a blob goes when no scan, or no animation, refers to it any more). Scan blobs are counted
-in the rows' transaction (api/blobs.py): the routes end with :func:`api.blobs.commit_and_release`,
-which deletes a scan file only after the commit and only when no reference is left."""
+content: a blob goes when no scan, or no animation, refers to it any more). Both are counted in the
+rows' transaction (api/blobs.py): the routes end with :func:`api.blobs.commit_and_release`, which
+deletes such a file only after the commit and only when no reference is left."""
 
 from __future__ import annotations
 
@@ -36,13 +36,9 @@ def delete_avatar_files(services: Services, session: Session, avatar: Avatar) ->
     for ani in animations:
         if ani.prefix:
             services.store.delete_prefix(ani.prefix)
-        shared = ani.poses_key and session.scalar(
-            select(func.count()).where(Animation.poses_key == ani.poses_key, Animation.id != ani.id)
-        )
-        if ani.poses_key and not shared:
-            services.store.delete(ani.poses_key)
+        if ani.poses_key:  # uploaded poses are shared by content: the file goes at commit_and_release
+            drop_blob(session, ani.poses_key)
         session.delete(ani)
-        session.flush()  # so that the next animation with the same poses does not count this one
     _delete_artefacts(services, session, [avatar.id])
 
 

@@ -139,7 +139,8 @@ class Scan(Base):
 
 
 class Blob(Base):
-    """A content-addressed scan file in the store and how many scan rows (of any tenant) refer to it.
+    """A content-addressed file in the store (a scan, an uploaded pose sequence) and how many rows (scans,
+    animations; of any tenant) refer to it.
 
     Counted in the transaction that inserts or deletes those rows (api/blobs.py): an upload takes
     its reference before it writes the file, and a file goes only after a delete committed its count

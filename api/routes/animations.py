@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from api import pointbin
+from api.blobs import hold_blobs
 from api.caps import check_job_caps, check_storage
 from api.db.models import Animation, Avatar, JobKind, Subject, Tenant
 from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
@@ -204,16 +205,18 @@ async def create_animation_upload(
 
             return save_pose_sequence(work / "poses.npz", sequence)
 
-        def store(path: Path) -> str:
-            sha = file_sha256(path)
-            return services.store.put_file(f"poses/{sha[:2]}/{sha}.npz", path, move=True).key
+        def store(path: Path, key: str) -> str:
+            return services.store.put_file(key, path, move=True).key
 
         services.require_broker()
         check_job_caps(session, tenant, JobKind.ANIMATION, services.settings, lock=False)  # before storing
         with tempfile.TemporaryDirectory(dir=form.directory) as work:
             path = await run_in_threadpool(normalise, Path(work))
             check_storage(session, tenant, path.stat().st_size, services.settings)
-            key = await run_in_threadpool(store, path)
+            sha = await run_in_threadpool(file_sha256, path)
+            key = f"poses/{sha[:2]}/{sha}.npz"  # shared by content across tenants: counted (api/blobs.py)
+            hold_blobs(session, [key])  # before the file: no delete takes it meanwhile
+            key = await run_in_threadpool(store, path, key)
     finally:
         form.cleanup()
     new = _new_animation(session, avatar, outfit, method, upload.filename, key)

@@ -12,6 +12,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from api import pointbin
+from api.blobs import commit_and_release
 from api.db.models import Artefact, Avatar, JobKind, Outfit, Scan, Subject, Tenant
 from api.deps import ServicesDep, SessionDep, TenantDep, tenant_router
 from api.errors import ApiError, not_found
@@ -135,7 +136,7 @@ def delete_avatar(avatar_id: str, services: ServicesDep, session: SessionDep, te
     avatar = get_avatar(session, tenant, avatar_id)
     delete_avatar_files(services, session, avatar)
     session.delete(avatar)
-    session.commit()
+    commit_and_release(services, session)
     return Response(status_code=204)
 
 

@@ -1,7 +1,8 @@
 """Scan blobs shared by content across tenants are counted in the rows' transaction (api/blobs.py):
 a delete of one tenant's scan between another tenant's write of the same blob and its row commit
 leaves the file (the race of issue 18), the file goes once no row refers to it, and migration 0003
-counts the rows already there. On SQLite and PostgreSQL (whose locks differ)."""
+counts the rows already there (uploaded pose sequences are counted the same way: their sharing is
+tested in tests/api/test_routes_avatars.py). On SQLite and PostgreSQL (whose locks differ)."""
 
 from __future__ import annotations
 
@@ -193,7 +194,7 @@ def test_a_store_error_at_release_keeps_the_count(services: Services, outfit: di
 
 @BOTH_DATABASES
 @pytest.mark.fresh_db  # it downgrades and upgrades its database
-def test_migration_0003_counts_the_scans_there_are(db_url: str) -> None:
+def test_migration_0003_counts_the_scans_and_pose_uploads_there_are(db_url: str) -> None:
     downgrade(db_url, "0002")
     now = "2026-12-01 10:00:00"
     engine = create_engine(db_url)
@@ -217,9 +218,25 @@ def test_migration_0003_counts_the_scans_there_are(db_url: str) -> None:
                     ),
                     {"id": f"scn_{i}", "key": key, "sha": "0" * 64, "t": now},
                 )
+            c.execute(
+                text(
+                    "INSERT INTO avatars (id, subject_id, name, outfit_ids, outfit_names, created_at) "
+                    "VALUES ('ava', 's', 'v', '[]', '[]', :t)"
+                ),
+                {"t": now},
+            )
+            for i, key in enumerate(("poses/p.npz", "poses/p.npz", None)):
+                c.execute(
+                    text(
+                        "INSERT INTO animations (id, avatar_id, outfit, method, motion, poses_key, frame_sha256, "
+                        "created_at) VALUES (:id, 'ava', 'k', 'fite', 'upload', :key, '[]', :t)"
+                    ),
+                    {"id": f"ani_{i}", "key": key, "t": now},
+                )
         upgrade(db_url)
         with engine.begin() as c:
             assert sorted(c.execute(text("SELECT key, refs FROM blobs")).all()) == [
+                ("poses/p.npz", 2),
                 ("scans/a.npz", 2),
                 ("scans/b.npz", 1),
             ]

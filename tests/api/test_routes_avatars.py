@@ -16,7 +16,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from api import pointbin
-from api.db.models import Animation, Artefact, Avatar
+from api.db.models import Animation, Artefact, Avatar, Blob
 from api.pose_slots import INFLIGHT_KEY
 from api.queue import ANIMATE_QUEUE, POSE_QUEUE, POSE_TASK
 from api.services import Services
@@ -318,10 +318,15 @@ def test_deleting_an_avatar_keeps_pose_uploads_other_animations_use(
     with services.db.session() as s:
         key = s.get(Animation, mine["target_id"]).poses_key
         assert s.get(Animation, theirs["target_id"]).poses_key == key
+        assert s.get(Blob, key).refs == 2  # counted with the rows (api/blobs.py)
     assert client.delete(f"/v1/avatars/{avatar_id}").status_code == 204
     assert services.store.exists(key), "the other avatar's queued animation still needs its poses"
+    with services.db.session() as s:
+        assert s.get(Blob, key).refs == 1
     assert client.delete(f"/v1/avatars/{other_id}").status_code == 204
     assert not services.store.exists(key)
+    with services.db.session() as s:
+        assert s.get(Blob, key) is None
 
 
 # ---- frames, points, archive -------------------------------------------------------------------

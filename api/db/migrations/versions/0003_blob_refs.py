@@ -1,6 +1,6 @@
-"""reference counts of the content-addressed scan files, shared by the scans of every tenant
+"""reference counts of the content-addressed files (scans, uploaded pose sequences), shared by tenants
 
-The count of each key starts as the number of scan rows that refer to it.
+The count of each key starts as the number of scan rows, or of animation rows, that refer to it.
 
 Revision ID: 0003
 Revises: 0002
@@ -26,6 +26,10 @@ def upgrade() -> None:
         sa.PrimaryKeyConstraint("key"),
     )
     op.execute("INSERT INTO blobs (key, refs) SELECT key, COUNT(*) FROM scans GROUP BY key")
+    op.execute(
+        "INSERT INTO blobs (key, refs) SELECT poses_key, COUNT(*) FROM animations "
+        "WHERE poses_key IS NOT NULL GROUP BY poses_key"
+    )
 
 
 def downgrade() -> None:
