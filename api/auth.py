@@ -102,6 +102,35 @@ def set_training_limit(session: Session, ref: str, max_training_jobs: int | None
     return tenant
 
 
+def set_caps(
+    session: Session,
+    ref: str,
+    *,
+    max_queued_jobs: int | None = None,
+    max_animate_jobs: int | None = None,
+    max_storage_mb: float | None = None,
+    reset: bool = False,
+) -> Tenant:
+    """Set the tenant's own caps of api/caps.py (those given); ``reset`` first puts all three back to the
+    settings' defaults. ``max_storage_mb`` 0: no storage cap for this tenant."""
+    for option, value in (("--max-queued-jobs", max_queued_jobs), ("--max-animate-jobs", max_animate_jobs)):
+        if value is not None and value < 1:
+            raise TenancyError(f"{option} {value}; accepted: a whole number of at least 1")
+    if max_storage_mb is not None and not max_storage_mb >= 0:
+        raise TenancyError(f"--max-storage-mb {max_storage_mb}; accepted: MiB of at least 0 (0: no cap)")
+    tenant = find_tenant(session, ref)
+    if reset:
+        tenant.max_queued_jobs = tenant.max_animate_jobs = tenant.max_storage_mb = None
+    if max_queued_jobs is not None:
+        tenant.max_queued_jobs = max_queued_jobs
+    if max_animate_jobs is not None:
+        tenant.max_animate_jobs = max_animate_jobs
+    if max_storage_mb is not None:
+        tenant.max_storage_mb = max_storage_mb
+    session.commit()
+    return tenant
+
+
 def rotate_webhook_secret(session: Session, ref: str) -> str:
     tenant = find_tenant(session, ref)
     tenant.webhook_secret = new_webhook_secret()

@@ -46,6 +46,18 @@ def job_counts(session: Session, tenant_id: str) -> tuple[int, int]:
     return int(queued or 0), int(animate or 0)
 
 
+OWN_CAP = "tenant"  # the ``setting`` member of a refusal by the tenant's own cap (fite tenants set-caps)
+
+
+def _cap(own: float | None, default: float, setting: str) -> tuple[float, str]:
+    """(the cap, what sets it): the tenant's own value, else the settings' ``setting``."""
+    return (own, OWN_CAP) if own is not None else (default, setting)
+
+
+def _named(source: str, setting: str, option: str) -> str:
+    return f"the tenant's own cap: fite tenants set-caps {option}" if source == OWN_CAP else setting
+
+
 def check_job_caps(session: Session, tenant: Tenant, kind: JobKind, settings: Settings, *, lock: bool = True) -> None:
     """429 when one more job of ``kind`` would take the tenant over a job cap. With ``lock`` the tenant's
     row stays write-locked until the session's transaction ends (commit the job's row in it)."""
@@ -53,25 +65,28 @@ def check_job_caps(session: Session, tenant: Tenant, kind: JobKind, settings: Se
         touch_tenant(session, tenant.id)
     queued, animate = job_counts(session, tenant.id)
     retry = {"Retry-After": str(RETRY_AFTER_S)}
-    if queued >= settings.tenant_max_queued_jobs:
-        cap = settings.tenant_max_queued_jobs
+    cap_q, source = _cap(tenant.max_queued_jobs, settings.tenant_max_queued_jobs, "FITE_TENANT_MAX_QUEUED_JOBS")
+    if queued >= cap_q:
+        cap = int(cap_q)
         raise ApiError(
             429,
-            f"tenant {tenant.name} has {queued} jobs queued, the cap is {cap} (FITE_TENANT_MAX_QUEUED_JOBS)",
+            f"tenant {tenant.name} has {queued} jobs queued, the cap is {cap} "
+            f"({_named(source, 'FITE_TENANT_MAX_QUEUED_JOBS', '--max-queued-jobs')})",
             f"a new job once fewer than {cap} of the tenant's jobs are queued (or one is cancelled); retry after "
             f"{RETRY_AFTER_S} s",
-            extra={"queued": queued, "cap": cap, "setting": "FITE_TENANT_MAX_QUEUED_JOBS"},
+            extra={"queued": queued, "cap": cap, "setting": source},
             headers=retry,
         )
-    if kind.queue == ANIMATE_QUEUE and animate >= settings.tenant_max_animate_jobs:
-        cap = settings.tenant_max_animate_jobs
+    cap_a, source = _cap(tenant.max_animate_jobs, settings.tenant_max_animate_jobs, "FITE_TENANT_MAX_ANIMATE_JOBS")
+    if kind.queue == ANIMATE_QUEUE and animate >= cap_a:
+        cap = int(cap_a)
         raise ApiError(
             429,
             f"tenant {tenant.name} has {animate} animate-queue jobs (animations, exports) queued or running, the cap "
-            f"is {cap} (FITE_TENANT_MAX_ANIMATE_JOBS)",
+            f"is {cap} ({_named(source, 'FITE_TENANT_MAX_ANIMATE_JOBS', '--max-animate-jobs')})",
             f"a new animation or export once fewer than {cap} of the tenant's are queued or running; retry after "
             f"{RETRY_AFTER_S} s",
-            extra={"animate_jobs": animate, "cap": cap, "setting": "FITE_TENANT_MAX_ANIMATE_JOBS"},
+            extra={"animate_jobs": animate, "cap": cap, "setting": source},
             headers=retry,
         )
 
@@ -91,23 +106,30 @@ def storage_used(session: Session, tenant_id: str) -> int:
 
 def check_storage(session: Session, tenant: Tenant, adding: int, settings: Settings) -> None:
     """413 when storing ``adding`` more bytes would take the tenant over FITE_TENANT_MAX_STORAGE_MB."""
-    if not settings.tenant_max_storage_mb:
+    cap_mb, source = _cap(tenant.max_storage_mb, settings.tenant_max_storage_mb, "FITE_TENANT_MAX_STORAGE_MB")
+    if not cap_mb:
         return
-    cap = int(settings.tenant_max_storage_mb * MB)
+    cap = int(cap_mb * MB)
     used = storage_used(session, tenant.id)
     if used + adding > cap:
         raise ApiError(
             413,
             f"tenant {tenant.name} stores {used} bytes; this upload's {adding} bytes would take it over the cap of "
-            f"{cap} bytes (FITE_TENANT_MAX_STORAGE_MB={settings.tenant_max_storage_mb:g})",
+            f"{cap} bytes ("
+            + (
+                f"FITE_TENANT_MAX_STORAGE_MB={cap_mb:g}"
+                if source != OWN_CAP
+                else f"its own {cap_mb:g} MiB: fite tenants set-caps --max-storage-mb"
+            )
+            + ")",
             f"an upload of at most {max(0, cap - used)} bytes, or delete scans, avatars or animations first",
             extra={
                 "used_bytes": used,
                 "upload_bytes": adding,
                 "cap_bytes": cap,
-                "setting": "FITE_TENANT_MAX_STORAGE_MB",
+                "setting": source,
             },
         )
 
 
-__all__ = ["ANIMATE_KINDS", "RETRY_AFTER_S", "check_job_caps", "check_storage", "job_counts", "storage_used"]
+__all__ = ["ANIMATE_KINDS", "OWN_CAP", "RETRY_AFTER_S", "check_job_caps", "check_storage", "job_counts", "storage_used"]

@@ -213,6 +213,46 @@ def tenants_set_limit(
         typer.echo(f"tenant {row.id} {row.name}: max training jobs {_limit_text(row.max_training_jobs)}")
 
 
+@tenants_app.command("set-caps")
+def tenants_set_caps(
+    tenant: Annotated[str, typer.Argument(help="tenant id or name")],
+    max_queued_jobs: Annotated[
+        int | None, typer.Option("--max-queued-jobs", help="jobs queued at once (default: FITE_TENANT_MAX_QUEUED_JOBS)")
+    ] = None,
+    max_animate_jobs: Annotated[
+        int | None,
+        typer.Option(
+            "--max-animate-jobs", help="animations and exports at once (default: FITE_TENANT_MAX_ANIMATE_JOBS)"
+        ),
+    ] = None,
+    max_storage_mb: Annotated[
+        float | None,
+        typer.Option(
+            "--max-storage-mb", help="MiB its rows reference; 0: no cap (default: FITE_TENANT_MAX_STORAGE_MB)"
+        ),
+    ] = None,
+    reset: Annotated[bool, typer.Option("--reset", help="all three back to the settings' defaults first")] = False,
+    data_dir: DataDirOption = None,
+) -> None:
+    """Set a tenant's own caps on queued jobs, animate-queue jobs and stored MiB (those given; --reset: defaults)."""
+    from api.auth import set_caps
+
+    with _database(data_dir) as s:
+        row = set_caps(
+            s,
+            tenant,
+            max_queued_jobs=max_queued_jobs,
+            max_animate_jobs=max_animate_jobs,
+            max_storage_mb=max_storage_mb,
+            reset=reset,
+        )
+        storage = "default" if row.max_storage_mb is None else f"{row.max_storage_mb:g}"
+        typer.echo(
+            f"tenant {row.id} {row.name}: max queued jobs {_limit_text(row.max_queued_jobs)}, max animate jobs "
+            f"{_limit_text(row.max_animate_jobs)}, max storage MiB {storage}"
+        )
+
+
 @tenants_app.command("rotate-webhook-secret")
 def tenants_rotate_webhook_secret(
     tenant: Annotated[str, typer.Argument(help="tenant id or name")], data_dir: DataDirOption = None

@@ -68,7 +68,9 @@ class Tenant(Base):
 
     ``webhook_secret`` signs this tenant's webhooks (``None``: the settings' FITE_WEBHOOK_SECRET, as
     for the ``local`` tenant of open mode); ``max_training_jobs`` overrides the default limit of
-    concurrently running train-queue jobs (FITE_TENANT_MAX_TRAINING_JOBS).
+    concurrently running train-queue jobs (FITE_TENANT_MAX_TRAINING_JOBS); ``max_queued_jobs``,
+    ``max_animate_jobs`` and ``max_storage_mb`` override the caps of api/caps.py
+    (FITE_TENANT_MAX_QUEUED_JOBS, _ANIMATE_JOBS, _STORAGE_MB; ``None``: the settings').
     """
 
     __tablename__ = "tenants"
@@ -76,6 +78,9 @@ class Tenant(Base):
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=lambda: new_id("ten"))
     name: Mapped[str] = mapped_column(String(100), unique=True)
     max_training_jobs: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    max_queued_jobs: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    max_animate_jobs: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    max_storage_mb: Mapped[float | None] = mapped_column(Float, nullable=True)
     webhook_secret: Mapped[str | None] = mapped_column(String(200), nullable=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
