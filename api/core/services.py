@@ -12,6 +12,7 @@ from celery import Celery
 
 from api.core.db.session import Database
 from api.core.errors import BrokerUnavailableError
+from api.core.pose_slots import PoseSlots
 from api.core.queue import make_celery
 from api.core.settings import Settings
 from api.core.storage import ArtefactStore, open_store
@@ -73,6 +74,11 @@ class Services:
         from api.core.queue import QUEUES
 
         return {q: int(self._redis.llen(q)) for q in QUEUES}
+
+    @cached_property
+    def pose_slots(self) -> PoseSlots:
+        """Admission of posing requests by the pose workers' room (counted in Redis: api/core/pose_slots.py)."""
+        return PoseSlots(self._redis, self.settings.pose_slots_per_worker, self.settings.pose_worker_ttl_s)
 
     @cached_property
     def webhooks(self) -> WebhookSender:

@@ -1,11 +1,14 @@
 """Deleting resources and the files they own (scan blobs and uploaded pose sequences are shared by
-content: a blob goes when no scan, or no animation, refers to it any more)."""
+content: a blob goes when no scan, or no animation, refers to it any more). Both are counted in the
+rows' transaction (api/core/blobs.py): the routes end with :func:`api.core.blobs.commit_and_release`, which
+deletes such a file only after the commit and only when no reference is left."""
 
 from __future__ import annotations
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from api.core.blobs import drop_blob
 from api.core.db.models import Animation, Artefact, Avatar, Outfit, Scan, Subject
 from api.core.services import Services
 
@@ -21,11 +24,10 @@ def _delete_artefacts(services: Services, session: Session, owner_ids: list[str]
 
 
 def delete_scan_blob(services: Services, session: Session, scan: Scan) -> None:
-    """Remove ``scan``'s row; its blob too when no other scan has the same content."""
-    others = session.scalar(select(func.count()).where(Scan.key == scan.key, Scan.id != scan.id))
+    """Remove ``scan``'s row and its reference to its blob; the blob goes at
+    :func:`api.core.blobs.commit_and_release` when no other scan (of any tenant) refers to it."""
+    drop_blob(session, scan.key)
     session.delete(scan)
-    if not others:
-        services.store.delete(scan.key)
 
 
 def delete_avatar_files(services: Services, session: Session, avatar: Avatar) -> None:
@@ -34,13 +36,9 @@ def delete_avatar_files(services: Services, session: Session, avatar: Avatar) ->
     for ani in animations:
         if ani.prefix:
             services.store.delete_prefix(ani.prefix)
-        shared = ani.poses_key and session.scalar(
-            select(func.count()).where(Animation.poses_key == ani.poses_key, Animation.id != ani.id)
-        )
-        if ani.poses_key and not shared:
-            services.store.delete(ani.poses_key)
+        if ani.poses_key:  # uploaded poses are shared by content: the file goes at commit_and_release
+            drop_blob(session, ani.poses_key)
         session.delete(ani)
-        session.flush()  # so that the next animation with the same poses does not count this one
     _delete_artefacts(services, session, [avatar.id])
 
 

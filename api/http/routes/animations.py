@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from api.core import pointbin
+from api.core.blobs import hold_blobs
 from api.core.db.models import Animation, Avatar, JobKind
 from api.core.storage import file_sha256
 from api.core.webhooks import require_webhook_url
@@ -192,16 +193,18 @@ async def create_animation_upload(
 
             return save_pose_sequence(work / "poses.npz", sequence)
 
-        def store(path: Path) -> str:
-            sha = file_sha256(path)
-            return services.store.put_file(f"poses/{sha[:2]}/{sha}.npz", path, move=True).key
+        def store(path: Path, key: str) -> str:
+            return services.store.put_file(key, path, move=True).key
 
         services.require_broker()
         check_job_caps(session, tenant, JobKind.ANIMATION, services.settings, lock=False)  # before storing
         with tempfile.TemporaryDirectory(dir=form.directory) as work:
             path = await run_in_threadpool(normalise, Path(work))
             check_storage(session, tenant, path.stat().st_size, services.settings)
-            key = await run_in_threadpool(store, path)
+            sha = await run_in_threadpool(file_sha256, path)
+            key = f"poses/{sha[:2]}/{sha}.npz"  # shared by content across tenants: counted (api/core/blobs.py)
+            hold_blobs(session, [key])  # before the file: no delete takes it meanwhile
+            key = await run_in_threadpool(store, path, key)
     finally:
         form.cleanup()
     new = _new_animation(session, avatar, outfit, method, upload.filename, key)

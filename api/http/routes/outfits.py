@@ -7,6 +7,7 @@ from typing import Annotated
 from fastapi import Header, Response
 from sqlalchemy import func, select
 
+from api.core.blobs import commit_and_release
 from api.core.db.models import JobKind, Outfit, Scan, Subject
 from api.http.deps import ServicesDep, SessionDep, TenantDep, get_outfit, get_subject, tenant_router
 from api.http.errors import ApiError
@@ -82,7 +83,7 @@ def delete_outfit(outfit_id: str, services: ServicesDep, session: SessionDep, te
     outfit = get_outfit(session, tenant, outfit_id)
     delete_outfit_files(services, session, outfit)
     session.delete(outfit)
-    session.commit()
+    commit_and_release(services, session)
     return Response(status_code=204)
 
 

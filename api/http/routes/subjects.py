@@ -6,6 +6,7 @@ from fastapi import Response
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
+from api.core.blobs import commit_and_release
 from api.core.bodies import subject_body
 from api.core.db.models import Subject
 from api.http.deps import ServicesDep, SessionDep, TenantDep, get_subject, tenant_router
@@ -59,5 +60,5 @@ def delete_subject(subject_id: str, services: ServicesDep, session: SessionDep, 
     subject = get_subject(session, tenant, subject_id)
     delete_subject_files(services, session, subject)
     session.delete(subject)
-    session.commit()
+    commit_and_release(services, session)
     return Response(status_code=204)
