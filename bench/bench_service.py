@@ -26,6 +26,7 @@ files in the temporary folder, never to this process's stdout (which carries the
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import json
 import os
@@ -35,7 +36,8 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -160,14 +162,29 @@ def _ts(text: str) -> datetime:
 # ---------------------------------------------------------------------------------------------- 1. polling
 
 
-async def _poll_clients(url: str, path: str, clients: int, count: int, interval_s: float) -> list[float]:
+@dataclass(frozen=True)
+class PollRun:
+    latencies_s: list[float]
+    wall_s: float  # from the start signal to the last answer
+    server_cpu_s: float  # of the API's processes over the same span
+    client_cpu_s: float
+
+
+async def _poll_clients(url: str, pid: int, path: str, clients: int, count: int, interval_s: float) -> PollRun:
+    """``clients`` connections each polling ``path`` ``count`` times; the clock and the CPU readings start
+    once every client holds an open connection (opened by one uncounted request each)."""
     latencies: list[float] = []
     errors: list[str] = []
-    start = asyncio.Event()
+    connected = 0
+    all_connected, start = asyncio.Event(), asyncio.Event()
 
     async def client(i: int) -> None:
+        nonlocal connected
         async with httpx.AsyncClient(base_url=url, timeout=30, headers=AUTH) as c:
             await c.get(path)  # opens the connection (not counted)
+            connected += 1
+            if connected == clients:
+                all_connected.set()
             await start.wait()
             t_first = time.perf_counter() + interval_s * i / clients
             for k in range(count):
@@ -180,32 +197,90 @@ async def _poll_clients(url: str, path: str, clients: int, count: int, interval_
                     errors.append(f"HTTP {r.status_code}")
 
     tasks = [asyncio.create_task(client(i)) for i in range(clients)]
-    await asyncio.sleep(0.5)
+    await asyncio.wait_for(all_connected.wait(), timeout=60)  # within uvicorn's keep-alive (5 s) of the first
+    cpu0, client0, t0 = cpu_seconds(pid), time.process_time(), time.perf_counter()
     start.set()
     await asyncio.gather(*tasks)
+    wall = time.perf_counter() - t0
     if errors:
         raise RuntimeError(f"{len(errors)} polls failed, e.g. {errors[0]}")
-    return latencies
+    return PollRun(latencies, wall, cpu_seconds(pid) - cpu0, time.process_time() - client0)
 
 
 def _poll_figures(label: str, url: str, pid: int, path: str, interval_s: float, target: float | None) -> list[dict]:
-    cpu0, client0, t0 = cpu_seconds(pid), time.process_time(), time.perf_counter()
-    lat = asyncio.run(_poll_clients(url, path, POLL_CLIENTS, POLL_REQUESTS, interval_s))
-    wall = time.perf_counter() - t0 - 0.5  # less the start-up pause
-    n = len(lat)
+    run = asyncio.run(_poll_clients(url, pid, path, POLL_CLIENTS, POLL_REQUESTS, interval_s))
+    n = len(run.latencies_s)
     extra = {
         "clients": POLL_CLIENTS,
         "requests_per_client": POLL_REQUESTS,
         "interval_s": interval_s or None,
-        "throughput_rps": round(n / wall, 1),
-        "server_cpu_ms_per_request": round((cpu_seconds(pid) - cpu0 - 0.0) * 1000 / n, 3),
-        "client_cpu_ms_per_request": round((time.process_time() - client0) * 1000 / n, 3),
+        "throughput_rps": round(n / run.wall_s, 1),
+        "server_cpu_ms_per_request": round(run.server_cpu_s * 1000 / n, 3),
+        "client_cpu_ms_per_request": round(run.client_cpu_s * 1000 / n, 3),
     }
-    ms = [x * 1000 for x in lat]
-    return [
+    ms = [x * 1000 for x in run.latencies_s]
+    figures = [
         _fig(f"{label}.p50_ms", _pct(ms, 50), "ms", n, target, **extra),
         _fig(f"{label}.p99_ms", _pct(ms, 99), "ms", n, target, **extra),
     ]
+    for fig in figures:  # as they come: a later failure keeps them in the log
+        _log(json.dumps(fig))
+    return figures
+
+
+def _poll_runs(
+    label: str, url: str, pid: int, path: str, interval_s: float, target: float | None, runs: int, **tags: Any
+) -> list[dict]:
+    """:func:`_poll_figures` ``runs`` times in a row: with one run its figures; with more, each run's
+    figures (``run``: 1, 2, ...) and then their medians (``run``: ``"median"``, the values of every run
+    beside, and ``meets_target_every_run``)."""
+    per_run = [[{**f, **tags} for f in _poll_figures(label, url, pid, path, interval_s, target)] for _ in range(runs)]
+    if runs == 1:
+        return per_run[0]
+    out = [{**f, "run": k} for k, figs in enumerate(per_run, 1) for f in figs]
+    for i, first in enumerate(per_run[0]):
+        values = [figs[i]["value"] for figs in per_run]
+        cpu = [figs[i]["server_cpu_ms_per_request"] for figs in per_run]
+        median = {
+            **first,
+            "value": round(statistics.median(values), 3),
+            "run": "median",
+            "runs": runs,
+            "values": values,
+            "server_cpu_ms_per_request": round(statistics.median(cpu), 3),
+            "server_cpu_ms_per_request_values": cpu,
+            "throughput_rps": round(statistics.median(figs[i]["throughput_rps"] for figs in per_run), 1),
+            "loadavg_1m": round(os.getloadavg()[0], 2),
+        }
+        if target is not None:
+            median["meets_target"] = bool(median["value"] <= target)
+            median["meets_target_every_run"] = all(v <= target for v in values)
+        out.append(median)
+    return out
+
+
+def _poll_section(stack: Stack, url: str, pid: int, job_id: str, runs: int, **tags: Any) -> list[dict]:
+    """Status polls of ``job_id`` (and /healthz) with the running 1-process API at ``url``, the breakdown
+    of one request in this process, and the same polls with a 2-process API started here."""
+    job_path = f"/v1/jobs/{job_id}"
+    figures: list[dict] = []
+    figures += _poll_runs("status_poll.w1.closed_loop", url, pid, job_path, 0.0, POLL_P99_TARGET_MS, runs, **tags)
+    figures += _poll_runs("status_poll.w1.paced", url, pid, job_path, POLL_INTERVAL_S, POLL_P99_TARGET_MS, runs, **tags)
+    figures += _poll_runs("healthz_poll.w1.closed_loop", url, pid, "/healthz", 0.0, None, runs)
+    figures.append(_fig("status_poll.server_breakdown.asgi_get_job_us", 0, "us", BREAKDOWN_REPEATS, **tags))
+    figures[-1].update(_breakdown(stack, job_id))
+    figures[-1]["value"] = figures[-1]["asgi_get_job_us"]
+
+    api2, url2 = stack.start_api(workers=2)
+    try:
+        pid2 = api2.popen.pid
+        figures += _poll_runs("status_poll.w2.closed_loop", url2, pid2, job_path, 0.0, POLL_P99_TARGET_MS, runs, **tags)
+        figures += _poll_runs(
+            "status_poll.w2.paced", url2, pid2, job_path, POLL_INTERVAL_S, POLL_P99_TARGET_MS, runs, **tags
+        )
+    finally:
+        stack.stop(api2)
+    return figures
 
 
 def _median_us(fn: Callable[[], object], repeats: int = BREAKDOWN_REPEATS) -> float:
@@ -217,6 +292,29 @@ def _median_us(fn: Callable[[], object], repeats: int = BREAKDOWN_REPEATS) -> fl
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times) * 1e6
+
+
+async def _amedian_us(fn: Callable[[], Awaitable[object]], repeats: int = BREAKDOWN_REPEATS) -> float:
+    """The median wall time of ``await fn()``, every call in one run of the event loop (anyio's worker
+    threads live as long as the loop's run: one ``run_until_complete`` per call would start a thread each time)."""
+    for _ in range(20):
+        await fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        await fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e6
+
+
+async def _acpu_us(fn: Callable[[], Awaitable[object]], repeats: int = BREAKDOWN_REPEATS) -> float:
+    """CPU time of this process (every thread) per ``await fn()``."""
+    for _ in range(20):
+        await fn()
+    c0 = time.process_time()
+    for _ in range(repeats):
+        await fn()
+    return (time.process_time() - c0) / repeats * 1e6
 
 
 def _breakdown(stack: Stack, job_id: str) -> dict:
@@ -247,9 +345,7 @@ def _breakdown(stack: Stack, job_id: str) -> dict:
         def pydantic_round() -> bytes:
             return adapter.dump_json(adapter.validate_python(out, from_attributes=True))
 
-        loop = asyncio.new_event_loop()
-
-        def asgi(path: str) -> Callable[[], None]:
+        def asgi(path: str) -> Callable[[], Awaitable[None]]:
             scope = {
                 "type": "http",
                 "asgi": {"version": "3.0"},
@@ -272,29 +368,39 @@ def _breakdown(stack: Stack, job_id: str) -> dict:
                 if message["type"] == "http.response.start" and message["status"] != 200:
                     raise RuntimeError(f"{path}: HTTP {message['status']}")
 
-            return lambda: loop.run_until_complete(app(dict(scope), receive, send))
+            return lambda: app(dict(scope), receive, send)
 
+        async def hop() -> None:
+            await anyio.to_thread.run_sync(int)
+
+        async def measure() -> dict[str, float]:
+            job_path = f"/v1/jobs/{job_id}"
+            return {
+                "asgi_get_job_us": await _amedian_us(asgi(job_path)),
+                "asgi_get_job_cpu_us": await _acpu_us(asgi(job_path)),
+                "asgi_healthz_us": await _amedian_us(asgi("/healthz")),
+                "threadpool_hop_us": await _amedian_us(hop),
+                "threadpool_hop_cpu_us": await _acpu_us(hop),
+                "threadpool_hops_get_job": await _count_hops(asgi(job_path)),
+                "threadpool_hops_healthz": await _count_hops(asgi("/healthz")),
+            }
+
+        parts = {
+            "db_session_get_us": _median_us(session_get),
+            "job_out_us": _median_us(lambda: job_out(job)),
+            "pydantic_validate_dump_us": _median_us(pydantic_round),
+        }
+        loop = asyncio.new_event_loop()
         try:
-            parts = {
-                "db_session_get_us": _median_us(session_get),
-                "job_out_us": _median_us(lambda: job_out(job)),
-                "pydantic_validate_dump_us": _median_us(pydantic_round),
-                "asgi_get_job_us": _median_us(asgi(f"/v1/jobs/{job_id}")),
-                "asgi_healthz_us": _median_us(asgi("/healthz")),
-                "threadpool_hop_us": _median_us(lambda: loop.run_until_complete(anyio.to_thread.run_sync(int))),
-            }
-            hops = {
-                "threadpool_hops_get_job": _count_hops(asgi(f"/v1/jobs/{job_id}")),
-                "threadpool_hops_healthz": _count_hops(asgi("/healthz")),
-            }
+            parts.update(loop.run_until_complete(measure()))
         finally:
             loop.close()
     finally:
         services.close()
-    return {**{k: round(v, 1) for k, v in parts.items()}, **hops}
+    return {k: (v if k.startswith("threadpool_hops") else round(v, 1)) for k, v in parts.items()}
 
 
-def _count_hops(call: Callable[[], None]) -> int:
+async def _count_hops(call: Callable[[], Awaitable[None]]) -> int:
     """How many times one request hands work to the threadpool (sync dependencies, sync endpoints,
     the response validation of a sync endpoint: Starlette/FastAPI call ``anyio.to_thread.run_sync``)."""
     original = anyio.to_thread.run_sync
@@ -305,11 +411,11 @@ def _count_hops(call: Callable[[], None]) -> int:
         count += 1
         return await original(*args, **kwargs)
 
-    anyio.to_thread.run_sync = counting
+    anyio.to_thread.run_sync = counting  # type: ignore[assignment]
     try:
-        call()
+        await call()
     finally:
-        anyio.to_thread.run_sync = original
+        anyio.to_thread.run_sync = original  # type: ignore[assignment]
     return count
 
 
@@ -493,31 +599,77 @@ def _log(msg: str) -> None:
     sys.stderr.flush()
 
 
-def run() -> list[dict]:
+SECTIONS = ("all", "poll")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``python -m bench service`` (bench/__main__.py passes them to :func:`run`)."""
+    parser.add_argument(
+        "--runs", type=int, default=1, help="run each polling figure this many times in a row: each run and the median"
+    )
+    parser.add_argument(
+        "--only",
+        choices=SECTIONS,
+        default="all",
+        help="'poll': only the status polls (of a cancelled job, on an API without workers: no upload, training "
+        "or posing)",
+    )
+
+
+def run(runs: int = 1, only: str = "all") -> list[dict]:
+    if runs < 1:
+        raise ValueError(f"--runs {runs}; accepted: a whole number of at least 1")
+    if only not in SECTIONS:
+        raise ValueError(f"--only {only!r}; accepted: one of {', '.join(SECTIONS)}")
     t_data = time.perf_counter()
     synth = _synth_root()
-    big = _big_scan(synth)
+    big = _big_scan(synth) if only == "all" else None
     figures: list[dict] = []
-    _log(f"data ready in {time.perf_counter() - t_data:.1f} s ({big.stat().st_size / MIB:.0f} MiB scan)")
+    _log(f"data ready in {time.perf_counter() - t_data:.1f} s")
     flush_redis()
     with tempfile.TemporaryDirectory(prefix="fite-bench-service-") as tmp:
         stack = Stack(Path(tmp))
         try:
             stack.prepare()
-            train = stack.start_worker("train")
-            animate = stack.start_worker("animate")
-            api, url = stack.start_api(workers=1)
-            pid = api.popen.pid
-            with httpx.Client(base_url=url, timeout=120, headers=AUTH) as c:
-                figures += _scenario(stack, c, url, pid, synth, big, (train, animate))
+            if big is None:
+                api, url = stack.start_api(workers=1)
+                with httpx.Client(base_url=url, timeout=120, headers=AUTH) as c:
+                    figures += _poll_only(stack, c, url, api.popen.pid, synth, runs)
+            else:
+                train = stack.start_worker("train")
+                animate = stack.start_worker("animate")
+                api, url = stack.start_api(workers=1)
+                with httpx.Client(base_url=url, timeout=120, headers=AUTH) as c:
+                    figures += _scenario(stack, c, url, api.popen.pid, synth, big, (train, animate), runs)
         finally:
             stack.stop_all()
             flush_redis()
     return figures
 
 
+def _poll_only(stack: Stack, c: httpx.Client, url: str, pid: int, synth: Path, runs: int) -> list[dict]:
+    """The polling figures alone: a template job made and cancelled while queued (no worker runs) is polled."""
+    subject = _ok(c.post("/v1/subjects", json={"name": "bench", "body": "default"}))
+    outfit = _ok(c.post(f"/v1/subjects/{subject['id']}/outfits", json={"name": "skirt"}))["id"]
+    for path in sorted((synth / "skirt" / "train").glob("*.npz")):
+        _upload_small(c, outfit, path)
+    job = _ok(c.post(f"/v1/outfits/{outfit}/template-jobs", json={"preset": "tiny", "steps": TEMPLATE_STEPS}))
+    done = _ok(c.post(f"/v1/jobs/{job['id']}/cancel"))
+    if done["state"] != "cancelled":
+        raise RuntimeError(f"the queued job is {done['state']} after its cancellation")
+    _log("polling a cancelled job")
+    return _poll_section(stack, url, pid, job["id"], runs, job_state="cancelled")
+
+
 def _scenario(
-    stack: Stack, c: httpx.Client, url: str, pid: int, synth: Path, big: Path, workers: tuple[Child, Child]
+    stack: Stack,
+    c: httpx.Client,
+    url: str,
+    pid: int,
+    synth: Path,
+    big: Path,
+    workers: tuple[Child, Child],
+    runs: int = 1,
 ) -> list[dict]:
     figures: list[dict] = []
     subject = _ok(c.post("/v1/subjects", json={"name": "bench", "body": "default"}))
@@ -546,22 +698,7 @@ def _scenario(
     figures.append(_fig("setup.template_tiny_job_s", time.perf_counter() - t0, "s", 1, steps=TEMPLATE_STEPS,
                         train_seconds=train_s))  # fmt: skip
     _log("template trained; polling")
-
-    job_path = f"/v1/jobs/{template_job['id']}"
-    figures += _poll_figures("status_poll.w1.closed_loop", url, pid, job_path, 0.0, POLL_P99_TARGET_MS)
-    figures += _poll_figures("status_poll.w1.paced", url, pid, job_path, POLL_INTERVAL_S, POLL_P99_TARGET_MS)
-    figures += _poll_figures("healthz_poll.w1.closed_loop", url, pid, "/healthz", 0.0, None)
-    figures.append(_fig("status_poll.server_breakdown.asgi_get_job_us", 0, "us", BREAKDOWN_REPEATS))
-    figures[-1].update(_breakdown(stack, template_job["id"]))
-    figures[-1]["value"] = figures[-1]["asgi_get_job_us"]
-
-    api2, url2 = stack.start_api(workers=2)
-    try:
-        pid2 = api2.popen.pid
-        figures += _poll_figures("status_poll.w2.closed_loop", url2, pid2, job_path, 0.0, POLL_P99_TARGET_MS)
-        figures += _poll_figures("status_poll.w2.paced", url2, pid2, job_path, POLL_INTERVAL_S, POLL_P99_TARGET_MS)
-    finally:
-        stack.stop(api2)
+    figures += _poll_section(stack, url, pid, template_job["id"], runs, job_state="succeeded")
 
     _log("enqueue-to-running samples")
     figures += _enqueue_figures(c, outfits["probe"])
@@ -580,5 +717,7 @@ def _scenario(
 
 
 if __name__ == "__main__":
-    for fig in run():
+    _parser = argparse.ArgumentParser(prog="python -m bench.bench_service")
+    add_arguments(_parser)
+    for fig in run(**vars(_parser.parse_args())):
         sys.stdout.write(json.dumps(fig) + "\n")

@@ -27,6 +27,7 @@ REDIS_URL = f"redis://127.0.0.1:6379/{REDIS_DB}"
 SKINNING_RESOLUTION = 32
 READY_TIMEOUT_S = 120.0
 STOP_TIMEOUT_S = 15.0
+KEEP_ALIVE_S = 60
 
 AUTH: dict[str, str] = {}  # the Authorization header of the bench's API key (made by Stack.prepare)
 
@@ -138,7 +139,10 @@ class Stack:
 
     def start_api(self, workers: int = 1) -> tuple[Child, str]:
         port = free_port()
-        child = self.spawn(f"api-w{workers}-{port}", api_args("127.0.0.1", port, workers))
+        # keep-alive 60 s, not uvicorn's 5: on a loaded machine the first of 50 clients can wait longer than 5 s
+        # for the others to connect, and its idle connection would be closed under it
+        args = [*api_args("127.0.0.1", port, workers), "--timeout-keep-alive", str(KEEP_ALIVE_S)]
+        child = self.spawn(f"api-w{workers}-{port}", args)
         url = f"http://127.0.0.1:{port}"
         self._wait(child, lambda: api_ready(url), "GET /readyz answering 200")
         return child, url
