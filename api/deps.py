@@ -1,27 +1,28 @@
-"""FastAPI dependencies: the process's services, a session per request, and the request's tenant."""
+"""FastAPI dependencies: the process's services, a session per request, and the request's tenant.
+
+The tenant comes in two steps: :func:`request_credentials` checks the form of the Authorization
+header (no database), :func:`authenticate` checks the key (the process's key cache, api/authcache.py,
+validated by one read). :func:`current_tenant` does both, the second in a threadpool hop of its own;
+the status poll (``GET /v1/jobs/{id}``, api/routes/jobs.py) takes the credentials alone and does the
+second step in the one hop that reads the job."""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Request
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security import HTTPBearer
+from sqlalchemy import Connection
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from api.auth import local_tenant, tenant_of_key, unauthorized
+from api.auth import unauthorized
+from api.authcache import lookup
 from api.db.models import Tenant
 from api.schemas.common import problems
 from api.services import Services
-
-# declares the scheme in the OpenAPI (HTTP bearer); the header is checked by current_tenant
-_bearer = HTTPBearer(
-    auto_error=False,
-    scheme_name="apiKey",
-    description="An API key of a tenant (`fite keys create --tenant T`), as `Authorization: Bearer <key>`. "
-    "A server in open mode (FITE_AUTH_MODE=open, `fite serve`'s default, for local use only) needs none.",
-)
 
 
 async def get_services(request: Request) -> Services:
@@ -38,28 +39,27 @@ ServicesDep = Annotated[Services, Depends(get_services)]
 SessionDep = Annotated[Session, Depends(get_session)]
 
 
-def _lookup(services: Services, key: str | None) -> Tenant:
-    with services.db.session() as session:
-        tenant = local_tenant(session) if key is None else tenant_of_key(session, key)
-        session.expunge(tenant)
-        return tenant
+@dataclass(frozen=True)
+class Credentials:
+    """What a request presents, its form checked and nothing looked up yet: in keys mode ``key``, the
+    Bearer key, still to be checked (:func:`authenticate`); in open mode ``tenant``, the tenant ``local``."""
+
+    key: str | None = None
+    tenant: Tenant | None = None
 
 
-async def current_tenant(
-    request: Request,
-    services: ServicesDep,
-    _credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-) -> Tenant:
-    """The tenant the request acts for (a detached row: read its attributes, filter by its ``id``).
+async def _open_tenant(request: Request, services: Services) -> Tenant:
+    local = getattr(request.app.state, "local_tenant", None)
+    if local is None:  # looked up (or made) once per process: no hop to the threadpool afterwards
+        local = request.app.state.local_tenant = await run_in_threadpool(lookup, services.db, None)
+    return local
 
-    Keys mode: the tenant of the ``Authorization: Bearer`` key, else 401 with ``WWW-Authenticate``.
-    Open mode: the tenant ``local`` for every request (any key sent is ignored).
-    """
+
+async def credentials_of(request: Request, services: Services) -> Credentials:
+    """The request's :class:`Credentials`; 401 (with ``WWW-Authenticate``) when keys mode gets no
+    Authorization header, another scheme than Bearer, or no key after it. No database read."""
     if services.settings.auth_mode == "open":
-        local = getattr(request.app.state, "local_tenant", None)
-        if local is None:  # looked up (or made) once per process: no hop to the threadpool afterwards
-            local = request.app.state.local_tenant = await run_in_threadpool(_lookup, services, None)
-        return local
+        return Credentials(tenant=await _open_tenant(request, services))
     header = request.headers.get("authorization")
     if not header:
         raise unauthorized("this route needs an API key and the request has no Authorization header")
@@ -68,7 +68,60 @@ async def current_tenant(
         raise unauthorized(f"the Authorization header's scheme is {scheme!r}, not Bearer", "invalid_request")
     if not key.strip():
         raise unauthorized("the Authorization header has no key after 'Bearer'", "invalid_request")
-    return await run_in_threadpool(_lookup, services, key.strip())
+    return Credentials(key=key.strip())
+
+
+class BearerKey(HTTPBearer):
+    """The HTTP bearer scheme of the OpenAPI, whose dependency gives the request's :class:`Credentials`
+    (:func:`credentials_of`): one dependency, no database. A route that takes it instead of the tenant
+    must call :func:`authenticate` before it reads anything."""
+
+    async def __call__(self, request: Request) -> Credentials:  # type: ignore[override]
+        return await credentials_of(request, request.app.state.services)
+
+
+request_credentials = BearerKey(
+    auto_error=False,
+    scheme_name="apiKey",
+    description="An API key of a tenant (`fite keys create --tenant T`), as `Authorization: Bearer <key>`. "
+    "A server in open mode (FITE_AUTH_MODE=open, `fite serve`'s default, for local use only) needs none.",
+)
+CredentialsDep = Annotated[Credentials, Depends(request_credentials)]
+
+
+def authenticate(services: Services, conn: Connection, credentials: Credentials) -> Tenant:
+    """The tenant of checked ``credentials`` (blocking: call it in the threadpool): open mode's tenant, or
+    the key's, from the process's key cache validated on ``conn`` (api/authcache.py), else 401."""
+    if credentials.tenant is not None:
+        return credentials.tenant
+    return services.tenants.authenticate(services.db, conn, credentials.key)
+
+
+def _authenticate_alone(services: Services, credentials: Credentials) -> Tenant:
+    with services.db.engine.connect() as conn:
+        return authenticate(services, conn, credentials)
+
+
+async def tenant_of(services: Services, credentials: Credentials) -> Tenant:
+    """The tenant of ``credentials``: open mode's at once, a key's in one threadpool hop (the cache's check)."""
+    if credentials.tenant is not None:
+        return credentials.tenant
+    return await run_in_threadpool(_authenticate_alone, services, credentials)
+
+
+async def tenant_of_request(request: Request, services: Services) -> Tenant:
+    """The tenant the request acts for; 401 when its key is missing, malformed, unknown or revoked."""
+    return await tenant_of(services, await credentials_of(request, services))
+
+
+async def current_tenant(request: Request, credentials: CredentialsDep) -> Tenant:
+    """The tenant the request acts for (a detached row: read its attributes, filter by its ``id``).
+
+    Keys mode: the tenant of the ``Authorization: Bearer`` key, else 401 with ``WWW-Authenticate``
+    (one hop to the threadpool: the key cache's check, a look-up on a miss). Open mode: the tenant
+    ``local`` for every request (any key sent is ignored).
+    """
+    return await tenant_of(request.app.state.services, credentials)
 
 
 TenantDep = Annotated[Tenant, Depends(current_tenant)]
@@ -80,4 +133,14 @@ def tenant_router(**kwargs: Any) -> APIRouter:
     responses = {**problems(401), **kwargs.pop("responses", {})}
     return APIRouter(
         dependencies=[Depends(current_tenant), *kwargs.pop("dependencies", [])], responses=responses, **kwargs
+    )
+
+
+def credentials_router(**kwargs: Any) -> APIRouter:
+    """An APIRouter whose routes get the request's :class:`Credentials` (``CredentialsDep``, 401 documented)
+    and check them themselves with :func:`authenticate` before reading anything: for a hot route that
+    does its whole work in one threadpool hop (the status poll)."""
+    responses = {**problems(401), **kwargs.pop("responses", {})}
+    return APIRouter(
+        dependencies=[Depends(request_credentials), *kwargs.pop("dependencies", [])], responses=responses, **kwargs
     )

@@ -85,6 +85,7 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         )
     install_host_check(app, settings)  # outside the limits and CORS: a rebinding page's request goes no further
     metrics.install(app)  # outermost: times every answer (401, 413, 429 included), gives each request an id
+    app.include_router(jobs.poll_router)  # first: the route clients poll is matched without trying the others
     for module in (health, bodies, subjects, outfits, scans, jobs, avatars, animations, exports, artefacts):
         app.include_router(module.router)
     app.include_router(metrics_routes.router)  # /metrics: Prometheus, no API key

@@ -10,6 +10,7 @@ from typing import Any
 import redis
 from celery import Celery
 
+from api.authcache import TenantCache
 from api.db.session import Database
 from api.errors import ApiError
 from api.queue import make_celery
@@ -86,6 +87,11 @@ class Services:
             self.settings.webhook_queue_size,
             on_drop=lambda job_id: mark_dropped(self, job_id),
         )
+
+    @cached_property
+    def tenants(self) -> TenantCache:
+        """This process's key cache: the tenants of recently checked API keys (api/authcache.py)."""
+        return TenantCache()
 
     @cached_property
     def streams(self) -> StreamPlaces:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import enum
 import secrets
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, ClassVar
 
 from sqlalchemy import JSON, BigInteger, Boolean, DateTime, Float, ForeignKey, Integer, String, Text, UniqueConstraint
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
@@ -92,6 +92,18 @@ class ApiKey(Base):
     key_sha256: Mapped[str] = mapped_column(String(64))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     revoked_at: Mapped[datetime | None] = mapped_column(nullable=True)
+
+
+class AuthState(Base):
+    """One row (``id`` :attr:`ROW_ID`): ``generation``, which the database's triggers (migration 0003)
+    move whenever an API key is updated or deleted, a tenant deleted or its row changed; the per-process
+    key cache (api/authcache.py) trusts an entry only while it stays put."""
+
+    __tablename__ = "auth_state"
+    ROW_ID: ClassVar[int] = 1
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    generation: Mapped[int] = mapped_column(BigInteger, default=0)
 
 
 class Subject(Base):

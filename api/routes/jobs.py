@@ -10,15 +10,25 @@ from collections.abc import AsyncIterator
 from typing import Any
 
 import anyio
-from fastapi import Request
+from fastapi import Request, Response
 from fastapi.responses import StreamingResponse
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 from starlette.types import Receive, Scope, Send
 
-from api.db.models import Job, JobKind, JobState, Tenant
-from api.deps import ServicesDep, SessionDep, TenantDep, current_tenant, tenant_router
+from api.db.models import AuthState, Job, JobKind, JobState, Tenant
+from api.deps import (
+    Credentials,
+    CredentialsDep,
+    ServicesDep,
+    SessionDep,
+    TenantDep,
+    authenticate,
+    credentials_router,
+    tenant_of_request,
+    tenant_router,
+)
 from api.errors import ApiError, not_found
 from api.jobs import cancel_job, job_out
 from api.pagination import LimitQuery, OffsetQuery, paginate
@@ -28,6 +38,8 @@ from api.services import Services
 from api.streams import StreamPlace, StreamPlaces, StreamsFull
 
 router = tenant_router(prefix="/v1/jobs", tags=["jobs"])
+# the status poll: its one hop checks the key itself (the router checks only the header's form)
+poll_router = credentials_router(prefix="/v1/jobs", tags=["jobs"])
 
 EVENT_POLL_S = 0.5
 EVENT_KEEPALIVE_S = 15.0
@@ -65,15 +77,47 @@ def list_jobs(
     return paginate(session, stmt.order_by(Job.created_at.desc(), Job.id), limit, offset, job_out)
 
 
-def _read_job(services: Services, tenant: Tenant, job_id: str) -> JobOut:
+_JOBS = Job.__table__
+_JOB_OF_TENANT = select(_JOBS).where(_JOBS.c.id == bindparam("job_id"), _JOBS.c.tenant_id == bindparam("tenant_id"))
+# the same row and the auth generation, read in one statement (one snapshot): for a key the cache knows
+_JOB_AND_GENERATION = select(
+    _JOBS,
+    select(AuthState.generation).where(AuthState.id == AuthState.ROW_ID).scalar_subquery().label("auth_generation"),
+).where(_JOBS.c.id == bindparam("job_id"), _JOBS.c.tenant_id == bindparam("tenant_id"))
+
+
+def read_job_fast(services: Services, credentials: Credentials, job_id: str) -> JobOut:
+    """The status poll's work, in one threadpool hop, with SQLAlchemy Core on one connection. A key the
+    process's cache knows: one statement reads the job and the auth generation, and the answer stands
+    when the generation is the cached entry's (nothing changed since the key was checked: api/authcache.py).
+    Otherwise (an unknown key, a moved generation, no such job): the key is checked first (401 before
+    404), then the job is read."""
+    with services.db.engine.connect() as conn:
+        cached = services.tenants.entry(credentials.key) if credentials.tenant is None else None
+        if cached is not None:
+            params = {"job_id": job_id, "tenant_id": cached.tenant.id}
+            row = conn.execute(_JOB_AND_GENERATION, params).first()
+            if row is not None and row.auth_generation == cached.generation:
+                services.tenants.note_hit()
+                return job_out(row)
+        tenant = authenticate(services, conn, credentials)
+        row = conn.execute(_JOB_OF_TENANT, {"job_id": job_id, "tenant_id": tenant.id}).first()
+    if row is None:
+        raise not_found("job", job_id)
+    return job_out(row)
+
+
+def read_job_reference(services: Services, tenant: Tenant, job_id: str) -> JobOut:
+    """The plain version of :func:`read_job_fast` after the tenant is known: the ORM row (a test compares them)."""
     with services.db.session() as session:
         return job_out(require_job(session, tenant, job_id))
 
 
-@router.get("/{job_id}", operation_id="getJob", response_model=JobOut, responses=problems(404))
-async def read_job(job_id: str, services: ServicesDep, tenant: TenantDep) -> JobOut:
-    """The job (the route clients poll: one hop to the threadpool for the key, one for the job)."""
-    return await run_in_threadpool(_read_job, services, tenant, job_id)
+@poll_router.get("/{job_id}", operation_id="getJob", response_model=JobOut, responses=problems(404))
+async def read_job(job_id: str, request: Request, credentials: CredentialsDep) -> Response:
+    """The job. The route clients poll: one hop to the threadpool checks the key and reads the job."""
+    out = await run_in_threadpool(read_job_fast, request.app.state.services, credentials, job_id)
+    return Response(out.model_dump_json(), media_type="application/json")  # JobOut already: no second validation
 
 
 @router.post("/{job_id}/cancel", operation_id="cancelJob", response_model=JobOut, responses=problems(404))
@@ -116,7 +160,7 @@ async def _events(
         if now - checked >= settings.stream_recheck_s:  # the request's own key check, again
             checked = now
             try:
-                await current_tenant(request, services, None)
+                await tenant_of_request(request, services)
             except ApiError as err:
                 yield _closed("unauthorized", err.detail)
                 return
