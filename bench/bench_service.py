@@ -8,7 +8,12 @@ temporary FITE_DATA_DIR, and the machine's Redis (db ``service_stack.REDIS_DB``,
    ("paced"); p50 / p99; the same against ``/healthz`` (the HTTP floor) and with ``--workers 2``;
    the server's and the clients' CPU time per request; and a breakdown of one request's server time
    measured in this process on the same SQLite file (database session, ``job_out``, pydantic, the
-   whole ASGI call, its threadpool hand-offs and what one costs).
+   whole ASGI call, its threadpool hand-offs and what one costs). Each client opens its connection
+   with one uncounted request; the clock and the CPU readings start once all 50 are open (the API
+   runs with a 60 s keep-alive so that none is closed meanwhile on a loaded machine). ``--runs N``
+   repeats every polling figure N times in a row and adds the medians (``"run": "median"``, the
+   values of each run, ``meets_target_every_run``); ``--only poll`` measures the polls alone, of a
+   template job cancelled while queued, on an API without workers (no upload, training or posing).
 2. Upload of a ~200 MiB FITE scan npz (a synth scan resampled to :data:`BIG_SCAN_POINTS` points,
    cached under ``.bench/service/``), streamed by httpx from the file: MB/s over the whole request
    (validation included) and the API process's RSS before and at its peak (VmRSS sampled every
@@ -329,7 +334,13 @@ def _breakdown(stack: Stack, job_id: str) -> dict:
     from api.settings import Settings
 
     services = Services.from_settings(
-        Settings(data_dir=stack.data_dir, database_url=stack.db_url, redis_url=REDIS_URL, auth_mode="keys")
+        Settings(
+            data_dir=stack.data_dir,
+            database_url=stack.db_url,
+            redis_url=REDIS_URL,
+            auth_mode="keys",
+            rate_limit_per_min=0,  # as the served API runs here (Stack's environment): no Redis call per request
+        )
     )
     try:
         app = create_app(services=services)
