@@ -10,6 +10,7 @@ from typing import Any
 import redis
 from celery import Celery
 
+from api.core.authcache import TenantCache
 from api.core.db.session import Database
 from api.core.errors import BrokerUnavailableError
 from api.core.pose_slots import PoseSlots
@@ -88,6 +89,11 @@ class Services:
             self.settings.webhook_queue_size,
             on_drop=lambda job_id: mark_dropped(self, job_id),
         )
+
+    @cached_property
+    def tenants(self) -> TenantCache:
+        """This process's key cache: the tenants of recently checked API keys (api/core/authcache.py)."""
+        return TenantCache()
 
     @cached_property
     def streams(self) -> StreamPlaces:
