@@ -28,6 +28,18 @@ depends_on = None
 
 BUMP = "UPDATE auth_state SET generation = generation + 1 WHERE id = 1"
 PG_FUNCTION = "fite_bump_auth_generation"
+# The tenant's columns a cached tenant carries (all but created_at, which never changes): an update of any
+# of them moves the generation on SQLite (PostgreSQL compares whole rows). A later migration that adds a
+# tenant column must list it in its own trigger (tests/api/test_key_cache.py updates every column).
+TENANT_COLUMNS = (
+    "id",
+    "name",
+    "max_training_jobs",
+    "max_queued_jobs",
+    "max_animate_jobs",
+    "max_storage_mb",
+    "webhook_secret",
+)
 # SQLite: (trigger, table, event, condition), row level; PostgreSQL: (trigger, table, events, level, condition)
 SQLITE_TRIGGERS = (
     ("auth_generation_api_keys_update", "api_keys", "UPDATE", None),
@@ -37,8 +49,7 @@ SQLITE_TRIGGERS = (
         "auth_generation_tenants_update",
         "tenants",
         "UPDATE",
-        "OLD.id IS NOT NEW.id OR OLD.name IS NOT NEW.name OR OLD.max_training_jobs IS NOT NEW.max_training_jobs "
-        "OR OLD.webhook_secret IS NOT NEW.webhook_secret",
+        " OR ".join(f"OLD.{c} IS NOT NEW.{c}" for c in TENANT_COLUMNS),
     ),
 )
 PG_TRIGGERS = (
