@@ -35,6 +35,8 @@ REFERENCE_NORMAL_START_EPOCH = 250
 
 GeomFeatureKind = Literal["per_point", "body_surface"]
 GEOM_FEATURE_KINDS: tuple[str, ...] = get_args(GeomFeatureKind)
+Normalization = Literal["batch", "group", "none"]
+NORMALIZATIONS: tuple[str, ...] = get_args(Normalization)
 
 
 def _non_negative(name: str, value: float) -> None:
@@ -91,17 +93,35 @@ class DecoderConfig:
         trunk_widths: widths of the layers before the skip (the paper: 4 x 256).
         head_widths: hidden widths of each head (residual, normal); each ends with a 3-wide layer.
             The first head layer takes ``[trunk output, decoder input]`` (the skip).
-        softplus_beta: sharpness of the Softplus activations (after BatchNorm).
+        softplus_beta: sharpness of the Softplus activations (after the normalisation).
+        normalization: what follows each hidden Linear layer. ``batch`` (the reference): BatchNorm
+            over all points of the batch (running statistics at animation); ``group``: GroupNorm over
+            ``norm_groups`` groups of each point's own channels (the same in training and at
+            animation, and no point's output depends on the other poses or outfits of its batch);
+            ``none``: no normalisation.
+        norm_groups: groups of ``group`` (every width must be a multiple of it).
     """
 
     trunk_widths: tuple[int, ...] = (256, 256, 256, 256)
     head_widths: tuple[int, ...] = (256, 256)
     softplus_beta: float = 1.0
+    normalization: Normalization = "batch"
+    norm_groups: int = 8
 
     def __post_init__(self) -> None:
         _positive_widths("decoder.trunk_widths", self.trunk_widths)
         _positive_widths("decoder.head_widths", self.head_widths)
         check_positive("decoder.softplus_beta", self.softplus_beta)
+        if self.normalization not in NORMALIZATIONS:
+            raise InvalidInputError(f"decoder.normalization = {self.normalization!r}", " | ".join(NORMALIZATIONS))
+        g = self.norm_groups
+        if isinstance(g, bool) or not isinstance(g, int) or g < 1:
+            raise InvalidInputError(f"decoder.norm_groups = {g!r}", "a positive integer")
+        if self.normalization == "group" and any(w % g for w in (*self.trunk_widths, *self.head_widths)):
+            raise InvalidInputError(
+                f"decoder widths {self.trunk_widths} / {self.head_widths} with norm_groups = {g}",
+                "widths that are multiples of norm_groups",
+            )
 
 
 @dataclass(frozen=True)
@@ -346,6 +366,11 @@ class AvatarTrainConfig:
         seed: seed of the features' init and of every step's sampling.
         checkpoint_every: steps between checkpoints (0: at the end / on cancellation only).
         grad_clip_norm: global gradient-norm clip (None: none).
+        recalibrate_batchnorm: once training is done, replace BatchNorm's running statistics (an
+            exponential average that mostly follows the last batches) by their plain mean over one
+            epoch of training batches (:mod:`fite_core.avatar.batchnorm`), so that animation (eval
+            mode) normalises as training did on average. Off in the presets (the reference keeps the
+            running averages; measured in the issue-17 report).
         device: torch device.
     """
 
@@ -364,6 +389,7 @@ class AvatarTrainConfig:
     seed: int = 0
     checkpoint_every: int = 0
     grad_clip_norm: float | None = None
+    recalibrate_batchnorm: bool = False
     device: str = "cpu"
 
     def __post_init__(self) -> None:
@@ -376,6 +402,8 @@ class AvatarTrainConfig:
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low):
                 what = "an integer >= 0" if name == "steps" else "a positive integer"
                 raise InvalidInputError(f"{name} = {value!r}", what + ("" if name == "batch_size" else " or None"))
+        if not isinstance(self.recalibrate_batchnorm, bool):
+            raise InvalidInputError(f"recalibrate_batchnorm = {self.recalibrate_batchnorm!r}", "true or false")
         if self.outfit_sampling not in OUTFIT_SAMPLINGS:
             raise InvalidInputError(f"outfit_sampling = {self.outfit_sampling!r}", " | ".join(OUTFIT_SAMPLINGS))
         if self.render.resolution != self.net.resolution:

@@ -22,7 +22,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor, nn
 
-from fite_core.avatar.config import CorrectorConfig, DecoderConfig
+from fite_core.avatar.config import CorrectorConfig, DecoderConfig, Normalization
 from fite_core.errors import InvalidInputError, ShapeError
 
 POINT_DIM = 3
@@ -53,17 +53,26 @@ class GeometricFeatures(nn.Module):
         return self.features[outfit]
 
 
-def _mlp_block(in_dim: int, out_dim: int, beta: float, batch_norm: bool) -> nn.Sequential:
-    layers: list[nn.Module] = [nn.Linear(in_dim, out_dim, bias=not batch_norm)]
-    if batch_norm:
-        layers.append(nn.BatchNorm1d(out_dim))
+def _norm_layer(kind: Normalization, width: int, groups: int) -> nn.Module | None:
+    if kind == "batch":
+        return nn.BatchNorm1d(width)
+    if kind == "group":
+        return nn.GroupNorm(groups, width)
+    return None
+
+
+def _mlp_block(in_dim: int, out_dim: int, beta: float, norm: Normalization, groups: int) -> nn.Sequential:
+    layer = _norm_layer(norm, out_dim, groups)
+    layers: list[nn.Module] = [nn.Linear(in_dim, out_dim, bias=layer is None)]
+    if layer is not None:
+        layers.append(layer)
     layers.append(nn.Softplus(beta=beta))
     return nn.Sequential(*layers)
 
 
-def _stack(dims: tuple[int, ...], beta: float, batch_norm: bool) -> nn.Sequential:
+def _stack(dims: tuple[int, ...], beta: float, norm: Normalization = "none", groups: int = 1) -> nn.Sequential:
     """Blocks dims[0] -> dims[1] -> ... -> dims[-1]."""
-    return nn.Sequential(*[_mlp_block(a, b, beta, batch_norm) for a, b in zip(dims[:-1], dims[1:], strict=True)])
+    return nn.Sequential(*[_mlp_block(a, b, beta, norm, groups) for a, b in zip(dims[:-1], dims[1:], strict=True)])
 
 
 def _zero_(layer: nn.Linear) -> None:
@@ -79,7 +88,7 @@ class TemplateCorrector(nn.Module):
         super().__init__()
         self.config = config
         dims = (geom_dim, *config.hidden_widths)
-        self.hidden = _stack(dims, config.softplus_beta, batch_norm=False)
+        self.hidden = _stack(dims, config.softplus_beta)
         self.out = nn.Linear(dims[-1], OUTPUT_DIM)
         if zero_init_output:
             _zero_(self.out)
@@ -89,10 +98,10 @@ class TemplateCorrector(nn.Module):
 
 
 class _Head(nn.Module):
-    def __init__(self, in_dim: int, widths: tuple[int, ...], beta: float) -> None:
+    def __init__(self, in_dim: int, config: DecoderConfig) -> None:
         super().__init__()
-        dims = (in_dim, *widths)
-        self.hidden = _stack(dims, beta, batch_norm=True)
+        dims = (in_dim, *config.head_widths)
+        self.hidden = _stack(dims, config.softplus_beta, config.normalization, config.norm_groups)
         self.out = nn.Linear(dims[-1], OUTPUT_DIM)
 
     def forward(self, x: Float[Tensor, "M C"]) -> Float[Tensor, "M 3"]:
@@ -114,12 +123,11 @@ class ShapeDecoder(nn.Module):
         super().__init__()
         self.config = config
         self.in_dim = pose_dim + geom_dim + POINT_DIM
-        beta = config.softplus_beta
         dims = (self.in_dim, *config.trunk_widths)
-        self.trunk = _stack(dims, beta, batch_norm=True)
+        self.trunk = _stack(dims, config.softplus_beta, config.normalization, config.norm_groups)
         skip_dim = dims[-1] + self.in_dim
-        self.residual_head = _Head(skip_dim, config.head_widths, beta)
-        self.normal_head = _Head(skip_dim, config.head_widths, beta)
+        self.residual_head = _Head(skip_dim, config)
+        self.normal_head = _Head(skip_dim, config)
         if zero_init_residual:
             _zero_(self.residual_head.out)
 

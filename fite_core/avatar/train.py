@@ -45,6 +45,7 @@ from torch import Tensor
 from fite_core.avatar.animate import batch_inputs, outfit_tensors
 from fite_core.avatar.artefact import Avatar, OutfitEntry
 from fite_core.avatar.batches import BatchItem, batch_items
+from fite_core.avatar.batchnorm import recalibrate_batchnorm
 from fite_core.avatar.config import AVATAR_TRAIN_PRESETS, AvatarTrainConfig
 from fite_core.avatar.diagnostics import mode_agreement
 from fite_core.avatar.losses import avatar_loss
@@ -307,6 +308,8 @@ def train_avatar(
             resume_from=resume_from,
             meta={"config": config.to_dict()},
         )
+        if config.recalibrate_batchnorm:
+            recalibrate_batchnorm(task)
         agreement = mode_agreement(task)
     log.info(
         "stage two: BatchNorm train/eval-mode Chamfer on the training batches %.4g / %.4g (x%.3f)",

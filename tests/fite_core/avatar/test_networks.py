@@ -1,9 +1,10 @@
 from collections.abc import Iterator
+from dataclasses import replace
 
 import pytest
 import torch
 
-from fite_core.avatar.config import AvatarNetConfig, UNetConfig, levels_for_resolution
+from fite_core.avatar.config import AvatarNetConfig, DecoderConfig, UNetConfig, levels_for_resolution
 from fite_core.avatar.decoder import GeometricFeatures, ShapeDecoder, TemplateCorrector
 from fite_core.avatar.features import sample_features, sample_features_reference
 from fite_core.avatar.unet import PoseEncoder, UNet
@@ -119,3 +120,58 @@ def test_geometric_features() -> None:
     assert geom.outfits == ["tight", "dress"]
     with pytest.raises(InvalidInputError, match="tight"):
         geom("skirt")
+
+
+def _decoder_inputs(b: int, n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return (
+        torch.randn(b, n, TINY.pose_dim, generator=g),
+        torch.randn(b, n, TINY.geom_dim, generator=g),
+        torch.randn(b, n, 3, generator=g),
+    )
+
+
+def _group_decoder() -> ShapeDecoder:
+    cfg = replace(TINY.decoder, normalization="group", norm_groups=4)
+    torch.manual_seed(0)
+    dec = ShapeDecoder(cfg, TINY.pose_dim, TINY.geom_dim, zero_init_residual=False)
+    assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in dec.modules())
+    assert sum(isinstance(m, torch.nn.GroupNorm) for m in dec.modules()) == len(cfg.trunk_widths) + 2 * len(
+        cfg.head_widths
+    )
+    return dec
+
+
+def test_group_norm_decoder_is_the_same_in_training_and_at_animation() -> None:
+    dec = _group_decoder()
+    x = _decoder_inputs(3, 20)
+    dec.train()
+    train_out = dec(*x)
+    dec.eval()
+    eval_out = dec(*x)
+    assert torch.equal(train_out.residual, eval_out.residual) and torch.equal(train_out.normal, eval_out.normal)
+    assert dec.state_dict().keys() == {k for k in dec.state_dict() if "running_" not in k}
+
+
+def test_group_norm_decoder_decodes_each_point_on_its_own() -> None:
+    """A point's output does not depend on the other poses (outfits) of its batch, unlike BatchNorm's."""
+    x = _decoder_inputs(3, 20)
+    others = _decoder_inputs(3, 20, seed=1)
+    mixed = tuple(torch.cat([a[:1], b[1:]]) for a, b in zip(x, others, strict=True))
+    dec = _group_decoder().train()
+    assert torch.allclose(dec(*x).residual[0], dec(*mixed).residual[0], atol=1e-6)
+    bn = ShapeDecoder(TINY.decoder, TINY.pose_dim, TINY.geom_dim, zero_init_residual=False).train()
+    assert not torch.allclose(bn(*x).residual[0], bn(*mixed).residual[0], atol=1e-6)
+
+
+def test_decoder_normalization_is_checked_and_old_configs_keep_batch_norm() -> None:
+    with pytest.raises(InvalidInputError, match="batch | group | none"):
+        DecoderConfig(normalization="layer")  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError, match="multiples of norm_groups"):
+        DecoderConfig(trunk_widths=(30,), head_widths=(32,), normalization="group", norm_groups=8)
+    old = AvatarNetConfig().to_dict()
+    for key in ("normalization", "norm_groups"):
+        del old["decoder"][key]
+    assert AvatarNetConfig.from_dict(old).decoder.normalization == "batch"  # avatars saved before the field
+    plain = ShapeDecoder(replace(TINY.decoder, normalization="none"), TINY.pose_dim, TINY.geom_dim, True)
+    assert not any(isinstance(m, torch.nn.BatchNorm1d | torch.nn.GroupNorm) for m in plain.modules())

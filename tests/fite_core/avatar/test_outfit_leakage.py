@@ -116,3 +116,52 @@ def test_batchnorm_modes_are_measured_and_left_as_they_were(three_outfits):
     assert task.model.training  # the mode it was in
     after = task.model.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)  # running statistics restored
+
+
+def test_recalibrated_batchnorm_statistics_are_the_mean_over_the_training_batches(three_outfits):
+    """Precise BatchNorm: after recalibration a layer's running mean is the mean of its batch means over
+    the batches given; nothing else of the model changes and the momenta are restored."""
+    from fite_core.avatar.batchnorm import batchnorm_layers, recalibrate_batchnorm
+
+    data = three_outfits
+    cfg = AvatarTrainConfig.preset("tiny", steps=2)
+    skeleton = Skeleton.from_body(data.body, canonical_pose())
+    with single_thread():
+        entries = entries_from_templates(data.scans, data.templates, cfg.net.geom_dim)
+        task = AvatarTrainTask(data.scans, entries, skeleton, cfg)
+        layer = task.model.decoder.trunk[1][1]
+        assert isinstance(layer, torch.nn.BatchNorm1d)
+        seen: list[torch.Tensor] = []
+        hook = layer.register_forward_hook(lambda _m, inp, _out: seen.append(inp[0].mean(0)))
+        with torch.no_grad():
+            for step in range(3):
+                task.forward(task.step_batch(step))
+        hook.remove()
+        weights = {
+            k: v.clone() for k, v in task.model.state_dict().items() if "running_" not in k and "num_batches" not in k
+        }
+        assert recalibrate_batchnorm(task, batches=3) == 3
+    assert torch.allclose(layer.running_mean, torch.stack(seen).mean(0), atol=1e-6)
+    assert all(m.momentum == 0.1 for m in batchnorm_layers(task.model)) and task.model.training
+    assert all(torch.equal(v, task.model.state_dict()[k]) for k, v in weights.items())
+
+
+def test_recalibration_is_a_checked_switch_and_runs_one_epoch_by_default(three_outfits):
+    from dataclasses import replace
+
+    from fite_core.avatar.batchnorm import batchnorm_layers, recalibrate_batchnorm
+    from fite_core.avatar.decoder import ShapeDecoder
+    from fite_core.errors import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match="recalibrate_batchnorm"):
+        AvatarTrainConfig.preset("tiny", recalibrate_batchnorm="yes")
+    assert AvatarTrainConfig.preset("tiny").recalibrate_batchnorm is False
+    cfg = AvatarTrainConfig.preset("tiny", steps=2, recalibrate_batchnorm=True)
+    group = replace(cfg.net.decoder, normalization="group")
+    assert batchnorm_layers(ShapeDecoder(group, cfg.net.pose_dim, cfg.net.geom_dim, True)) == []
+    data = three_outfits
+    skeleton = Skeleton.from_body(data.body, canonical_pose())
+    with single_thread():
+        entries = entries_from_templates(data.scans[:1], data.templates[:1], cfg.net.geom_dim)
+        task = AvatarTrainTask(data.scans[:1], entries, skeleton, cfg)
+        assert recalibrate_batchnorm(task) == 2  # one epoch: 4 training scans, batch 2
