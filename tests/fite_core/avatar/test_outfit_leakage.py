@@ -12,6 +12,15 @@ the updates, the rest is the outfits' difference. pop's outfits share identical 
 maps, so only their learned codes tell them apart, which a tiny budget has not yet done. The pop
 bound below (35%) is the measured figure's, not the 10% goal: it catches the round-robin leak
 (+208%), not the rest.
+
+What the rest is not (pop, tight alone / beside, x1e-5, the same 120 tiny steps; seed 1 of the
+base: 5.45 / 6.59, +21%): the codes' learning rate x10 (5.35 / 6.54, +22%); a decoder twice as wide
+(5.49 / 6.76, +23%); BatchNorm's running statistics recalibrated over an epoch (5.37 / 6.58, +22%,
+train/eval agreement unchanged at 6.5%); GroupNorm in the decoder instead of BatchNorm (5.78 / 6.49,
++12%, but alone 7% worse, and +30% at batch 4: 5.68 / 7.36); no normalisation (5.99 / 11.68);
+codes initialised at std 0.1 (5.45 / 8.57). Batch 4 instead of 2 (twice the scans seen): 5.38 /
+6.08, +13%, the nearest to the goal, as 3x the steps (+16%) was: the rest shrinks with the scans
+tight's codes and the shared decoder get, the budget, not a setting of the loop.
 """
 
 from __future__ import annotations
