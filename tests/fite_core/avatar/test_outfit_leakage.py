@@ -19,8 +19,8 @@ base: 5.45 / 6.59, +21%): the codes' learning rate x10 (5.35 / 6.54, +22%); a de
 train/eval agreement unchanged at 6.5%); GroupNorm in the decoder instead of BatchNorm (5.78 / 6.49,
 +12%, but alone 7% worse, and +30% at batch 4: 5.68 / 7.36); no normalisation (5.99 / 11.68);
 codes initialised at std 0.1 (5.45 / 8.57). Batch 4 instead of 2 (twice the scans seen): 5.38 /
-6.08, +13%, the nearest to the goal, as 3x the steps (+16%) was: the rest shrinks with the scans
-tight's codes and the shared decoder get, the budget, not a setting of the loop.
+6.08, +13% (seed 1: 5.33 / 6.36, +19%), the nearest to the goal, as 3x the steps (+16%) was: the rest
+shrinks with the scans tight's codes and the shared decoder get, the budget, not a setting of the loop.
 """
 
 from __future__ import annotations
