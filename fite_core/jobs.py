@@ -8,13 +8,14 @@ then goes down the layers once and comes back once.
 
 - :func:`template_job`: stage one of an outfit (the implicit template) on the body's skinning field;
 - :func:`avatar_job`: stage two over outfits of a subject, FITE or the ``pop`` baseline;
-- :func:`fit_scan_job`: a new outfit fitted to one scan, networks frozen (paper 4.4).
+- :func:`fit_scan_job`: a new outfit fitted to one scan, networks frozen (paper 4.4);
+- :func:`register_job`: pose, translation and shape of a subject's bare scans (no fits given).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from fite_core.avatar.artefact import Avatar
@@ -26,6 +27,10 @@ from fite_core.data.scan import Scan
 from fite_core.errors import InvalidInputError
 from fite_core.eval.baselines import check_trained_baseline, pop_points_for_preset, train_pop_baseline
 from fite_core.progress import NULL_PROGRESS, Progress
+from fite_core.register.config import RegisterConfig
+from fite_core.register.fit import register_scans
+from fite_core.register.inputs import RegisterScan, load_register_scan
+from fite_core.register.result import RegistrationResult
 from fite_core.skinning.field import SkinningField
 from fite_core.template.artefact import Template
 from fite_core.template.config import StageOneConfig
@@ -152,11 +157,57 @@ def fit_scan_job(
     return fit_scan(avatar, scan, outfit, name, config, progress)
 
 
+def register_config(preset: str = "default", steps: int | None = None, threads: int | None = None) -> RegisterConfig:
+    """The registration's config: the preset with the full stage's steps (a sequence frame gets half)
+    and the torch threads replaced."""
+    _positive("steps", steps)
+    _positive("threads", threads)
+    config = RegisterConfig.preset_config(preset)
+    if steps is not None:
+        config = config.with_optim(pose_steps=steps, sequence_steps=max(1, steps // 2))
+    if threads is not None:
+        config = config.with_optim(num_threads=threads)
+    return config
+
+
+@dataclass(frozen=True, eq=False)
+class RegisterOutcome:
+    """What :func:`register_job` found, with the scans as it read them (in the body's frame)."""
+
+    result: RegistrationResult
+    scans: tuple[RegisterScan, ...]
+
+
+def register_job(
+    scans: Sequence[str | Path | RegisterScan],
+    body: BodyModel,
+    config: RegisterConfig,
+    up: str = "y",
+    units: str = "m",
+    calibration: str | None = None,
+    progress: Progress = NULL_PROGRESS,
+) -> RegisterOutcome:
+    """Register a subject's scans (files of :data:`fite_core.register.inputs.SCAN_SUFFIXES`, read with the
+    scan's ``up`` axis and ``units``, or scans already read), in sequence order; ``calibration`` names
+    the scan fitted first (default: chosen by the fit)."""
+    loaded = []
+    for item in scans:
+        progress.check_cancelled()
+        loaded.append(
+            item if isinstance(item, RegisterScan) else load_register_scan(item, config.prep, up, units, config.optim.seed)
+        )
+    result = register_scans(loaded, body, config, calibration, progress)
+    return RegisterOutcome(result, tuple(loaded))
+
+
 __all__ = [
+    "RegisterOutcome",
     "avatar_config",
     "avatar_job",
     "fit_scan_job",
     "pop_point_counts",
+    "register_config",
+    "register_job",
     "template_config",
     "template_job",
 ]

@@ -7,7 +7,17 @@ from typing import Annotated
 
 import typer
 
-from fite_core.cli import avatar_cmd, body_cmd, data_cmd, eval_cmd, export_cmd, skinning_cmd, synth_cmd, template_cmd
+from fite_core.cli import (
+    avatar_cmd,
+    body_cmd,
+    data_cmd,
+    eval_cmd,
+    export_cmd,
+    register_cmd,
+    skinning_cmd,
+    synth_cmd,
+    template_cmd,
+)
 from fite_core.cli.common import DEBUG_ENVVAR, DEBUG_HELP, FiteGroup
 
 app = typer.Typer(
@@ -45,6 +55,7 @@ app.command("eval")(eval_cmd.evaluate)
 app.command("plot-curves")(eval_cmd.plot_curves)
 app.command("export")(export_cmd.export)
 app.command("preview")(export_cmd.preview)
+app.command("register")(register_cmd.register)
 
 
 def main() -> None:
