@@ -194,7 +194,9 @@ def register_job(
     for item in scans:
         progress.check_cancelled()
         loaded.append(
-            item if isinstance(item, RegisterScan) else load_register_scan(item, config.prep, up, units, config.optim.seed)
+            item
+            if isinstance(item, RegisterScan)
+            else load_register_scan(item, config.prep, up, units, config.optim.seed)
         )
     result = register_scans(loaded, body, config, calibration, progress)
     return RegisterOutcome(result, tuple(loaded))

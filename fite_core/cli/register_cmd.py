@@ -21,10 +21,14 @@ def register(
             show_default=False,
         ),
     ],
-    out: Annotated[Path, typer.Option("--out", help="output folder (fits, scan npz files, body.npz, registration.json)")],
+    out: Annotated[
+        Path, typer.Option("--out", help="output folder (fits, scan npz files, body.npz, registration.json)")
+    ],
     up: Annotated[str, typer.Option("--up", help="the scans' up axis: y (SMPL's) or z")] = "y",
     units: Annotated[str, typer.Option("--units", help="the scans' units: m, cm or mm")] = "m",
-    body: Annotated[str, typer.Option("--body", help="'default' (built-in body) or a .npz/.pkl body model")] = "default",
+    body: Annotated[
+        str, typer.Option("--body", help="'default' (built-in body) or a .npz/.pkl body model")
+    ] = "default",
     preset: Annotated[str, typer.Option("--preset", help="settings: 'default' or 'fast'")] = "default",
     calibration: Annotated[
         str | None,

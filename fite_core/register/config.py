@@ -143,7 +143,15 @@ class RegisterConfig:
                 value = getattr(section, f.name)
                 if isinstance(value, bool) or f.name in ("device", "num_threads", "seed"):
                     continue
-                if f.name in ("pose_l2", "temporal", "betas", "joint_limits", "cloth_offset_m", "scan_to_body", "body_to_scan"):
+                if f.name in (
+                    "pose_l2",
+                    "temporal",
+                    "betas",
+                    "joint_limits",
+                    "cloth_offset_m",
+                    "scan_to_body",
+                    "body_to_scan",
+                ):
                     if not isinstance(value, int | float) or value < 0:
                         raise InvalidInputError(f"loss.{f.name} = {value!r}", "a non-negative number")
                     continue
@@ -175,9 +183,7 @@ class RegisterConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RegisterConfig:
-        return config_from_dict(
-            cls, d, {"prep": ScanPrepConfig, "loss": LossWeights, "optim": OptimConfig}, "register"
-        )
+        return config_from_dict(cls, d, {"prep": ScanPrepConfig, "loss": LossWeights, "optim": OptimConfig}, "register")
 
 
 REGISTER_PRESETS: dict[str, RegisterConfig] = {

@@ -247,7 +247,9 @@ def register_scans(
             objectives.append(Objective(sub, problems[-1], config.loss))
             rigid.append(best_rigid(body, sub, scan, objectives[-1], config, betas, progress))
             seconds[i] += time.perf_counter() - t0
-        first = names.index(calibration) if calibration is not None else int(np.argmin([r[0].terms.total for r in rigid]))
+        first = (
+            names.index(calibration) if calibration is not None else int(np.argmin([r[0].terms.total for r in rigid]))
+        )
         fits: dict[int, StageResult] = {}
         starts_of: dict[int, str] = {}
         for i, neighbour in _order(len(scans), first):

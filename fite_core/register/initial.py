@@ -47,9 +47,7 @@ def scan_arm_angles(body: BodyModel, points: Float[np.ndarray, "N 3"], shape: Sc
     return arm_angles(points, shape, half_width * scale, shoulder_height, DEFAULT_ARM_ANGLE)
 
 
-def start_pose(
-    shape: ScanShape, yaw: float, left_angle: float, right_angle: float
-) -> Float[np.ndarray, " 72"]:
+def start_pose(shape: ScanShape, yaw: float, left_angle: float, right_angle: float) -> Float[np.ndarray, " 72"]:
     """Canonical legs, the arms at their angles from hanging down, the root turned to ``yaw``."""
     pose = canonical_pose().astype(np.float64)
     pose[3 * JOINT_INDEX["left_shoulder"] + 2] = -(0.5 * math.pi - left_angle)

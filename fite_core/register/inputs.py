@@ -26,9 +26,7 @@ from fite_core.register.config import ScanPrepConfig
 from fite_core.register.frame import check_height, floor_mask, rotate_normals, scan_shape, to_body_frame
 
 SCAN_SUFFIXES = (".npz", ".ply", ".obj")
-SCAN_ACCEPTED = (
-    "scans as PLY/OBJ meshes, PLY point sets with normals (x y z nx ny nz, no faces) or FITE scan npz files"
-)
+SCAN_ACCEPTED = "scans as PLY/OBJ meshes, PLY point sets with normals (x y z nx ny nz, no faces) or FITE scan npz files"
 # the units and up axis are the user's to give: the mesh is read as it is, then converted
 _READ_AS_IS = MeshCheckConfig(require_watertight=False, repair=True, check_units=False)
 
@@ -86,7 +84,9 @@ def prepare_scan(
         if dropped:
             pts, nrm = pts[~floor], nrm[~floor]
     if len(pts) < 100:
-        raise InvalidInputError(f"{len(pts)} scan points (after removing a floor)", "a scan of at least 100 points", source)
+        raise InvalidInputError(
+            f"{len(pts)} scan points (after removing a floor)", "a scan of at least 100 points", source
+        )
     if len(pts) > prep.points:
         sub = resample_points(pts, nrm, prep.points, seed=seed)
         pts, nrm = sub.points, sub.normals
@@ -111,7 +111,9 @@ def load_register_scan(
     if suffix == ".npz":
         scan: Scan = load_scan(path, _READ_AS_IS)
         fit = Fit(pose=np.asarray(scan.pose, np.float64), transl=np.asarray(scan.transl, np.float64))
-        return prepare_scan(name, scan.points, scan.normals, prep, up, units, scan.vertices, scan.faces, fit, source, seed)
+        return prepare_scan(
+            name, scan.points, scan.normals, prep, up, units, scan.vertices, scan.faces, fit, source, seed
+        )
     try:
         mesh = load_mesh(path, _READ_AS_IS)
     except InvalidInputError as mesh_error:

@@ -68,7 +68,9 @@ def scan_to_body_loss(
     return geman_mcclure(signed - offset, scale).mean()
 
 
-def body_to_scan_loss(body_points: Float[Tensor, "B 3"], scan_tree: cKDTree, scan_points: Float[Tensor, "M 3"]) -> Float[Tensor, ""]:
+def body_to_scan_loss(
+    body_points: Float[Tensor, "B 3"], scan_tree: cKDTree, scan_points: Float[Tensor, "M 3"]
+) -> Float[Tensor, ""]:
     """Mean squared distance of the body points to their nearest scan points (metres squared)."""
     _, idx = scan_tree.query(body_points.detach().cpu().double().numpy())
     near = scan_points[torch.as_tensor(np.asarray(idx), dtype=torch.long, device=body_points.device)]

@@ -4,9 +4,11 @@ the files the project reads.
 Output folder of :func:`write_registration`::
 
     <scan>.npz          a FITE scan npz (pose, transl, scan_v, scan_f, scan_pc, scan_n, betas when fitted)
-                        in the body's frame (Y up, metres), for scans given as meshes
+                        in the body's frame (Y up, metres), for scans given as meshes; scan_pc / scan_n are
+                        the points the fit read (the floor removed)
     <scan>.fit.json     {"pose": [72], "transl": [3], "betas": [S] when fitted}: the fit JSON of scan uploads
-    body.npz            the body in the fitted shape (as `fite synth` writes beside its scans)
+    body.npz            the body in the fitted shape, without a shape space (as `fite synth` writes beside
+                        its scans): the fits' betas are already applied to it
     registration.json   the betas, the calibration scan, each scan's residuals, and the config
 """
 
@@ -22,7 +24,7 @@ import torch
 from jaxtyping import Float
 from scipy.spatial import cKDTree
 
-from fite_core.atomic import atomic_open
+from fite_core.atomic import atomic_open, save_npz_atomic
 from fite_core.body.model import BodyModel
 from fite_core.config_io import plain_values
 from fite_core.data.fit import Fit
@@ -101,7 +103,9 @@ def posed_vertices(body: BodyModel, fit: Fit, betas: Float[np.ndarray, " S"] | N
     """The whole body posed by ``fit`` in the shape ``betas`` (float64)."""
     b = None if betas is None else torch.as_tensor(betas[None], dtype=torch.float64)
     with torch.no_grad():
-        out = body.pose(torch.as_tensor(fit.pose[None]), torch.as_tensor(fit.transl[None]), betas=b, dtype=torch.float64)
+        out = body.pose(
+            torch.as_tensor(fit.pose[None]), torch.as_tensor(fit.transl[None]), betas=b, dtype=torch.float64
+        )
     return out.vertices[0].numpy()
 
 
@@ -159,7 +163,10 @@ def _write_json(path: Path, obj: Any) -> None:
 
 
 def write_registration(
-    result: RegistrationResult, scans: tuple[RegisterScan, ...] | list[RegisterScan], body: BodyModel, out_dir: str | Path
+    result: RegistrationResult,
+    scans: tuple[RegisterScan, ...] | list[RegisterScan],
+    body: BodyModel,
+    out_dir: str | Path,
 ) -> list[Path]:
     """Write the files of the module docstring under ``out_dir`` (created); the paths written."""
     out = Path(out_dir)
@@ -169,23 +176,20 @@ def write_registration(
         fit_path = out / f"{reg.name}.fit.json"
         _write_json(fit_path, result.fit_dict(i))
         written.append(fit_path)
-        if scan.is_mesh:
-            assert scan.vertices is not None and scan.faces is not None  # is_mesh
+        if scan.vertices is not None and scan.faces is not None:  # a mesh: a FITE scan npz too
             npz = Scan(
                 pose=reg.fit.pose, transl=reg.fit.transl, vertices=scan.vertices, faces=scan.faces,
                 points=scan.points, normals=scan.normals,
             )  # fmt: skip
-            path = save_scan(out / f"{reg.name}.npz", npz) if result.betas is None else _save_with_betas(out, reg, npz, result.betas)
-            written.append(path)
+            if result.betas is None:
+                written.append(save_scan(out / f"{reg.name}.npz", npz))
+            else:
+                written.append(
+                    save_npz_atomic(out / f"{reg.name}.npz", **npz.to_npz_dict(), betas=result.betas.astype(np.float32))
+                )
     shaped = body if result.betas is None else body.shaped(result.betas)
     written.append(shaped.save(out / "body.npz"))
     report = out / "registration.json"
     _write_json(report, result.to_json_dict())
     written.append(report)
     return written
-
-
-def _save_with_betas(out: Path, reg: ScanRegistration, scan: Scan, betas: np.ndarray) -> Path:
-    from fite_core.atomic import save_npz_atomic
-
-    return save_npz_atomic(out / f"{reg.name}.npz", **scan.to_npz_dict(), betas=betas.astype(np.float32))

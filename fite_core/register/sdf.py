@@ -105,7 +105,8 @@ def build_sdf_grid(
     total = counts[0] * counts[1] * counts[2]
     if total > MAX_GRID_NODES:
         raise ResourceLimitError(
-            f"a {counts[0]} x {counts[1]} x {counts[2]} distance grid ({extent.round(2).tolist()} m at {voxel} m cells)",
+            f"a {counts[0]} x {counts[1]} x {counts[2]} distance grid "
+            f"({extent.round(2).tolist()} m at {voxel} m cells)",
             f"at most {MAX_GRID_NODES} nodes: a person-sized scan in metres, or larger cells",
         )
     nodes = grid_nodes(lower, counts, voxel)  # type: ignore[arg-type]

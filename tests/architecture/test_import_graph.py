@@ -21,6 +21,7 @@ FITE_CORE_LAYERS: tuple[tuple[str, ...], ...] = (
     ("data",),
     ("skinning",),
     ("synthetic",),
+    ("register",),
     ("template",),
     ("avatar",),
     ("eval",),
@@ -34,6 +35,7 @@ A module may import its own subpackage and the tiers below its own, never a tier
 member of its own tier. ``train`` is the one training loop (progress, checkpoints, cancellation) that
 both stages run, and knows nothing of bodies; ``data`` reads and checks formats on top of ``body``'s
 conventions; ``synthetic`` (the `fite synth` generator) poses its garments with ``skinning``;
+``register`` fits bodies to bare scans (on ``body`` and ``data``);
 ``template`` (stage one) measures its quality against ``synthetic``'s ground truth; ``avatar`` (stage
 two) starts from templates; ``eval`` and ``export`` use trained avatars; ``cli`` is the top.
 """

@@ -19,6 +19,7 @@ STAGE_ENTRIES = {
     "fite_core.avatar.train": {"train_avatar"},
     "fite_core.eval.baselines": {"train_pop_baseline"},
     "fite_core.avatar.fit_scan": {"fit_scan"},
+    "fite_core.register.fit": {"register_scans"},
 }
 JOB_ENTRIES = {"template_job", "avatar_job", "fit_scan_job"}
 
