@@ -16,7 +16,7 @@ from fite_core.data import load_fit, load_scan, save_mesh_ply
 from fite_core.errors import CancelledError, InvalidInputError
 from fite_core.jobs import register_config
 from fite_core.progress import Progress
-from fite_core.register import load_register_scan, register_scans, write_registration
+from fite_core.register import load_register_scan, prepare_scan, register_scans, write_registration
 from fite_core.register.result import RegistrationResult
 from tests.fite_core.register.register_fixtures import (
     clothed_scan,
@@ -157,3 +157,26 @@ def test_cli_names_the_units_of_a_millimetre_scan(tmp_path):
     res = _cli(str(tmp_path / "mm.ply"), "--out", str(tmp_path / "out"), "--no-progress", "--preset", "fast")
     assert res.exit_code == 2 and "--units m|cm|mm" in res.stderr, res.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_holes_noise_and_a_floor_do_not_break_it():
+    """A point set with four holes of 10 cm radius, 3 mm of noise and a floor plane under it."""
+    body = shaped_standin()
+    clean = clothed_scan(body, known_pose(), TRANSL, None, name="rough")
+    rng = np.random.default_rng(5)
+    centres = clean.points[rng.choice(len(clean.points), size=4, replace=False)]
+    dist = np.linalg.norm(clean.points[:, None, :] - centres[None], axis=2).min(1)
+    seen = dist > 0.1
+    points = clean.points[seen] + rng.normal(0.0, 0.003, size=(int(seen.sum()), 3))
+    bottom = clean.points[:, 1].min() - 0.003
+    floor = np.column_stack([rng.uniform(-1, 1, 1500) + TRANSL[0], np.full(1500, bottom), rng.uniform(-1, 1, 1500)])
+    pts = np.vstack([points, floor])
+    nrm = np.vstack([clean.normals[seen], np.tile([0.0, 1.0, 0.0], (1500, 1))])
+    config = small_config()
+    scan = prepare_scan("rough", pts, nrm, config.prep)
+    assert scan.floor_points >= 1500 and scan.vertices is None and seen.mean() < 0.95
+    result = register_scans([scan], body, config)
+    reg = result.scans[0]
+    true_joints = _joints(known_pose(), TRANSL, None)
+    mpjpe = np.linalg.norm(_joints(reg.fit.pose, reg.fit.transl, result.betas) - true_joints, axis=1)
+    assert mpjpe.mean() < 0.06, mpjpe.round(3)
