@@ -5,14 +5,15 @@ Dimension legend: S shape coefficients.
 Per scan, two stages of Adam on the objective of :mod:`fite_core.register.objective`:
 
 1. rigid: the root orientation and translation from each starting facing of
-   :mod:`fite_core.register.initial`, the other joints held; the best start goes on;
+   :mod:`fite_core.register.initial`, the other joints held; the ``full_candidates`` best go on;
 2. full: every joint, the translation and (for the calibration scan) the betas, learning rates
-   decaying on a cosine to ``final_lr_fraction``.
+   decaying on a cosine to ``final_lr_fraction``; the fit with the lowest objective is kept.
 
 A sequence (:func:`register_scans`): every scan's rigid stage first; the calibration scan (the one
 named, else the one the canonical start fits best: a canonical, A or T pose) is fitted first,
-betas free; then the scans after it in order and those before it in reverse, each started from
-its neighbour's fit (moved onto the scan) unless its own rigid start fits better, betas held.
+betas free; then the scans after it in order and those before it in reverse, betas held, each
+also started from its neighbour's fit (moved onto the scan; ``sequence_steps`` steps, with the
+temporal term), the better of its fits kept.
 """
 
 from __future__ import annotations
