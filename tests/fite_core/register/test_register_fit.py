@@ -159,6 +159,7 @@ def test_cli_names_the_units_of_a_millimetre_scan(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_holes_noise_and_a_floor_do_not_break_it():
     """A point set with four holes of 10 cm radius, 3 mm of noise and a floor plane under it."""
     body = shaped_standin()
