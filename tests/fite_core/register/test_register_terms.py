@@ -204,3 +204,20 @@ def test_posed_subset_matches_the_body_model_with_shape():
     assert torch.allclose(fast.points, ref_points, atol=1e-9)
     assert torch.allclose(fast.joints, ref_joints, atol=1e-9)
     assert torch.allclose(fast.normals.norm(dim=-1), torch.ones(1, 500, dtype=torch.float64))
+
+
+# ---------------------------------------------------------------------------- config
+def test_config_presets_round_trip_and_refuse_bad_values():
+    from fite_core.register.config import REGISTER_PRESETS, RegisterConfig
+
+    for name, config in REGISTER_PRESETS.items():
+        assert config.preset == name
+        assert RegisterConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(InvalidInputError, match="unknown register config keys"):
+        RegisterConfig.from_dict({"nope": 1})
+    with pytest.raises(InvalidInputError, match="pose_steps"):
+        RegisterConfig.preset_config("fast").with_optim(pose_steps=0)
+    with pytest.raises(InvalidInputError, match="yaw_candidates"):
+        RegisterConfig.preset_config("fast").with_optim(yaw_candidates=3)
+    with pytest.raises(InvalidInputError, match="non-negative"):
+        RegisterConfig.from_dict({"loss": {"temporal": -1.0}})
