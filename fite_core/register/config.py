@@ -47,6 +47,8 @@ class LossWeights:
 
     Attributes:
         outside: body points outside the scan surface (one-sided, squared metres).
+        outside_start: the outside weight's factor at the start of a full stage; it grows geometrically
+            to 1 over ``anneal_fraction`` of the steps.
         scan_to_body: scan points pulled onto the body where the clothing is tight (robust).
         robust_scale_m: scale of the robust scan-to-body term at the end of a fit: residuals much
             larger than this (loose clothing) pull little.
@@ -66,6 +68,7 @@ class LossWeights:
     """
 
     outside: float = 2.0e4
+    outside_start: float = 0.05
     scan_to_body: float = 1.0
     robust_scale_m: float = 0.015
     robust_scale_start_m: float = 0.08

@@ -85,6 +85,17 @@ def robust_scale(step: int, total: int, weights: LossWeights, rigid: bool) -> fl
     return start * (end / start) ** t
 
 
+def outside_scale(step: int, total: int, weights: LossWeights, rigid: bool) -> float:
+    """The factor on the outside term at ``step``: 1 in the rigid stage; in the full stage growing
+    geometrically from ``outside_start`` to 1 over ``anneal_fraction`` of the steps, so that the
+    scan-to-body terms first bring the limbs into the scan's limbs and the one-sided term then keeps
+    the body inside (a full weight from the start pushes a limb into whatever lies nearest)."""
+    if rigid:
+        return 1.0
+    t = min(step / max(weights.anneal_fraction * total, 1.0), 1.0)
+    return weights.outside_start * (1.0 / weights.outside_start) ** t
+
+
 def body_to_scan_weight(step: int, total: int, weights: LossWeights, rigid: bool) -> float:
     """The body-to-scan weight at ``step``: full in the rigid stage; in the full stage fading linearly
     to zero over ``anneal_fraction`` of the steps."""
@@ -134,7 +145,8 @@ def run_stage(
         opt.zero_grad(set_to_none=True)
         sigma = robust_scale(step, steps, objective.weights, rigid)
         pull = body_to_scan_weight(step, steps, objective.weights, rigid)
-        total, terms = objective(torch.cat([root, joints], 1), transl_t, betas_t, prev_t, sigma, pull)
+        inside = outside_scale(step, steps, objective.weights, rigid)
+        total, terms = objective(torch.cat([root, joints], 1), transl_t, betas_t, prev_t, sigma, pull, inside)
         total.backward()
         opt.step()
         progress.update(stage, step + 1, steps, loss=terms.total)

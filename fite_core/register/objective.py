@@ -88,9 +88,11 @@ class Objective:
         previous: Float[Tensor, "1 72"] | None = None,
         scale: float | None = None,
         body_to_scan: float = 0.0,
+        outside_scale: float = 1.0,
     ) -> tuple[Tensor, Terms]:
         """The objective and its terms; ``scale``: the robust scale (default: the final one);
-        ``body_to_scan``: the weight of the body-to-scan term (0: left out)."""
+        ``body_to_scan``: the weight of the body-to-scan term (0: left out); ``outside_scale``: a factor on
+        the outside term's weight."""
         w = self.weights
         scale = w.robust_scale_m if scale is None else scale
         posed = pose_subset(self.sub, pose, transl, betas)
@@ -104,7 +106,7 @@ class Objective:
             prior = prior + w.temporal * losses.temporal_loss(pose, previous)
         if betas is not None:
             prior = prior + w.betas * losses.betas_loss(betas)
-        total = w.outside * outside + w.scan_to_body * s2b + prior
+        total = outside_scale * w.outside * outside + w.scan_to_body * s2b + prior
         if body_to_scan > 0:
             total = total + body_to_scan * losses.body_to_scan_loss(pts, self.problem.tree, self.problem.points)
         with torch.no_grad():
