@@ -41,8 +41,9 @@ def register(
 ) -> None:
     """Register bare scans: the body inside the clothing, one shape for the subject, a fit per scan.
 
-    Writes OUT/<scan>.fit.json (pose, transl, betas), OUT/<scan>.npz (FITE scan, for meshes),
-    OUT/body.npz (the body in the fitted shape) and OUT/registration.json (residuals per scan).
+    Writes OUT/<scan>.fit.json (pose, transl, betas), OUT/train/<scan>.npz (FITE scan, for meshes),
+    OUT/body.npz (the body in the fitted shape) and OUT/registration.json (residuals per scan):
+    `fite template OUT` trains on it as on a `fite synth` outfit folder.
     """
     from fite_core.body import load_body
     from fite_core.jobs import register_config, register_job

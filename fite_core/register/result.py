@@ -3,13 +3,16 @@ the files the project reads.
 
 Output folder of :func:`write_registration`::
 
-    <scan>.npz          a FITE scan npz (pose, transl, scan_v, scan_f, scan_pc, scan_n, betas when fitted)
+    train/<scan>.npz    a FITE scan npz (pose, transl, scan_v, scan_f, scan_pc, scan_n, betas when fitted)
                         in the body's frame (Y up, metres), for scans given as meshes; scan_pc / scan_n are
                         the points the fit read (the floor removed)
     <scan>.fit.json     {"pose": [72], "transl": [3], "betas": [S] when fitted}: the fit JSON of scan uploads
     body.npz            the body in the fitted shape, without a shape space (as `fite synth` writes beside
                         its scans): the fits' betas are already applied to it
     registration.json   the betas, the calibration scan, each scan's residuals, and the config
+
+The layout of a `fite synth` outfit folder: ``fite template OUT`` trains on ``OUT/train/*.npz`` with
+``OUT/body.npz``.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from fite_core.register.objective import ScanProblem, Terms
 from fite_core.register.sdf import sample_sdf
 
 REGISTRATION_FORMAT = "fite-registration/1"
+SCAN_SUBDIR = "train"  # as in a `fite synth` outfit folder
 OUTSIDE_TOLERANCE_M = 0.005  # body vertices farther than this outside the scan count as outside
 TIGHT_DISTANCE_M = 0.02  # scan points this close to the body count as tight clothing or skin
 MM = 1000.0
@@ -170,7 +174,7 @@ def write_registration(
 ) -> list[Path]:
     """Write the files of the module docstring under ``out_dir`` (created); the paths written."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    (out / SCAN_SUBDIR).mkdir(parents=True, exist_ok=True)
     written = []
     for i, (reg, scan) in enumerate(zip(result.scans, scans, strict=True)):
         fit_path = out / f"{reg.name}.fit.json"
@@ -182,10 +186,14 @@ def write_registration(
                 points=scan.points, normals=scan.normals,
             )  # fmt: skip
             if result.betas is None:
-                written.append(save_scan(out / f"{reg.name}.npz", npz))
+                written.append(save_scan(out / SCAN_SUBDIR / f"{reg.name}.npz", npz))
             else:
                 written.append(
-                    save_npz_atomic(out / f"{reg.name}.npz", **npz.to_npz_dict(), betas=result.betas.astype(np.float32))
+                    save_npz_atomic(
+                        out / SCAN_SUBDIR / f"{reg.name}.npz",
+                        **npz.to_npz_dict(),
+                        betas=result.betas.astype(np.float32),
+                    )
                 )
     shaped = body if result.betas is None else body.shaped(result.betas)
     written.append(shaped.save(out / "body.npz"))

@@ -66,11 +66,12 @@ def test_a_known_pose_and_shape_are_recovered():
 def test_the_outputs_are_files_the_project_reads(tmp_path):
     result, scan = _registered()
     written = write_registration(result, [scan], shaped_standin(), tmp_path)
-    assert {p.name for p in written} == {"posed.fit.json", "posed.npz", "body.npz", "registration.json"}
+    names = {str(p.relative_to(tmp_path)) for p in written}
+    assert names == {"posed.fit.json", "train/posed.npz", "body.npz", "registration.json"}
     fit = load_fit(tmp_path / "posed.fit.json")
     assert np.allclose(fit.pose, result.scans[0].fit.pose)
     assert json.loads((tmp_path / "posed.fit.json").read_text())["betas"] == pytest.approx(list(result.betas))
-    npz = load_scan(tmp_path / "posed.npz")
+    npz = load_scan(tmp_path / "train" / "posed.npz")
     assert np.allclose(npz.pose, fit.pose, atol=1e-6)
     report = json.loads((tmp_path / "registration.json").read_text())
     assert report["calibration"] == "posed" and report["scans"][0]["name"] == "posed"
