@@ -12,7 +12,8 @@ then goes down the layers once and comes back once.
 - :func:`skinning_job`: the diffused skinning field of a body in its canonical pose (Eq. 4-6);
 - :func:`animation_job`: an outfit of an avatar in a pose sequence, one PLY per frame;
 - :func:`export_job`: the same as an animated mesh file (glb, PLY mesh zip, Poisson PLY zip);
-- :func:`preview_job`: a picture of an outfit, canonical or in a frame of a pose sequence.
+- :func:`preview_job`: a picture of an outfit, canonical or in a frame of a pose sequence;
+- :func:`register_job`: pose, translation and shape of a subject's bare scans (no fits given).
 """
 
 from __future__ import annotations
@@ -39,6 +40,10 @@ from fite_core.export.formats import METHODS, ExportResult, export_format, expor
 from fite_core.export.mesh import animate_mesh, canonical_mesh
 from fite_core.export.preview import PreviewConfig, render_mesh
 from fite_core.progress import NULL_PROGRESS, Progress
+from fite_core.register.config import RegisterConfig
+from fite_core.register.fit import register_scans
+from fite_core.register.inputs import RegisterScan, load_register_scan
+from fite_core.register.result import RegistrationResult
 from fite_core.skinning.config import SKINNING_PRESETS, SkinningConfig
 from fite_core.skinning.field import SkinningField
 from fite_core.skinning.metrics import SkinningFigures, evaluate_field
@@ -322,11 +327,57 @@ def preview_job(
     return PreviewResult(image, name, None if motion is None else frame, mesh.num_vertices)
 
 
+def register_config(preset: str = "default", steps: int | None = None, threads: int | None = None) -> RegisterConfig:
+    """The registration's config: the preset with the full stage's steps (a sequence frame gets half)
+    and the torch threads replaced."""
+    _positive("steps", steps)
+    _positive("threads", threads)
+    config = RegisterConfig.preset_config(preset)
+    if steps is not None:
+        config = config.with_optim(pose_steps=steps, sequence_steps=max(1, steps // 2))
+    if threads is not None:
+        config = config.with_optim(num_threads=threads)
+    return config
+
+
+@dataclass(frozen=True, eq=False)
+class RegisterOutcome:
+    """What :func:`register_job` found, with the scans as it read them (in the body's frame)."""
+
+    result: RegistrationResult
+    scans: tuple[RegisterScan, ...]
+
+
+def register_job(
+    scans: Sequence[str | Path | RegisterScan],
+    body: BodyModel,
+    config: RegisterConfig,
+    up: str = "y",
+    units: str = "m",
+    calibration: str | None = None,
+    progress: Progress = NULL_PROGRESS,
+) -> RegisterOutcome:
+    """Register a subject's scans (files of :data:`fite_core.register.inputs.SCAN_SUFFIXES`, read with the
+    scan's ``up`` axis and ``units``, or scans already read), in sequence order; ``calibration`` names
+    the scan fitted first (default: chosen by the fit)."""
+    loaded = []
+    for item in scans:
+        progress.check_cancelled()
+        loaded.append(
+            item
+            if isinstance(item, RegisterScan)
+            else load_register_scan(item, config.prep, up, units, config.optim.seed)
+        )
+    result = register_scans(loaded, body, config, calibration, progress)
+    return RegisterOutcome(result, tuple(loaded))
+
+
 __all__ = [
     "AnimationConfig",
     "AnimationJobResult",
     "ExportConfig",
     "PreviewResult",
+    "RegisterOutcome",
     "SkinningJobResult",
     "animation_job",
     "avatar_config",
@@ -335,6 +386,8 @@ __all__ = [
     "fit_scan_job",
     "pop_point_counts",
     "preview_job",
+    "register_config",
+    "register_job",
     "skinning_config",
     "skinning_job",
     "template_config",

@@ -23,6 +23,7 @@ STAGE_ENTRIES = {
     "fite_core.eval.baselines": {"train_pop_baseline", "animate_lbs"},
     "fite_core.eval": {"train_pop_baseline", "animate_lbs"},
     "fite_core.avatar.fit_scan": {"fit_scan"},
+    "fite_core.register.fit": {"register_scans"},
     "fite_core.avatar": {"fit_scan", "animate", "write_animation"},
     "fite_core.skinning": {"compute_diffused_skinning"},
     "fite_core.skinning.solver": {"compute_diffused_skinning"},
