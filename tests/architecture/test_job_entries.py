@@ -43,6 +43,9 @@ JOB_CALLERS = {
     "export_job": ("fite_core/cli/export_cmd.py:export", "worker/tasks/export.py:run_export"),
     "preview_job": ("fite_core/cli/export_cmd.py:preview", "worker/tasks/export.py:avatar_preview"),
 }
+# entries the service does not run yet (no worker task): their CLI command alone. Registration gets its
+# worker task with the service's registration job (issue 20 item 4); it then moves to JOB_CALLERS.
+CLI_ONLY_CALLERS = {"register_job": ("fite_core/cli/register_cmd.py:register",)}
 
 
 def _callers() -> list[Path]:
@@ -110,13 +113,13 @@ def test_cli_and_worker_call_the_job_entries_not_the_stages():
 def test_each_job_entry_is_called_by_its_cli_command_and_its_worker_function():
     missing = [
         f"{spec} does not call fite_core.jobs.{entry}"
-        for entry, specs in JOB_CALLERS.items()
+        for entry, specs in (JOB_CALLERS | CLI_ONLY_CALLERS).items()
         for spec in specs
         if calls_to(function(spec), entry) == 0
     ]
     assert not missing, "\n".join(missing)
     public = {n for n in jobs.__all__ if n.endswith("_job")}
-    assert public == set(JOB_CALLERS), "every entry of fite_core.jobs needs its two callers in JOB_CALLERS"
+    assert public == set(JOB_CALLERS) | set(CLI_ONLY_CALLERS), "every entry of fite_core.jobs needs its callers here"
 
 
 def test_the_checks_see_a_bypass():
