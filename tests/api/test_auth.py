@@ -19,7 +19,7 @@ from api.core.auth import create_key, create_tenant, revoke_key
 from api.core.db.models import ApiKey, Subject, Tenant
 from api.core.services import Services
 from api.http.app import create_app
-from tests.api.test_routes_support import assert_problem
+from tests.api.routes_support import assert_problem
 
 BOTH_DATABASES = pytest.mark.parametrize("db_url", ["sqlite", "postgresql"], indirect=True)
 # the routes that answer without a key: probes, Prometheus, the viewer's static page and the docs

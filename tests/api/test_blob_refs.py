@@ -21,7 +21,7 @@ from api.core.db.migrate import downgrade, upgrade
 from api.core.db.models import Blob, Scan
 from api.core.services import Services
 from api.http.app import create_app
-from tests.api.test_routes_support import (  # noqa: F401
+from tests.api.routes_support import (  # noqa: F401
     add_scan_rows,
     outfit_fixture,
     subject_fixture,

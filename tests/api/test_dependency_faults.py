@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 import api.http.scan_intake
 from api.core.db.session import Database
 from api.core.services import Services
-from tests.api.test_routes_support import (  # noqa: F401
+from tests.api.routes_support import (  # noqa: F401
     assert_nothing_kept,
     assert_problem,
     base_scan_fixture,

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from api.core.settings import Settings
 from api.http.app import create_app
 from api.http.hosts import host_name, is_trusted, trusted_hosts
-from tests.api.test_routes_support import assert_problem
+from tests.api.routes_support import assert_problem
 
 
 def test_host_names_and_patterns() -> None:

@@ -25,8 +25,8 @@ from api.core.services import Services
 from api.http.app import create_app
 from api.http.deps import Credentials
 from api.http.routes.jobs import read_job_fast, read_job_reference
+from tests.api.routes_support import assert_problem
 from tests.api.test_auth import assert_401, bearer
-from tests.api.test_routes_support import assert_problem
 
 BOTH_DATABASES = pytest.mark.parametrize("db_url", ["sqlite", "postgresql"], indirect=True)
 

@@ -24,7 +24,7 @@ from api.core.queue import ANIMATE_QUEUE, TRAIN_QUEUE
 from api.core.services import Services
 from api.http import metrics
 from api.serve import api_args, wait_until_ok
-from tests.api.test_routes_support import (  # noqa: F401
+from tests.api.routes_support import (  # noqa: F401
     client_for,
     outfit_fixture,
     subject_fixture,

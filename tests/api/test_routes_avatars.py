@@ -20,7 +20,7 @@ from api.core.db.models import Animation, Artefact, Avatar, Blob
 from api.core.pose_slots import INFLIGHT_KEY
 from api.core.queue import ANIMATE_QUEUE, POSE_QUEUE, POSE_TASK
 from api.core.services import Services
-from tests.api.test_routes_support import (  # noqa: F401
+from tests.api.routes_support import (  # noqa: F401
     add_animation,
     add_avatar,
     assert_nothing_kept,

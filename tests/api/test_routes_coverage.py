@@ -9,7 +9,7 @@ import pytest
 from fastapi.routing import iter_route_contexts
 from fastapi.testclient import TestClient
 
-from tests.api.test_routes_support import (  # noqa: F401
+from tests.api.routes_support import (  # noqa: F401
     add_avatar,
     assert_field_named,
     assert_problem,

@@ -19,7 +19,7 @@ from PIL import Image
 from api.core.db.models import Artefact, Avatar, Job
 from api.core.services import Services
 from fite_core.export.preview import background_mask
-from tests.api.test_routes_support import (  # noqa: F401
+from tests.api.routes_support import (  # noqa: F401
     add_animation,
     add_avatar,
     assert_problem,

@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 from api.core.db.session import Database
 from api.core.services import Services
 from api.core.storage import open_store
-from tests.api.test_routes_support import (
+from tests.api.routes_support import (
     add_avatar,
     add_scan_rows,
     add_template,

@@ -18,7 +18,7 @@ from api.core.db.models import Avatar, Job, JobState
 from api.core.services import Services
 from api.core.webhooks import SIGNATURE_HEADER, verify
 from api.http.routes import jobs as jobs_routes
-from tests.api.test_routes_support import (  # noqa: F401
+from tests.api.routes_support import (  # noqa: F401
     add_avatar,
     add_scan_rows,
     add_template,

@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 
 from api.core.db.models import Scan
 from api.core.services import Services
-from tests.api.test_routes_support import (  # noqa: F401
+from tests.api.routes_support import (  # noqa: F401
     assert_nothing_kept,
     assert_problem,
     base_scan_fixture,

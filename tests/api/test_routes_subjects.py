@@ -12,7 +12,7 @@ from api.core.blobs import hold_blobs
 from api.core.db.models import Animation, Artefact, Avatar, Outfit, Scan, Subject
 from api.core.services import Services
 from api.http.app import create_app
-from tests.api.test_routes_support import (  # noqa: F401
+from tests.api.routes_support import (  # noqa: F401
     add_animation,
     add_avatar,
     add_scan_rows,

@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 
 from api.core.services import Services
 from fite_core.synthetic import generate
-from tests.api.test_routes_support import assert_nothing_kept, assert_problem, snapshot
+from tests.api.routes_support import assert_nothing_kept, assert_problem, snapshot
 
 BETAS = [2.0, 0.0, 0.0, 1.5]
 

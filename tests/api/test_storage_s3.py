@@ -19,7 +19,7 @@ from api.core.settings import Settings
 from api.core.storage import ArtefactStore, LocalStore, S3Store, file_sha256, open_store
 from api.http.errors import as_api_error
 from testkit.ports import free_port
-from tests.api.test_routes_support import add_template, assert_problem, client_for
+from tests.api.routes_support import add_template, assert_problem, client_for
 from tests.s3_fixtures import S3Server, s3_bucket, s3_server  # noqa: F401
 
 MB = 1 << 20

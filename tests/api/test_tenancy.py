@@ -32,8 +32,7 @@ from api.core.db.models import Artefact, Job, Scan, Tenant
 from api.core.services import Services
 from api.core.webhooks import SIGNATURE_HEADER, verify
 from api.http.app import create_app
-from tests.api.test_auth import app_routes
-from tests.api.test_routes_support import (  # noqa: F401
+from tests.api.routes_support import (  # noqa: F401
     add_animation,
     add_avatar,
     add_scan_rows,
@@ -42,6 +41,7 @@ from tests.api.test_routes_support import (  # noqa: F401
     stored_files,
     train_paths_fixture,
 )
+from tests.api.test_auth import app_routes
 
 BOTH_DATABASES = pytest.mark.parametrize("db_url", ["sqlite", "postgresql"], indirect=True)
 # list routes (GET without an id in the path) and the query parameters that name another resource

@@ -15,7 +15,7 @@ from api.core.db.migrate import downgrade, upgrade
 from api.core.db.models import Tenant as TenantRow
 from api.core.settings import MB
 from api.http.caps import OWN_CAP, storage_used
-from tests.api.test_routes_support import assert_problem, poses_json, train_paths_fixture  # noqa: F401
+from tests.api.routes_support import assert_problem, poses_json, train_paths_fixture  # noqa: F401
 from tests.api.test_tenant_caps import QUEUED_CAP, two  # noqa: F401
 
 

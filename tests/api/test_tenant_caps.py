@@ -24,7 +24,7 @@ from api.core.db.models import Artefact, Job, JobState, Scan
 from api.core.services import Services
 from api.core.settings import MB
 from api.http.app import create_app
-from tests.api.test_routes_support import (  # noqa: F401
+from tests.api.routes_support import (  # noqa: F401
     add_animation,
     add_avatar,
     add_scan_rows,

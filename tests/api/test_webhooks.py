@@ -20,13 +20,13 @@ from fastapi.testclient import TestClient
 from api.core.egress import EgressPolicy, EgressRefused, check_url, numeric_ipv4
 from api.core.services import Services
 from api.core.webhooks import DELIVERED, FAILED, WebhookSender, deliver, notify_job
-from tests.api.test_routes_jobs import template_job
-from tests.api.test_routes_support import (  # noqa: F401
+from tests.api.routes_support import (  # noqa: F401
     add_scan_rows,
     assert_problem,
     outfit_fixture,
     subject_fixture,
 )
+from tests.api.test_routes_jobs import template_job
 
 PUBLIC = "93.184.216.34"  # never connected to: only handed to the validator
 

@@ -18,7 +18,7 @@ from api.core.db.models import Artefact
 from api.core.services import Services
 from api.core.settings import Settings
 from fite_core.export.preview import background_mask
-from tests.api.test_routes_support import add_avatar
+from tests.api.routes_support import add_avatar
 from tests.fite_core.avatar.avatar_stage2_fixtures import stage2_data, trained  # noqa: F401 (fixtures)
 
 pytestmark = pytest.mark.slow

@@ -21,7 +21,7 @@ from fite_core.avatar.train import train_avatar
 from fite_core.body.loaders import load_body
 from fite_core.template.inputs import load_outfit_scans
 from testkit.stage2 import TINY_TRAIN, standin_template, with_steps
-from tests.api.test_routes_support import assert_problem, client_for
+from tests.api.routes_support import assert_problem, client_for
 from tests.e2e.stack import ServiceStack
 from tests.service_fixtures import synth_root  # noqa: F401
 

@@ -2,7 +2,7 @@
 second validation. Scans uploaded before uploads kept their validation (migration 0003) are validated
 once and recorded; a stored file that changed fails the job and says why."""
 
-# ruff: noqa: F811 (pytest fixtures imported from test_routes_support)
+# ruff: noqa: F811 (pytest fixtures imported from routes_support)
 from __future__ import annotations
 
 from collections.abc import Iterator
@@ -17,7 +17,7 @@ import fite_core.template.inputs as template_inputs
 from api.core.db.models import Job, Outfit, Scan, Subject
 from api.core.services import Services
 from fite_core.template.inputs import MIN_SCANS, OutfitScans, load_outfit_scans
-from tests.api.test_routes_support import (  # noqa: F401 (fixtures)
+from tests.api.routes_support import (  # noqa: F401 (fixtures)
     client_for,
     outfit_fixture,
     subject_fixture,

@@ -18,7 +18,7 @@ from api.core.auth import create_key, create_tenant
 from api.core.db.models import Job, Tenant, utcnow
 from api.core.queue import TRAIN_QUEUE
 from api.http.app import create_app
-from tests.api.test_routes_support import add_scan_rows
+from tests.api.routes_support import add_scan_rows
 from worker import runner
 from worker.runner import WAIT_RETRY_S, claim, run_job
 
