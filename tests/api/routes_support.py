@@ -51,8 +51,12 @@ def assert_problem(response: Any, status: int, *needles: str, accepted: bool = T
 
 
 def assert_field_named(response: Any, field: str) -> dict[str, Any]:
-    """A 422 schema refusal that names ``field`` (in ``detail`` and in ``errors``)."""
+    """A 422 refusal that names ``field`` in ``detail`` and as a field: in ``errors`` (a schema refusal)
+    or as the problem's ``field`` (a check of the service's own, e.g. the webhook URL's egress rules)."""
     body = assert_problem(response, 422, field)
+    if "errors" not in body:
+        assert body.get("field") == field, body
+        return body
     assert any(e["field"].split(".")[-len(field.split(".")) :] == field.split(".") for e in body["errors"]), body
     return body
 

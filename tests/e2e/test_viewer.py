@@ -32,7 +32,7 @@ from tests.e2e.conftest import upload_outfit
 from tests.service_fixtures import make_services  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[2]
-VIEWER = ROOT / "api" / "viewer"
+VIEWER = ROOT / "api" / "http" / "viewer"
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"]
 BACKGROUND = (0x1D, 0x21, 0x27)  # scene.js BACKGROUND

@@ -17,7 +17,7 @@ import trimesh
 from fite_core.export import MeshAnimation, write_glb
 
 ROOT = Path(__file__).resolve().parents[3]
-THREE = ROOT / "api" / "viewer" / "node_modules" / "three"
+THREE = ROOT / "api" / "http" / "viewer" / "node_modules" / "three"
 SCRIPT = Path(__file__).with_name("threejs_load.mjs")
 FPS = 30.0
 
