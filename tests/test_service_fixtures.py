@@ -53,7 +53,8 @@ def test_a_test_database_starts_migrated_and_empty_but_for_the_local_tenant(db_u
 def test_the_shared_schema_is_emptied_back_to_its_migrated_rows():
     shared = SharedSchema.create()
     try:
-        assert set(shared.seed) == {"tenants", "auth_state"} and _rows(shared.url) == (1, 0)  # the local tenant, the generation
+        # the migrated rows: the local tenant and the auth generation's one row
+        assert set(shared.seed) == {"tenants", "auth_state"} and _rows(shared.url) == (1, 0)
         _add_rows(shared.url)
         assert shared.reset() and _rows(shared.url) == (1, 0)
     finally:
