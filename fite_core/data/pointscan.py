@@ -215,8 +215,7 @@ def find_floor(
         normal = -normal
     if normal[1] < min_up:
         normal = best[1]
-    plane = FloorPlane(normal=normal, offset=float(normal @ centre), inliers=len(inl))
-    return plane
+    return FloorPlane(normal=normal, offset=float(normal @ centre), inliers=len(inl))
 
 
 def _face_pieces(faces: Int[np.ndarray, "F 3"], num_vertices: int) -> Int[np.ndarray, " F"]:

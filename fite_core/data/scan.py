@@ -21,7 +21,7 @@ from fite_core.atomic import save_npz_atomic
 from fite_core.data.fit import BETAS_KEY, SCAN_ARRAY_KEYS, Fit, check_betas, load_fit
 from fite_core.data.mesh_io import load_mesh
 from fite_core.data.npz import DecompressionBudget, read_npz
-from fite_core.data.pointscan import ReconstructConfig, reconstruct_point_scan
+from fite_core.data.pointscan import ReconstructConfig, ReconstructedScan, reconstruct_point_scan
 from fite_core.data.sampling import NormalMode, sample_surface
 from fite_core.data.validate import (
     MeshCheckConfig,
@@ -249,5 +249,13 @@ def scan_from_points(
     surface reconstructed and trimmed (:func:`~fite_core.data.pointscan.reconstruct_point_scan`),
     then sampled as :func:`scan_from_mesh` does; the repairs say what the reconstruction did."""
     rec = reconstruct_point_scan(points, normals, config, source, progress)
+    return scan_from_reconstruction(rec, fit, num_points, seed, source)
+
+
+def scan_from_reconstruction(
+    rec: ReconstructedScan, fit: Fit, num_points: int, seed: int = 0, source: str | None = None
+) -> Scan:
+    """A :class:`Scan` from a point scan already made a closed mesh, sampled as :func:`scan_from_mesh`
+    does; the repairs say what the reconstruction did, then what the mesh check repaired."""
     scan = scan_from_mesh(rec.vertices, rec.faces, fit, num_points, seed, source=source)
     return replace(scan, repairs=rec.actions + scan.repairs)

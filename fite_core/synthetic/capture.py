@@ -23,9 +23,9 @@ from jaxtyping import Float, Int
 
 from fite_core.config_io import check_positive, check_positive_int
 from fite_core.data.fit import Fit
-from fite_core.data.pointscan import ReconstructConfig
+from fite_core.data.pointscan import ReconstructConfig, reconstruct_point_scan
 from fite_core.data.sampling import sample_surface
-from fite_core.data.scan import load_scan, scan_from_points
+from fite_core.data.scan import load_scan, scan_from_reconstruction
 from fite_core.errors import InvalidInputError
 from fite_core.progress import NULL_PROGRESS, Progress
 from fite_core.synthetic.files import write_json, write_scan
@@ -161,7 +161,7 @@ def capture_outfit(
     """A copy of a ``fite synth`` outfit folder whose *training* scans are what the intake makes of
     their camera captures: each scan mesh captured by :func:`simulate_capture` (its own seed per
     scan), then meshed by :func:`fite_core.data.pointscan.reconstruct_point_scan` and sampled again
-    with the scan's fit (:func:`fite_core.data.scan.scan_from_points`). The test scans and the ground
+    with the scan's fit (:func:`fite_core.data.scan.scan_from_reconstruction`). The test scans and the ground
     truth stay as they are, so templates and avatars trained from either folder are scored alike.
     ``manifest.json`` gains a ``capture`` section (the settings and each scan's figures)."""
     src, dst = Path(outfit_dir), Path(out_dir)
@@ -180,15 +180,15 @@ def capture_outfit(
         shot = simulate_capture(scan.vertices, scan.faces, replace(cap, seed=cap.seed + 1000 * k))
         fit = Fit(pose=scan.pose, transl=scan.transl)
         seed = int(manifest.get("seed", 0)) + k
-        made = scan_from_points(shot.points, shot.normals, fit, points, seed, reconstruct, frame["file"])
+        rec = reconstruct_point_scan(shot.points, shot.normals, reconstruct, frame["file"])
+        made = scan_from_reconstruction(rec, fit, points, seed, frame["file"])
         write_scan(dst / frame["file"], made)
-        interpolated = next((r for r in made.repairs if "interpolated" in r), "")
         done.append(
             CapturedScan(
                 file=frame["file"],
                 captured_points=len(shot.points),
                 seen_fraction=shot.seen_fraction,
-                interpolated_fraction=float(interpolated.split("%")[0]) / 100 if interpolated else 0.0,
+                interpolated_fraction=rec.interpolated_fraction,
                 repairs=made.repairs,
             )
         )
