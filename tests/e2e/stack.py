@@ -41,7 +41,7 @@ class ServiceStack:
             DATABASE_URL=self.db_url,
             REDIS_URL=self.redis_url,
             PYOPENGL_PLATFORM="osmesa",
-            FITE_SKINNING_RESOLUTION="32",
+            FITE_SKINNING_RESOLUTION="16",  # the smallest field the service takes: the tests check paths, not fits
             FITE_PROGRESS_INTERVAL_S="0.2",
             FITE_AUTH_MODE="open",  # tests of keys pass FITE_AUTH_MODE="keys" (env_extra) and a key to FiteClient
             FITE_WEBHOOK_ALLOW_PRIVATE="true",  # the tests' webhook receivers listen on 127.0.0.1

@@ -1,8 +1,9 @@
 # ruff: noqa: F811 (pytest fixtures imported from the fixture modules)
-"""Exports and previews through the real service (uvicorn + a Celery animate worker): the built-in dance of
-a real tiny trained avatar (STAND-IN templates; its row and file written into the stack's database and
-store, as an avatar job leaves them), animated (its preview rendered by the worker), exported as .glb by
-an export job and downloaded with the Python client."""
+"""Exports and previews through the real service (uvicorn + a Celery animate worker; the run's shared
+stack, tests/e2e/conftest.py, as a tenant of its own): the built-in dance of a real tiny trained avatar
+(STAND-IN templates; its row and file written into the stack's database and store, as an avatar job
+leaves them), animated (its preview rendered by the worker), exported as .glb by an export job and
+downloaded with the Python client."""
 
 from __future__ import annotations
 
@@ -13,15 +14,15 @@ import pygltflib
 import pytest
 from PIL import Image
 
-from api.client import FiteClient
 from api.core.db.models import Artefact
 from api.core.services import Services
 from api.core.settings import Settings
 from fite_core.export.preview import background_mask
 from tests.api.routes_support import add_avatar
+from tests.e2e.conftest import SHARED_GROUP, SharedStack
 from tests.fite_core.avatar.avatar_stage2_fixtures import stage2_data, trained  # noqa: F401 (fixtures)
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, SHARED_GROUP]
 
 
 def seed_trained_avatar(stack, subject_id: str, outfit_id: str, avatar_file) -> str:
@@ -38,13 +39,11 @@ def seed_trained_avatar(stack, subject_id: str, outfit_id: str, avatar_file) -> 
     return avatar_id
 
 
-def test_dance_glb_and_previews_through_the_service(stack_factory, dump_logs, trained, tmp_path):
+def test_dance_glb_and_previews_through_the_service(shared_stack: SharedStack, dump_logs, trained, tmp_path):
     avatar_file = trained.avatar.save(tmp_path / "avatar.pt")
-    stack = stack_factory(FITE_AUTH_MODE="open")
+    stack = shared_stack.stack
     dump_logs.append(stack)
-    stack.start_api()
-    stack.start_worker("animate")
-    with FiteClient(stack.url, timeout=30) as c:
+    with shared_stack.client(shared_stack.tenant("exports")) as c:
         subject = c.create_subject("exports")
         outfit = c.create_outfit(subject["id"], "skirt")
         avatar_id = seed_trained_avatar(stack, subject["id"], outfit["id"], avatar_file)

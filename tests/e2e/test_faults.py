@@ -36,9 +36,7 @@ def test_a_worker_killed_during_the_final_writes_leaves_no_partial_result(stack_
     template's artefact row, then its own row) cannot land; the worker is killed -9 once training and
     extraction are done. The reaper re-queues the job; the other worker resumes from the last checkpoint
     and the job succeeds with one template, the first attempt's leaving no trace in the API."""
-    stack = stack_factory(
-        FITE_LEASE_TIMEOUT_S=LEASE_S, FITE_REAP_INTERVAL_S=REAP_INTERVAL_S, FITE_SKINNING_RESOLUTION="16"
-    )
+    stack = stack_factory(FITE_LEASE_TIMEOUT_S=LEASE_S, FITE_REAP_INTERVAL_S=REAP_INTERVAL_S)
     dump_logs.append(stack)
     assert stack.db_url.startswith("sqlite:///")
     stack.start_api()
@@ -118,7 +116,6 @@ def test_redis_restarted_mid_job_the_job_still_succeeds(stack_factory, synth_roo
             redis=own.url,
             FITE_LEASE_TIMEOUT_S=LEASE_S,
             FITE_REAP_INTERVAL_S=REAP_INTERVAL_S,
-            FITE_SKINNING_RESOLUTION="16",
         )
         dump_logs.append(stack)
         stack.start_api()

@@ -73,7 +73,7 @@ def _terminal(c: FiteClient, job_id: str, timeout_s: float) -> dict:
 @pytest.fixture
 def pg_stack(tmp_path: Path, own_pg: PgCluster, redis_url: str) -> Iterator[ServiceStack]:
     """A stack on the throwaway cluster (not through ``stack_factory``, whose SQLite database it does not need)."""
-    env = dict(FITE_LEASE_TIMEOUT_S=LEASE_S, FITE_REAP_INTERVAL_S=REAP_INTERVAL_S, FITE_SKINNING_RESOLUTION="16")
+    env = dict(FITE_LEASE_TIMEOUT_S=LEASE_S, FITE_REAP_INTERVAL_S=REAP_INTERVAL_S)
     stack = ServiceStack(tmp_path / "data", own_pg.url, redis_url, env_extra=env)
     try:
         yield stack
@@ -158,9 +158,7 @@ def test_data_volume_full_during_a_job(stack_factory, small_volume, synth_root, 
     scratch folder and temporary files are gone, no template is listed, the API answers on. (Before, the
     checkpoint's torch.save raised "RuntimeError: ... unexpected pos N vs M" and the job failed as an
     "internal error" saying so.)"""
-    stack = stack_factory(
-        prefix=small_volume.prefix, FITE_DATA_DIR=str(small_volume.mount_point), FITE_SKINNING_RESOLUTION="16"
-    )
+    stack = stack_factory(prefix=small_volume.prefix, FITE_DATA_DIR=str(small_volume.mount_point))
     dump_logs.append(stack)
     stack.start_api()
     stack.start_worker("train", name="worker")

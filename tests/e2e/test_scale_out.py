@@ -24,6 +24,10 @@ from tests.s3_fixtures import S3_ENV, S3Server, s3_bucket, s3_server  # noqa: F4
 
 pytestmark = pytest.mark.slow
 
+# the jobs' sizes: a few optimizer steps each (what is checked is where the jobs run and what they store)
+TEMPLATE_STEPS = 10
+AVATAR_STEPS = 5
+
 
 def wait_for_line(stack: ServiceStack, name: str, needle: str, timeout_s: float = 60) -> None:
     deadline = time.monotonic() + timeout_s
@@ -76,10 +80,11 @@ def test_two_train_workers_share_only_redis_postgres_and_s3(
         for outfit in outfits:
             for path in train:
                 c.upload_scan(outfit["id"], path)
-        jobs = [c.start_template(o["id"], preset="tiny")["id"] for o in outfits]  # queued together
+        jobs = [c.start_template(o["id"], preset="tiny", steps=TEMPLATE_STEPS)["id"] for o in outfits]  # together
         templates = [c.wait(j, timeout_s=240) for j in jobs]
         avatar_job = c.wait(
-            c.start_avatar(subject["id"], [o["id"] for o in outfits], preset="tiny")["id"], timeout_s=240
+            c.start_avatar(subject["id"], [o["id"] for o in outfits], preset="tiny", steps=AVATAR_STEPS)["id"],
+            timeout_s=240,
         )
         avatar = c.avatar(avatar_job["target_id"])
         assert avatar["outfits"] == ["skirt", "skirt_b"]

@@ -1,7 +1,8 @@
 """The web viewer (/viewer): its routes, its JavaScript readers (run by node) against the server's own
 encoders, and the page itself in headless Chromium (Debian's, driven by playwright, software WebGL)
-against a real service with a trained avatar (the ``pop`` baseline, tiny preset: one training job,
-no template job, which tests/e2e/test_pipeline.py runs through the service): it selects the avatar, follows the job of
+against a real service (the run's shared stack, tests/e2e/conftest.py) with a trained avatar (the ``pop``
+baseline, tiny preset, a few steps: one training job, no template job, which tests/e2e/test_pipeline.py
+runs through the service): it selects the avatar, follows the job of
 an animation being computed, plays the dance (frames advance), shows the avatar (screenshot saved as a
 test artefact), and animates the dance again from its button; the console stays free of errors.
 
@@ -28,7 +29,7 @@ from api.client import FiteClient
 from api.core import pointbin
 from api.http.app import create_app
 from api.http.routes import viewer as viewer_routes
-from tests.e2e.conftest import upload_outfit
+from tests.e2e.conftest import SHARED_GROUP, SharedStack, upload_outfit
 from tests.service_fixtures import make_services  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -295,32 +296,25 @@ def browser() -> Iterator:
             b.close()
 
 
-def make_key(db_url: str) -> str:
-    """A new API key of the tenant ``local`` (in every migrated database), as `fite keys create` makes one."""
-    from sqlalchemy import create_engine
-    from sqlalchemy.orm import Session
-
-    from api.core.auth import create_key
-
-    engine = create_engine(db_url)
-    try:
-        with Session(engine) as session:
-            return create_key(session, "local", "viewer-test").key
-    finally:
-        engine.dispose()
+AVATAR_STEPS = 5  # the pop baseline's training: a few steps (the page shows whatever it learnt)
 
 
 @pytest.mark.slow
-def test_viewer_plays_the_dance_of_a_trained_avatar(stack_factory, synth_root, dump_logs, browser) -> None:
-    stack = stack_factory(FITE_AUTH_MODE="keys")
+@SHARED_GROUP
+def test_viewer_plays_the_dance_of_a_trained_avatar(shared_stack: SharedStack, synth_root, dump_logs, browser) -> None:
+    with shared_stack.without_worker("animate"):
+        viewer_plays_the_dance(shared_stack, synth_root, dump_logs, browser)
+
+
+def viewer_plays_the_dance(shared_stack: SharedStack, synth_root: Path, dump_logs: list, browser) -> None:
+    """In keys mode (the shared stack's), as a tenant of its own; the stack's animation worker stopped until
+    the page follows a queued animation job, then one started."""
+    stack = shared_stack.stack
     dump_logs.append(stack)
-    stack.start_api()
-    stack.start_worker("train")
-    key = make_key(stack.db_url)
-    with FiteClient(stack.url, timeout=30) as c:
-        c.http.headers["Authorization"] = f"Bearer {key}"
+    key = shared_stack.tenant("viewer").key
+    with FiteClient(stack.url, timeout=30, api_key=key) as c:
         subject, outfit = upload_outfit(c, synth_root)
-        job = c.start_avatar(subject["id"], [outfit["id"]], preset="tiny", baseline="pop")
+        job = c.start_avatar(subject["id"], [outfit["id"]], preset="tiny", baseline="pop", steps=AVATAR_STEPS)
         job = c.wait(job["id"], timeout_s=300)
         avatar = c.avatar(job["target_id"])
         # no animation worker yet: the animation stays queued while the page follows its job
@@ -342,7 +336,7 @@ def test_viewer_plays_the_dance_of_a_trained_avatar(stack_factory, synth_root, d
     page.page.screenshot(path=str(out / "viewer_page_queued.png"))
     assert page.data("state") == "computing" and page.data("playing") == "false"
 
-    stack.start_worker("animate")
+    shared_stack.start_worker("animate")
     page.wait("() => document.getElementById('viewer').dataset.playing === 'true'", timeout_s=300)
     events = page.stats()["jobEvents"]
     assert events[0] == {"event": "progress", "state": "queued", "fraction": None}
@@ -405,8 +399,7 @@ def test_viewer_plays_the_dance_of_a_trained_avatar(stack_factory, synth_root, d
     assert page.page.get_attribute("#job", "data-state") == "succeeded"
     assert page.page.eval_on_selector("#job-progress", "e => e.value") == 1
     page.frame_advances()
-    with FiteClient(stack.url, timeout=30) as c:
-        c.http.headers["Authorization"] = f"Bearer {key}"
+    with FiteClient(stack.url, timeout=30, api_key=key) as c:
         assert c.animation(new_id)["frames"] == DANCE_FRAMES
     assert page.page.eval_on_selector("#animation", "e => e.value") == new_id
 
