@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 
 from api.client import FiteClient
-from tests.e2e.stack import ServiceStack
-from tests.service_fixtures import TEST_E2E_REDIS_URL, _fresh_db, flushed_redis, synth_root  # noqa: F401
+from tests.e2e.stack import ServiceStack, make_skinning_field
+from tests.service_fixtures import TEST_E2E_REDIS_URL, _fresh_db, flushed_redis, shared_dir, synth_root  # noqa: F401
 
 SHARED_GROUP = pytest.mark.xdist_group("e2e_shared_stack")
 SHARED_QUEUES = ("train", "animate", "pose")
@@ -70,6 +70,13 @@ class SharedStack:
 
     def start_worker(self, queue: str) -> None:
         self.stack.start_worker(queue, name=f"{queue}-{secrets.token_hex(2)}")
+
+
+@pytest.fixture(scope="session")
+def skinning_field(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The default body's skinning field at the stacks' resolution (``tests.e2e.stack.seed_skinning_field``),
+    made once per test run and shared by the xdist workers."""
+    return shared_dir(tmp_path_factory, "skinning_field", make_skinning_field) / "skinning.npz"
 
 
 @pytest.fixture(scope="session")

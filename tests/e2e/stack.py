@@ -15,6 +15,7 @@ from testkit.netguard import subprocess_pythonpath
 from testkit.ports import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
+SKINNING_RESOLUTION = 16  # the smallest field the service takes: the tests check paths, not fits
 
 
 @dataclass
@@ -41,7 +42,7 @@ class ServiceStack:
             DATABASE_URL=self.db_url,
             REDIS_URL=self.redis_url,
             PYOPENGL_PLATFORM="osmesa",
-            FITE_SKINNING_RESOLUTION="16",  # the smallest field the service takes: the tests check paths, not fits
+            FITE_SKINNING_RESOLUTION=str(SKINNING_RESOLUTION),
             FITE_PROGRESS_INTERVAL_S="0.2",
             FITE_AUTH_MODE="open",  # tests of keys pass FITE_AUTH_MODE="keys" (env_extra) and a key to FiteClient
             FITE_WEBHOOK_ALLOW_PRIVATE="true",  # the tests' webhook receivers listen on 127.0.0.1
@@ -113,3 +114,60 @@ class ServiceStack:
                 p.wait()
         self.workers.clear()
         self.api = None
+
+
+def make_skinning_field(out: Path) -> Path:
+    """The default body's diffused skinning field at the stacks' resolution, as a template job stores it
+    (float16), in ``out/skinning.npz``: made once per test run (``tests/e2e/conftest.py``)."""
+    from api.core.bodies import subject_body
+    from api.core.settings import Settings
+    from fite_core.jobs import skinning_config, skinning_job
+
+    body = subject_body(Settings(), "default", None)
+    field = skinning_job(body, skinning_config(SKINNING_RESOLUTION)).field
+    return field.save(out / "skinning.npz", float16=True)
+
+
+def seed_skinning_field(stack: ServiceStack, subject_id: str, field: Path) -> None:
+    """The skinning field of the subject's body, stored for the subject's tenant as the first template job
+    leaves it (the file in the stack's store, its artefact row with the cache key the worker looks up), so
+    that the stack's template jobs skip the solve: for the tests about something else (a kill, a fault, a
+    cancel). Nothing when the tenant has it already. The pipeline and the scale-out test compute it through
+    the service."""
+    from sqlalchemy import select
+
+    from api.core.bodies import subject_body
+    from api.core.db.models import Artefact, Subject
+    from api.core.services import Services
+    from api.core.settings import Settings
+
+    services = Services.from_settings(
+        Settings(data_dir=stack.data_dir, database_url=stack.db_url, redis_url=stack.redis_url)
+    )
+    try:
+        with services.db.transaction() as s:
+            subject = s.get(Subject, subject_id)
+            assert subject is not None, subject_id
+            fingerprint = subject_body(services.settings, subject.body, subject.betas).fingerprint()
+            cache_key = f"skinning:{fingerprint}:{SKINNING_RESOLUTION}"
+            mine = (Artefact.tenant_id == subject.tenant_id) & (Artefact.cache_key == cache_key)
+            if s.scalars(select(Artefact.id).where(mine)).first() is not None:
+                return
+            key = f"skinning/{fingerprint}_{SKINNING_RESOLUTION}/seeded.npz"
+            obj = services.store.put_file(key, field)
+            s.add(
+                Artefact(
+                    tenant_id=subject.tenant_id,
+                    kind="skinning",
+                    owner_kind="subject",
+                    owner_id=subject.id,
+                    key=obj.key,
+                    filename=f"skinning_{SKINNING_RESOLUTION}.npz",
+                    size=obj.size,
+                    sha256=obj.sha256,
+                    cache_key=cache_key,
+                    meta={"body_fingerprint": fingerprint, "resolution": SKINNING_RESOLUTION},
+                )
+            )
+    finally:
+        services.close()

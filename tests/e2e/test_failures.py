@@ -14,6 +14,7 @@ import pytest
 
 from api.client import FiteClient
 from tests.e2e.conftest import SHARED_GROUP, SharedStack, upload_outfit
+from tests.e2e.stack import seed_skinning_field
 
 pytestmark = pytest.mark.slow
 
@@ -37,11 +38,12 @@ def training(c: FiteClient, job_id: str, min_step: int = 1):
 
 
 @SHARED_GROUP
-def test_cancel_running_job_ends_cancelled_within_10s(shared_stack: SharedStack, synth_root, dump_logs):
+def test_cancel_running_job_ends_cancelled_within_10s(shared_stack: SharedStack, synth_root, dump_logs, skinning_field):
     """On the run's shared stack (tests/e2e/conftest.py), as a tenant of its own."""
     dump_logs.append(shared_stack.stack)
     with shared_stack.client(shared_stack.tenant("cancel"), timeout=60) as c:
-        _, outfit = upload_outfit(c, synth_root)
+        subject, outfit = upload_outfit(c, synth_root)
+        seed_skinning_field(shared_stack.stack, subject["id"], skinning_field)
         job = c.start_template(outfit["id"], preset="tiny", steps=100_000)
         events: list[dict] = []
 
@@ -106,7 +108,9 @@ def check_resumed(done: dict, seen: dict, step_at_kill: int) -> None:
     assert any("takes the job over" in line for line in done["log_tail"])
 
 
-def test_kill9_with_another_worker_idle_runs_again_within_two_minutes(stack_factory, synth_root, dump_logs):
+def test_kill9_with_another_worker_idle_runs_again_within_two_minutes(
+    stack_factory, synth_root, dump_logs, skinning_field
+):
     """kill -9 of the worker running a template job, a second worker idle on the same queue, the service's
     default lease, reaper interval and visibility timeout: the reaper re-queues the job once its heartbeat
     is older than the lease, the idle worker resumes it from its checkpoint within two minutes, and it
@@ -115,7 +119,8 @@ def test_kill9_with_another_worker_idle_runs_again_within_two_minutes(stack_fact
     stack.start_api()
     workers = {name: stack.start_worker("train", name=name) for name in ("first", "second")}
     with FiteClient(stack.url) as c:
-        _, outfit = upload_outfit(c, synth_root)
+        subject, outfit = upload_outfit(c, synth_root)
+        seed_skinning_field(stack, subject["id"], skinning_field)
         job = c.start_template(outfit["id"], preset="tiny", steps=KILL_STEPS)
         seen = wait_for(lambda: training(c, job["id"], 2 * TINY_CHECKPOINT_EVERY), 240, poll_s=0.05)
         pid = _worker_pid(stack, job["id"])
@@ -132,14 +137,17 @@ def test_kill9_with_another_worker_idle_runs_again_within_two_minutes(stack_fact
     check_resumed(done, seen, step_at_kill)
 
 
-def test_kill9_of_the_only_worker_runs_again_once_a_worker_comes_back(stack_factory, synth_root, dump_logs):
+def test_kill9_of_the_only_worker_runs_again_once_a_worker_comes_back(
+    stack_factory, synth_root, dump_logs, skinning_field
+):
     """kill -9 of the only worker: the reaper (in the API process) re-queues the job, which waits
     ``queued`` saying why; a worker that starts later resumes it from its checkpoint."""
     stack = reaper_stack(stack_factory, dump_logs)
     stack.start_api()
     stack.start_worker("train", name="first")
     with FiteClient(stack.url) as c:
-        _, outfit = upload_outfit(c, synth_root)
+        subject, outfit = upload_outfit(c, synth_root)
+        seed_skinning_field(stack, subject["id"], skinning_field)
         job = c.start_template(outfit["id"], preset="tiny", steps=KILL_STEPS)
         seen = wait_for(lambda: training(c, job["id"], 2 * TINY_CHECKPOINT_EVERY), 240, poll_s=0.05)
         stack.kill_worker("first")

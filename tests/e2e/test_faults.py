@@ -15,6 +15,7 @@ from sqlalchemy import create_engine, text
 from api.client import FiteClient
 from testkit.ports import free_port
 from tests.e2e.conftest import upload_outfit
+from tests.e2e.stack import seed_skinning_field
 from tests.e2e.test_failures import LEASE_S, REAP_INTERVAL_S, running_again, training, wait_for
 
 pytestmark = pytest.mark.slow
@@ -31,7 +32,9 @@ def _rows(db_url: str, sql: str, **params) -> list:
         engine.dispose()
 
 
-def test_a_worker_killed_during_the_final_writes_leaves_no_partial_result(stack_factory, synth_root, dump_logs):
+def test_a_worker_killed_during_the_final_writes_leaves_no_partial_result(
+    stack_factory, synth_root, dump_logs, skinning_field
+):
     """The database's write lock is held from the last two training steps on, so the job's final writes (its
     template's artefact row, then its own row) cannot land; the worker is killed -9 once training and
     extraction are done. The reaper re-queues the job; the other worker resumes from the last checkpoint
@@ -42,7 +45,8 @@ def test_a_worker_killed_during_the_final_writes_leaves_no_partial_result(stack_
     stack.start_api()
     workers = {name: stack.start_worker("train", name=name) for name in ("first", "second")}
     with FiteClient(stack.url) as c:
-        _, outfit = upload_outfit(c, synth_root)
+        subject, outfit = upload_outfit(c, synth_root)
+        seed_skinning_field(stack, subject["id"], skinning_field)
         job = c.start_template(outfit["id"], preset="tiny", steps=STEPS)
         wait_for(lambda: training(c, job["id"], STEPS - 2), 240, poll_s=0.05, what="the last training steps")
         (worker,) = _rows(stack.db_url, "SELECT worker FROM jobs WHERE id = :id", id=job["id"])[0]
@@ -105,7 +109,7 @@ def _pings(client: redis.Redis) -> bool:
         return False
 
 
-def test_redis_restarted_mid_job_the_job_still_succeeds(stack_factory, synth_root, dump_logs, tmp_path):
+def test_redis_restarted_mid_job_the_job_still_succeeds(stack_factory, synth_root, dump_logs, tmp_path, skinning_field):
     """Redis stops in the middle of training and comes back empty: the running job finishes and succeeds,
     the API answers throughout (503 from /readyz naming the broker while it is down), nothing is left
     ``running``, and a job made after the restart runs too."""
@@ -121,7 +125,8 @@ def test_redis_restarted_mid_job_the_job_still_succeeds(stack_factory, synth_roo
         stack.start_api()
         stack.start_worker("train", name="first")
         with FiteClient(stack.url) as c:
-            _, outfit = upload_outfit(c, synth_root)
+            subject, outfit = upload_outfit(c, synth_root)
+            seed_skinning_field(stack, subject["id"], skinning_field)
             job = c.start_template(outfit["id"], preset="tiny", steps=STEPS)
             wait_for(lambda: training(c, job["id"], 5), 240, poll_s=0.05, what="training")
             own.stop()

@@ -19,7 +19,7 @@ from testkit import pgcluster, volume
 from testkit.pgcluster import PgCluster
 from testkit.volume import SmallVolume
 from tests.e2e.conftest import upload_outfit
-from tests.e2e.stack import ServiceStack
+from tests.e2e.stack import ServiceStack, seed_skinning_field
 from tests.e2e.test_failures import LEASE_S, REAP_INTERVAL_S, training, wait_for
 
 pytestmark = pytest.mark.slow
@@ -81,7 +81,7 @@ def pg_stack(tmp_path: Path, own_pg: PgCluster, redis_url: str) -> Iterator[Serv
         stack.stop()
 
 
-def test_postgresql_restarted_mid_job(pg_stack, own_pg, synth_root, dump_logs):
+def test_postgresql_restarted_mid_job(pg_stack, own_pg, synth_root, dump_logs, skinning_field):
     """The database stops (fast shutdown: every connection cut) while a template job trains and comes back
     a few seconds later. Meanwhile /healthz answers 200, /readyz 503 naming the database, a job read 503
     problem+json at once; afterwards the job ends succeeded (or failed with a reason), nothing stays
@@ -91,7 +91,8 @@ def test_postgresql_restarted_mid_job(pg_stack, own_pg, synth_root, dump_logs):
     stack.start_api()
     stack.start_worker("train", name="worker")
     with FiteClient(stack.url) as c:
-        _, outfit = upload_outfit(c, synth_root)
+        subject, outfit = upload_outfit(c, synth_root)
+        seed_skinning_field(stack, subject["id"], skinning_field)
         job = c.start_template(outfit["id"], preset="tiny", steps=STEPS)
         wait_for(lambda: training(c, job["id"], 3), 240, poll_s=0.05, what="training")
         own_pg.stop("fast")

@@ -14,7 +14,7 @@ import pytest
 
 from api.client import FiteClient, JobFailed
 from tests.e2e.conftest import SharedStack, upload_outfit
-from tests.e2e.stack import ServiceStack
+from tests.e2e.stack import ServiceStack, seed_skinning_field
 from tests.service_fixtures import _fresh_db
 
 pytestmark = pytest.mark.slow
@@ -51,11 +51,14 @@ def unique_scans(synth_root: Path, out: Path) -> Path:
     return out
 
 
-def test_job_whose_inputs_were_deleted_fails_with_a_reason(inputs_stack: SharedStack, synth_root, dump_logs):
+def test_job_whose_inputs_were_deleted_fails_with_a_reason(
+    inputs_stack: SharedStack, synth_root, dump_logs, skinning_field
+):
     stack = inputs_stack.stack
     dump_logs.append(stack)
     with FiteClient(stack.url) as c, inputs_stack.without_worker("train"):
-        _, outfit = upload_outfit(c, synth_root)
+        subject, outfit = upload_outfit(c, synth_root)
+        seed_skinning_field(stack, subject["id"], skinning_field)
         scans = c._json("GET", f"/v1/outfits/{outfit['id']}/scans")["items"]
         job = c.start_template(outfit["id"], preset="tiny")  # queued: no worker runs yet
         for scan in scans:
@@ -69,12 +72,15 @@ def test_job_whose_inputs_were_deleted_fails_with_a_reason(inputs_stack: SharedS
     assert "no training scans" in failed["error"]["why"]
 
 
-def test_job_whose_stored_file_vanished_fails_with_a_reason(inputs_stack: SharedStack, synth_root, dump_logs, tmp_path):
+def test_job_whose_stored_file_vanished_fails_with_a_reason(
+    inputs_stack: SharedStack, synth_root, dump_logs, tmp_path, skinning_field
+):
     stack = inputs_stack.stack
     dump_logs.append(stack)
     synth = unique_scans(synth_root, tmp_path / "synth")
     with FiteClient(stack.url) as c:
-        _, outfit = upload_outfit(c, synth)
+        subject, outfit = upload_outfit(c, synth)
+        seed_skinning_field(stack, subject["id"], skinning_field)
         scans = c._json("GET", f"/v1/outfits/{outfit['id']}/scans")["items"]
         blobs = [stack.data_dir / "artefacts" / "scans" / s["sha256"][:2] / f"{s['sha256']}.npz" for s in scans]
         assert blobs and all(b.is_file() for b in blobs), blobs

@@ -104,9 +104,10 @@ def run_pipeline(
     assert decoded.points.shape == (1, ani["points"], 3) and np.isfinite(decoded.points).all()
     np.testing.assert_allclose(decoded.points[0], points[:, :3], atol=1e-6)
     assert np.allclose(np.linalg.norm(decoded.normals[0], axis=1), 1.0, atol=1e-3)
-    # posing on demand (the pose worker, its avatar cache warm after the first call)
+    # posing on demand (the pose worker, its avatar cache warm after the first call); the body turned at
+    # its root moves every point (a template of a few steps is a coarse blob: it may have no forearm to bend)
     poses = np.zeros((2, 72))
-    poses[1, 3 * 18 + 2] = -1.2  # left elbow
+    poses[1, 0] = -1.2  # the global orientation, about x
     for _ in range(2):
         posed = pointbin.decode(c.pose(avatar["id"], "skirt", poses.tolist(), encoding="int16"))
     assert posed.points.shape == (2, ani["points"], 3) and np.isfinite(posed.points).all()

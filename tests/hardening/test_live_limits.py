@@ -11,7 +11,8 @@ import httpx
 import pytest
 
 from api.serve import api_args, wait_until_ok
-from tests.e2e.stack import ServiceStack
+from tests.e2e.conftest import skinning_field  # noqa: F401 (a fixture)
+from tests.e2e.stack import ServiceStack, seed_skinning_field
 from tests.hardening.live import make_key, wait_job
 from tests.service_fixtures import TEST_E2E_REDIS_URL, _fresh_db, flushed_redis
 
@@ -61,18 +62,24 @@ def test_two_api_processes_share_the_rate_limit(stack: ServiceStack, sqlite_url:
     assert all(httpx.get(stack.url + "/healthz", timeout=10).status_code == 200 for _ in range(RATE))
 
 
-def test_a_template_job_over_its_time_limit_fails_naming_the_setting(stack: ServiceStack, sqlite_url, synth_root):
+def test_a_template_job_over_its_time_limit_fails_naming_the_setting(
+    stack: ServiceStack,
+    sqlite_url,
+    synth_root,
+    skinning_field,  # noqa: F811
+):
     headers = {"Authorization": f"Bearer {make_key(sqlite_url)}"}
     stack.env_extra["FITE_RATE_LIMIT_PER_MIN"] = "0"
     stack.start_api()
     stack.start_worker("train")
     with httpx.Client(base_url=stack.url, headers=headers, timeout=60) as c:
         subject = c.post("/v1/subjects", json={"name": "t", "body": "default"}).raise_for_status().json()
+        seed_skinning_field(stack, subject["id"], skinning_field)  # the job's time goes to its training
         outfit = c.post(f"/v1/subjects/{subject['id']}/outfits", json={"name": "skirt"}).raise_for_status().json()
         for path in sorted((synth_root / "skirt" / "train").glob("*.npz"))[:2]:
             with open(path, "rb") as f:
                 c.post(f"/v1/outfits/{outfit['id']}/scans", files={"file": (path.name, f)}).raise_for_status()
-        # the skinning field alone takes seconds; the tiny preset's training a minute: certainly over 1 s
+        # the tiny preset's 150 training steps take well over 1 s
         job = c.post(f"/v1/outfits/{outfit['id']}/template-jobs", json={"preset": "tiny"}).raise_for_status().json()
         done = wait_job(c, job["id"], timeout_s=300)
     assert done["state"] == "failed", done
