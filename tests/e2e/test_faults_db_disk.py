@@ -19,7 +19,7 @@ from testkit import pgcluster, volume
 from testkit.pgcluster import PgCluster
 from testkit.volume import SmallVolume
 from tests.e2e.conftest import upload_outfit
-from tests.e2e.stack import ServiceStack
+from tests.e2e.stack import ServiceStack, seed_skinning_field
 from tests.e2e.test_failures import LEASE_S, REAP_INTERVAL_S, training, wait_for
 
 pytestmark = pytest.mark.slow
@@ -73,7 +73,7 @@ def _terminal(c: FiteClient, job_id: str, timeout_s: float) -> dict:
 @pytest.fixture
 def pg_stack(tmp_path: Path, own_pg: PgCluster, redis_url: str) -> Iterator[ServiceStack]:
     """A stack on the throwaway cluster (not through ``stack_factory``, whose SQLite database it does not need)."""
-    env = dict(FITE_LEASE_TIMEOUT_S=LEASE_S, FITE_REAP_INTERVAL_S=REAP_INTERVAL_S, FITE_SKINNING_RESOLUTION="16")
+    env = dict(FITE_LEASE_TIMEOUT_S=LEASE_S, FITE_REAP_INTERVAL_S=REAP_INTERVAL_S)
     stack = ServiceStack(tmp_path / "data", own_pg.url, redis_url, env_extra=env)
     try:
         yield stack
@@ -81,7 +81,7 @@ def pg_stack(tmp_path: Path, own_pg: PgCluster, redis_url: str) -> Iterator[Serv
         stack.stop()
 
 
-def test_postgresql_restarted_mid_job(pg_stack, own_pg, synth_root, dump_logs):
+def test_postgresql_restarted_mid_job(pg_stack, own_pg, synth_root, dump_logs, skinning_field):
     """The database stops (fast shutdown: every connection cut) while a template job trains and comes back
     a few seconds later. Meanwhile /healthz answers 200, /readyz 503 naming the database, a job read 503
     problem+json at once; afterwards the job ends succeeded (or failed with a reason), nothing stays
@@ -91,7 +91,8 @@ def test_postgresql_restarted_mid_job(pg_stack, own_pg, synth_root, dump_logs):
     stack.start_api()
     stack.start_worker("train", name="worker")
     with FiteClient(stack.url) as c:
-        _, outfit = upload_outfit(c, synth_root)
+        subject, outfit = upload_outfit(c, synth_root)
+        seed_skinning_field(stack, subject["id"], skinning_field)
         job = c.start_template(outfit["id"], preset="tiny", steps=STEPS)
         wait_for(lambda: training(c, job["id"], 3), 240, poll_s=0.05, what="training")
         own_pg.stop("fast")
@@ -158,9 +159,7 @@ def test_data_volume_full_during_a_job(stack_factory, small_volume, synth_root, 
     scratch folder and temporary files are gone, no template is listed, the API answers on. (Before, the
     checkpoint's torch.save raised "RuntimeError: ... unexpected pos N vs M" and the job failed as an
     "internal error" saying so.)"""
-    stack = stack_factory(
-        prefix=small_volume.prefix, FITE_DATA_DIR=str(small_volume.mount_point), FITE_SKINNING_RESOLUTION="16"
-    )
+    stack = stack_factory(prefix=small_volume.prefix, FITE_DATA_DIR=str(small_volume.mount_point))
     dump_logs.append(stack)
     stack.start_api()
     stack.start_worker("train", name="worker")
