@@ -19,7 +19,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Literal, get_args
 
-from fite_core.avatar.batches import OUTFIT_SAMPLINGS, steps_per_epoch
+from fite_core.avatar.batches import DEFAULT_OUTFIT_SAMPLING, OUTFIT_SAMPLINGS, steps_per_epoch
 from fite_core.avatar.render import RenderConfig
 from fite_core.config_io import check_positive, config_from_dict
 from fite_core.errors import InvalidInputError
@@ -362,8 +362,13 @@ class AvatarTrainConfig:
         epochs: passes over every training scan when ``steps`` is None (the reference: 401).
         steps: total optimizer steps (None: from ``epochs``).
         outfit_sampling: how batches draw scans from the outfits (:mod:`fite_core.avatar.batches`):
-            ``"frames"`` (the reference's: one shuffled dataset of every outfit's scans, so a batch
-            mixes outfits) or ``"balanced"`` (each outfit equally often, whatever its scan count).
+            ``"every_outfit"`` (the default: every batch holds every outfit in equal shares, the batch
+            raised to the number of outfits when smaller, each outfit's scans shuffled per epoch as the
+            reference shuffles them), ``"frames"`` (the reference's: one shuffled dataset of every
+            outfit's scans, so a batch mixes outfits but may miss some) or ``"balanced"`` (each outfit
+            equally often in the stream, whatever its scan count). Why the default: with ``frames`` an
+            outfit is missing from many batches and ``pop``'s outfits leaked into each other (see the
+            module :mod:`fite_core.avatar.batches`).
         points_per_step: template points used per pose per step (None: all; with outfits of
             different sizes, the smallest template's count).
         gt_points_per_step: GT points per scan per step (None: all).
@@ -389,7 +394,7 @@ class AvatarTrainConfig:
     batch_size: int = 4
     epochs: int = 401
     steps: int | None = None
-    outfit_sampling: str = "frames"
+    outfit_sampling: str = DEFAULT_OUTFIT_SAMPLING
     points_per_step: int | None = None
     gt_points_per_step: int | None = None
     num_threads: int | None = None

@@ -44,7 +44,7 @@ from torch import Tensor
 
 from fite_core.avatar.animate import batch_inputs, outfit_tensors
 from fite_core.avatar.artefact import Avatar, OutfitEntry
-from fite_core.avatar.batches import BatchItem, batch_items
+from fite_core.avatar.batches import BatchItem, batch_items, effective_batch
 from fite_core.avatar.batchnorm import recalibrate_batchnorm
 from fite_core.avatar.config import AVATAR_TRAIN_PRESETS, AvatarTrainConfig
 from fite_core.avatar.diagnostics import mode_agreement
@@ -328,6 +328,7 @@ def train_avatar(
         "seconds": result.seconds,
         "config": config.to_dict(),
         "outfits": {o.name: o.num_scans for o in outfits},
+        "batch": effective_batch([o.num_scans for o in outfits], config.batch_size, config.outfit_sampling),  # type: ignore[arg-type]
         "batchnorm": agreement.to_dict(),
     } | (summary or {})
     avatar = Avatar(

@@ -231,14 +231,17 @@ def training_budget(avatar: Avatar) -> str:
     net = cfg.get("net") or {}
     points = {name: avatar.outfit(name).num_points for name in avatar.outfit_names}
     counts = sorted(set(points.values()))
+    sampling = cfg.get("outfit_sampling")
     parts = [
-        f"{s.get('steps', '?')} steps x batch {cfg.get('batch_size', '?')}",
+        f"{s.get('steps', '?')} steps x batch {s.get('batch', cfg.get('batch_size', '?'))}",
         f"lr {cfg.get('lr_net', '?')}/{cfg.get('lr_geom', '?')} (net/geom)",
         f"{cfg.get('points_per_step') or 'all'} points/step",
         f"{'/'.join(str(c) for c in counts)} points per outfit",
         f"residual {net.get('residual_scale', '?')} m/unit",
         "corrector" if net.get("use_corrector", True) else "no corrector",
     ]
+    if sampling == "every_outfit" and len(points) > 1:
+        parts.insert(1, "every outfit in every batch")
     if net.get("geom_features") == "body_surface":
         parts.append(f"body-surface features ({net.get('geom_smoothing_layers', '?')} smoothing layers)")
     seconds = s.get("seconds")

@@ -75,23 +75,29 @@ def test_tight_trained_beside_skirt_and_dress_scores_as_tight_alone(method, thre
     assert abs(beside - alone) <= tol * alone, f"{method}: tight alone {alone:.3f}, beside {beside:.3f} x1e-5"
 
 
-def test_every_batch_draws_from_all_outfits_and_their_features_all_learn(three_outfits):
+@pytest.mark.parametrize("sampling, batch_size", [("every_outfit", 2), ("frames", 2)])
+def test_every_batch_holds_every_outfit_and_their_features_all_learn(three_outfits, sampling, batch_size):
+    """The default sampling puts every outfit in every batch (the tiny preset's batch 2 raised to the 3
+    outfits), so every outfit's features get a gradient at every step; the reference's ``frames`` leaves
+    an outfit out of some batches, and its features then get none."""
     data = three_outfits
-    cfg = AvatarTrainConfig.preset("tiny", steps=4, batch_size=6)
+    cfg = AvatarTrainConfig.preset("tiny", steps=4, batch_size=batch_size, outfit_sampling=sampling)
     skeleton = Skeleton.from_body(data.body, canonical_pose())
     with single_thread():
         entries = entries_from_templates(data.scans, data.templates, cfg.net.geom_dim)
         task = AvatarTrainTask(data.scans, entries, skeleton, cfg)
-        batch = task.batch(0)
-        assert len(batch) == 6 and len({it.outfit for it in batch}) >= 2
-        assert task.batch(0) == batch  # a pure function of (seed, step): a resumed run repeats it
-        loss = task.compute_loss(0).total
-        loss.backward()
-    grads = {name: task.geom.features[name].grad for name in OUTFITS}
-    in_batch = {OUTFITS[it.outfit] for it in batch}
-    for name in OUTFITS:
-        touched = grads[name] is not None and bool(torch.any(grads[name] != 0))
-        assert touched == (name in in_batch), name
+        for step in range(4):
+            batch = task.batch(step)
+            assert task.batch(step) == batch  # a pure function of (seed, step): a resumed run repeats it
+            task.optimizer.zero_grad(set_to_none=True)
+            task.compute_loss(step).total.backward()
+            grads = {name: task.geom.features[name].grad for name in OUTFITS}
+            in_batch = {OUTFITS[it.outfit] for it in batch}
+            if sampling == "every_outfit":
+                assert len(batch) == 3 and in_batch == set(OUTFITS)
+            for name in OUTFITS:
+                touched = grads[name] is not None and bool(torch.any(grads[name] != 0))
+                assert touched == (name in in_batch), name
 
 
 def test_outfits_of_different_sizes_share_a_batch(three_outfits):
@@ -119,7 +125,8 @@ def test_batchnorm_modes_are_measured_and_left_as_they_were(three_outfits):
         before = {k: v.clone() for k, v in task.model.state_dict().items()}
         agreement = mode_agreement(task, batches=3)
     bn = result.avatar.summary["batchnorm"]
-    assert bn["batches"] == 6 and bn["train_mode"] > 0 and bn["eval_mode"] > 0  # 12 scans, batch 2: 6 per epoch
+    # 12 scans, batch 2 raised to the 3 outfits: 4 batches per epoch
+    assert bn["batches"] == 4 and bn["train_mode"] > 0 and bn["eval_mode"] > 0
     assert bn["ratio"] == pytest.approx(bn["eval_mode"] / bn["train_mode"])
     assert agreement.batches == 3 and agreement.train_mode > 0
     assert task.model.training  # the mode it was in

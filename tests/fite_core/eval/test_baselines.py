@@ -110,7 +110,8 @@ def test_pop_baseline_trains_without_a_corrector_and_animates(stage2_data):
     assert result.train.history[-1]["correction"] == 0.0
     assert frames.points.shape == (2, 400, 3) and np.isfinite(frames.points).all()
     text = training_budget(avatar)
-    assert "2 steps x batch 2" in text and "no corrector" in text and "400/500 points per outfit" in text
+    assert "2 steps x batch 2, every outfit in every batch" in text and "no corrector" in text
+    assert "400/500 points per outfit" in text
     assert "body-surface features (3 smoothing layers)" in text
     with pytest.raises(InvalidInputError, match="one point count per outfit"):
         train_pop_baseline(d.scans, with_steps(TINY_TRAIN, 1), d.body, [POP_POINTS])
