@@ -101,10 +101,14 @@ class DecoderConfig:
             ``none``: no normalisation.
         norm_groups: groups of ``group`` (every width must be a multiple of it).
 
-    The presets keep ``batch``. Measured on the tiny preset (120 steps, tight beside skirt and dress,
-    held-out Chamfer x1e-5): with ``group`` the two modes agree by construction (BatchNorm's: 6.3% apart
-    for ``pop``), but ``pop``'s tight trained alone is 7% worse (5.78 against 5.39) and beside the others
-    no better than with ``batch`` at batch 4 (7.36 against 6.08); ``none`` trains far worse (11.68).
+    The presets keep ``batch``: with every outfit in every batch (``outfit_sampling="every_outfit"``, the
+    default) its two modes agree within 1% on the training batches of three outfits (tiny preset, 120
+    steps: ``pop`` 0.5%, ``fite`` 0.7% at batch 2 raised to 3; at most 0.9% for either at batch 6 over
+    three seeds), so nothing calls for another normalisation. Measured before, with the reference's
+    ``frames`` sampling (tight beside skirt and dress, held-out Chamfer x1e-5): BatchNorm's modes 6.3%
+    apart for ``pop``; with ``group`` they agree by construction, but ``pop``'s tight trained alone is 7%
+    worse (5.78 against 5.39) and beside the others no better than with ``batch`` at batch 4 (7.36
+    against 6.08); ``none`` trains far worse (11.68).
     """
 
     trunk_widths: tuple[int, ...] = (256, 256, 256, 256)
@@ -380,9 +384,11 @@ class AvatarTrainConfig:
             exponential average that mostly follows the last batches) by their plain mean over one
             epoch of training batches (:mod:`fite_core.avatar.batchnorm`), so that animation (eval
             mode) normalises as training did on average. Off in the presets (the reference keeps the
-            running averages): on the tiny preset it left ``pop``'s train/eval gap over three outfits
-            where it was (6.5% against 6.3%; the gap is the spread of the batches' own statistics,
-            not the average's lag) and its held-out Chamfer within 1% (6.58 against 6.66 x1e-5).
+            running averages): with the reference's ``frames`` sampling on the tiny preset it left
+            ``pop``'s train/eval gap over three outfits where it was (6.5% against 6.3%; the gap was the
+            spread of the batches' own statistics, batches holding different outfits, not the average's
+            lag) and its held-out Chamfer within 1% (6.58 against 6.66 x1e-5); with every outfit in
+            every batch the gap is under 1% without it.
         device: torch device.
     """
 

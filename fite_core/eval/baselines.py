@@ -35,6 +35,18 @@
   - the budget is FITE's (the same :class:`~fite_core.avatar.config.AvatarTrainConfig`: steps,
     batch, learning rates, points per step), not POP's 500 epochs of batch 16; only the settings
     above change (:func:`pop_config`);
+  - batches: POP's data loader shuffles every outfit's frames into one dataset, so a batch may miss
+    an outfit; here (for ``fite`` as for ``pop``) every batch holds every outfit in equal shares
+    (``outfit_sampling="every_outfit"``, :mod:`fite_core.avatar.batches`), because with POP's way
+    the outfits, which share the body's points and position maps and differ only in their codes,
+    leaked into each other (tiny preset, 120 steps: tight beside a skirt and a dress +24% of tight
+    alone; every outfit in every batch: +10% at one scan of each a step, +5.5% to +16.5% over
+    three seeds at two, +6% to +9% with every scan in every step, where fite is within +2%; see
+    tests/fite_core/avatar/test_outfit_leakage.py); that residual gap stays, as only the codes tell
+    pop's outfits apart;
+  - the decoder normalises with BatchNorm over the batch's points of all outfits, as FITE's does;
+    with every outfit in every batch its running statistics are those of the same mixture, and the
+    training batches' Chamfer in train and eval mode agree within 1% (tiny preset, three outfits);
   - the trained avatar stores each point's interpolated row (as FITE's per-point features), so a
     novel-scan fit of a ``pop`` avatar (:mod:`fite_core.avatar.fit_scan`) optimises per-point rows,
     not vertex codes (POP optimises its feature map).

@@ -1,26 +1,35 @@
 """Outfits trained together do not leak into each other (issue 17, item 1).
 
-Stage two draws every batch from all outfits' scans (fite_core.avatar.batches). When it trained one
-outfit per step in turn, BatchNorm's running statistics and Adam's moments followed whichever outfit
-came last, and a tight outfit trained beside a skirt and a dress scored up to 3x worse on its held-out
-scans than the same outfit trained alone (120 tiny steps: pop 5.37 alone vs 16.5 beside x1e-5, +208%;
-fite 5.13 vs 5.76, +12%). With batches across outfits: fite +8% (5.17 vs 5.60), within the 10% asked;
-pop +24% (5.39 vs 6.66 with its body-surface features; +33% with per-point features), and still +16%
-when trained beside them for 3x the steps (the same number of tight scans seen); beside two copies of
-itself under other names pop's tight is +8% (5.83): that much is each outfit's codes getting a third of
-the updates, the rest is the outfits' difference. pop's outfits share identical points and position
-maps, so only their learned codes tell them apart, which a tiny budget has not yet done. The pop
-bound below (35%) is the measured figure's, not the 10% goal: it catches the round-robin leak
-(+208%), not the rest.
+Every stage-two batch holds every outfit in equal shares (fite_core.avatar.batches, ``every_outfit``).
+When stage two trained one outfit per step in turn, BatchNorm's running statistics and Adam's moments
+followed whichever outfit came last, and a tight outfit trained beside a skirt and a dress scored up to
+3x worse on its held-out scans than the same outfit trained alone (120 tiny steps, batch 2: pop 5.37
+alone vs 16.5 beside x1e-5, +208%; fite 5.13 vs 5.76, +12%).
 
-What the rest is not (pop, tight alone / beside, x1e-5, the same 120 tiny steps; seed 1 of the
-base: 5.45 / 6.59, +21%): the codes' learning rate x10 (5.35 / 6.54, +22%); a decoder twice as wide
-(5.49 / 6.76, +23%); BatchNorm's running statistics recalibrated over an epoch (5.37 / 6.58, +22%,
-train/eval agreement unchanged at 6.5%); GroupNorm in the decoder instead of BatchNorm (5.78 / 6.49,
-+12%, but alone 7% worse, and +30% at batch 4: 5.68 / 7.36); no normalisation (5.99 / 11.68);
-codes initialised at std 0.1 (5.45 / 8.57). Batch 4 instead of 2 (twice the scans seen): 5.38 /
-6.08, +13% (seed 1: 5.33 / 6.36, +19%), the nearest to the goal, as 3x the steps (+16%) was: the rest
-shrinks with the scans tight's codes and the shared decoder get, the budget, not a setting of the loop.
+Measured since (tight alone / beside skirt and dress, held-out Chamfer x1e-5, tiny preset, 120 steps,
+one torch thread; "seeds" are the training's seed, the data are the same):
+
+- the reference's sampling (``frames``: one shuffled dataset of every outfit's scans, batch 2, so
+  tight is missing from about 2 batches in 5): pop 5.39 / 6.66 (+24%), fite 5.17 / 5.60 (+8%);
+- every outfit in every batch, batch 2 raised to the 3 outfits (one scan of each a step): pop 5.47 /
+  6.02 (+10%), fite beside 5.21;
+- batch 6 (two scans of each outfit a step; alone: its 4 scans): pop +5.5% / +16.5% / +8.9% over
+  seeds 0 / 1 / 2 (alone 5.39 / 5.32 / 5.39), fite +5.0% / +5.6% / +0.8% (alone 5.06 / 5.04 / 5.10);
+- batch 12, what this test runs: every training scan of every outfit in every step, so tight gets
+  exactly the scans beside the others that it gets alone and what is left is the leak through the
+  shared networks, not the split of the budget: pop 5.84 / 5.64 / 5.87 (+8.4% / +6.0% / +8.8%), fite
+  5.07 / 5.12 / 5.18 (+0.2% / +1.5% / +1.6%). With one outfit per step in turn (the old loop, at
+  batch 12, seed 0) pop's tight is 9.20 (+71%) and its case fails; fite's is 5.50 (+8.7%), within the
+  bound (its templates tell the outfits apart).
+
+pop's outfits share identical points and position maps, so only their learned codes tell them apart;
+fite's templates differ. What did not close pop's gap at batch 6, seed 1 (6.20 beside): the codes'
+L2 regulariser on the raw codes as POP has it instead of the interpolated rows (6.04), no geometric
+regulariser (6.17), a learned per-outfit offset added to every row (zero-init 5.88, N(0, 1) 5.85,
+N(0, 0.01) 6.11), all against 5.32 alone. Measured with ``frames`` before (pop, seed 0: 5.39 / 6.66):
+the codes' learning rate x10 (+22%), a decoder twice as wide (+23%), BatchNorm recalibrated over an
+epoch (+22%), GroupNorm (5.78 / 6.49, alone 7% worse), no normalisation (5.99 / 11.68), codes
+initialised at std 0.1 (5.45 / 8.57).
 """
 
 from __future__ import annotations
@@ -41,7 +50,8 @@ OUTFITS = ("tight", "skirt", "dress")
 FRAMES = 8  # 4 training and 4 held-out scans per outfit
 POINTS = 1000
 STEPS = 120  # enough for the round-robin leak to show (30 were not)
-TOLERANCE = {"fite": 0.10, "pop": 0.35}
+BATCH = 12  # every training scan of every outfit in every step (alone: tight's 4 scans): see the docstring
+TOLERANCE = {"fite": 0.10, "pop": 0.10}  # the issue's bound for both
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +65,7 @@ def tight_test(three_outfits: Stage2Data) -> list[OutfitTestSet]:
 
 
 def _tight_chamfer(method: str, data: Stage2Data, count: int, tests: list[OutfitTestSet]) -> float:
-    cfg = AvatarTrainConfig.preset("tiny", steps=STEPS)
+    cfg = AvatarTrainConfig.preset("tiny", steps=STEPS, batch_size=BATCH)
     with single_thread():
         if method == "fite":
             avatar = train_avatar(data.scans[:count], data.templates[:count], cfg, data.body).avatar
