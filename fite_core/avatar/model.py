@@ -16,8 +16,8 @@ Per point k (canonical template point p_k with skinning weights w_k and feature 
 - r_k = ``residual_scale`` x R_k r̂_k, n_k = normalise(R_k n̂_k);
 - q_k = T_k (p_k + c_k) + r_k (+ transl).
 
-A batch may mix outfits (stage two's training draws every batch from all outfits' frames, as
-the reference does): then ``points``, ``weights``, ``geom`` and ``uv`` carry a leading batch
+A batch may mix outfits (stage two's training puts every outfit in every batch:
+:mod:`fite_core.avatar.batches`): then ``points``, ``weights``, ``geom`` and ``uv`` carry a leading batch
 dimension, one point set per pose (each pose's own outfit's template points, the same count N
 for all), and the decoder's BatchNorm normalises over all of them at once.
 

@@ -3,14 +3,16 @@
 Shared: the U-Nets, the corrector C and the decoder D (:class:`PointAvatar`); per outfit: its
 template and its geometric features (per template point, :class:`GeometricFeatures`, for FITE;
 codes on the body's vertices smoothed over the mesh, :mod:`fite_core.avatar.surface_features`,
-for the ``pop`` baseline: ``AvatarNetConfig.geom_features``). Every batch draws its
-``batch_size`` scans from all outfits at once, as the reference does (one shuffled dataset of
-every outfit's scans: :mod:`fite_core.avatar.batches`), so BatchNorm's statistics and Adam's
-moments follow all outfits rather than whichever came last; each pose of the batch carries its
-own outfit's template points, and one decoder pass normalises over all of them. All randomness
-of a step (which scans, which template points, which GT points) comes from generators seeded by
-``(seed, step)`` and ``(seed, epoch)``, so a resumed run repeats exactly what an uninterrupted one
-would do, with no extra state in the checkpoint.
+for the ``pop`` baseline: ``AvatarNetConfig.geom_features``). Every batch holds every outfit, in
+equal shares of its ``batch_size`` scans (raised to the number of outfits when smaller; each
+outfit's scans shuffled per epoch as the reference shuffles them: :mod:`fite_core.avatar.batches`,
+``outfit_sampling``), so BatchNorm's statistics and Adam's moments follow all outfits in the same
+proportions at every step and every outfit's features get a gradient at every step (the
+reference's one shuffled dataset of all scans is ``outfit_sampling="frames"``); each pose of the
+batch carries its own outfit's template points, and one decoder pass normalises over all of them.
+All randomness of a step (which scans, which template points, which GT points) comes from
+generators seeded by ``(seed, step)`` and ``(seed, [outfit,] epoch)``, so a resumed run repeats
+exactly what an uninterrupted one would do, with no extra state in the checkpoint.
 
 Subsampling (the ``cpu`` preset): each pose of a step uses its own random subset of its
 template's points (the same count for every pose: ``points_per_step``, or the smallest template
