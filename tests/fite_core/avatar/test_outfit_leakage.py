@@ -34,6 +34,8 @@ initialised at std 0.1 (5.45 / 8.57).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import pytest
 import torch
 
@@ -52,6 +54,7 @@ POINTS = 1000
 STEPS = 120  # enough for the round-robin leak to show (30 were not)
 BATCH = 12  # every training scan of every outfit in every step (alone: tight's 4 scans): see the docstring
 TOLERANCE = {"fite": 0.10, "pop": 0.10}  # the issue's bound for both
+MODES_TOLERANCE = 0.05  # the issue's bound on BatchNorm's train/eval-mode agreement
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +67,13 @@ def tight_test(three_outfits: Stage2Data) -> list[OutfitTestSet]:
     return [load_test_set(three_outfits.dirs[0])]
 
 
-def _tight_chamfer(method: str, data: Stage2Data, count: int, tests: list[OutfitTestSet]) -> float:
+@dataclass(frozen=True)
+class _Trained:
+    chamfer: float  # tight's held-out Chamfer x1e-5
+    modes: float  # BatchNorm: eval-mode / train-mode Chamfer on the training batches
+
+
+def _train_tight(method: str, data: Stage2Data, count: int, tests: list[OutfitTestSet]) -> _Trained:
     cfg = AvatarTrainConfig.preset("tiny", steps=STEPS, batch_size=BATCH)
     with single_thread():
         if method == "fite":
@@ -73,15 +82,19 @@ def _tight_chamfer(method: str, data: Stage2Data, count: int, tests: list[Outfit
             avatar = train_pop_baseline(data.scans[:count], cfg, data.body, POINTS).avatar
         cell = evaluate_avatar(avatar, tests, ["fite"], config="points").cell("fite", "tight")
     assert cell is not None
-    return cell.chamfer_scaled
+    return _Trained(chamfer=cell.chamfer_scaled, modes=avatar.summary["batchnorm"]["ratio"])
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["fite", "pop"])
 def test_tight_trained_beside_skirt_and_dress_scores_as_tight_alone(method, three_outfits, tight_test):
-    alone = _tight_chamfer(method, three_outfits, 1, tight_test)
-    beside = _tight_chamfer(method, three_outfits, 3, tight_test)
+    """The issue's bound for both methods; and BatchNorm's two modes agree within 5% on the three outfits'
+    training batches (measured: within 1% for both; 6.8% for pop with the old round robin)."""
+    alone = _train_tight(method, three_outfits, 1, tight_test).chamfer
+    trained = _train_tight(method, three_outfits, 3, tight_test)
+    beside = trained.chamfer
     tol = TOLERANCE[method]
+    assert abs(trained.modes - 1.0) <= MODES_TOLERANCE, f"{method}: eval/train-mode Chamfer {trained.modes:.3f}"
     assert abs(beside - alone) <= tol * alone, f"{method}: tight alone {alone:.3f}, beside {beside:.3f} x1e-5"
 
 
