@@ -17,7 +17,7 @@ one torch thread; "seeds" are the training's seed, the data are the same):
   seeds 0 / 1 / 2 (alone 5.39 / 5.32 / 5.39), fite +5.0% / +5.6% / +0.8% (alone 5.06 / 5.04 / 5.10);
 - batch 12, what this test runs: every training scan of every outfit in every step, so tight gets
   exactly the scans beside the others that it gets alone and what is left is the leak through the
-  shared networks, not the split of the budget: pop 5.84 / 5.64 / 5.87 (+8.4% / +6.0% / +8.8%), fite
+  shared networks, not the split of the budget: pop 5.84 / 5.64 / 5.87 (+8.5% / +6.0% / +8.8%), fite
   5.07 / 5.12 / 5.18 (+0.2% / +1.5% / +1.6%). With one outfit per step in turn (the old loop, at
   batch 12, seed 0) pop's tight is 9.20 (+71%) and its case fails; fite's is 5.50 (+8.7%), within the
   bound (its templates tell the outfits apart).
