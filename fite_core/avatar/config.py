@@ -19,7 +19,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Literal, get_args
 
-from fite_core.avatar.batches import OUTFIT_SAMPLINGS, steps_per_epoch
+from fite_core.avatar.batches import DEFAULT_OUTFIT_SAMPLING, OUTFIT_SAMPLINGS, steps_per_epoch
 from fite_core.avatar.render import RenderConfig
 from fite_core.config_io import check_positive, config_from_dict
 from fite_core.errors import InvalidInputError
@@ -101,10 +101,14 @@ class DecoderConfig:
             ``none``: no normalisation.
         norm_groups: groups of ``group`` (every width must be a multiple of it).
 
-    The presets keep ``batch``. Measured on the tiny preset (120 steps, tight beside skirt and dress,
-    held-out Chamfer x1e-5): with ``group`` the two modes agree by construction (BatchNorm's: 6.3% apart
-    for ``pop``), but ``pop``'s tight trained alone is 7% worse (5.78 against 5.39) and beside the others
-    no better than with ``batch`` at batch 4 (7.36 against 6.08); ``none`` trains far worse (11.68).
+    The presets keep ``batch``: with every outfit in every batch (``outfit_sampling="every_outfit"``, the
+    default) its two modes agree within 1% on the training batches of three outfits (tiny preset, 120
+    steps: ``pop`` 0.5%, ``fite`` 0.7% at batch 2 raised to 3; at most 0.9% for either at batch 6 over
+    three seeds), so nothing calls for another normalisation. Measured before, with the reference's
+    ``frames`` sampling (tight beside skirt and dress, held-out Chamfer x1e-5): BatchNorm's modes 6.3%
+    apart for ``pop``; with ``group`` they agree by construction, but ``pop``'s tight trained alone is 7%
+    worse (5.78 against 5.39) and beside the others no better than with ``batch`` at batch 4 (7.36
+    against 6.08); ``none`` trains far worse (11.68).
     """
 
     trunk_widths: tuple[int, ...] = (256, 256, 256, 256)
@@ -362,8 +366,13 @@ class AvatarTrainConfig:
         epochs: passes over every training scan when ``steps`` is None (the reference: 401).
         steps: total optimizer steps (None: from ``epochs``).
         outfit_sampling: how batches draw scans from the outfits (:mod:`fite_core.avatar.batches`):
-            ``"frames"`` (the reference's: one shuffled dataset of every outfit's scans, so a batch
-            mixes outfits) or ``"balanced"`` (each outfit equally often, whatever its scan count).
+            ``"every_outfit"`` (the default: every batch holds every outfit in equal shares, the batch
+            raised to the number of outfits when smaller, each outfit's scans shuffled per epoch as the
+            reference shuffles them), ``"frames"`` (the reference's: one shuffled dataset of every
+            outfit's scans, so a batch mixes outfits but may miss some) or ``"balanced"`` (each outfit
+            equally often in the stream, whatever its scan count). Why the default: with ``frames`` an
+            outfit is missing from many batches and ``pop``'s outfits leaked into each other (see the
+            module :mod:`fite_core.avatar.batches`).
         points_per_step: template points used per pose per step (None: all; with outfits of
             different sizes, the smallest template's count).
         gt_points_per_step: GT points per scan per step (None: all).
@@ -375,9 +384,11 @@ class AvatarTrainConfig:
             exponential average that mostly follows the last batches) by their plain mean over one
             epoch of training batches (:mod:`fite_core.avatar.batchnorm`), so that animation (eval
             mode) normalises as training did on average. Off in the presets (the reference keeps the
-            running averages): on the tiny preset it left ``pop``'s train/eval gap over three outfits
-            where it was (6.5% against 6.3%; the gap is the spread of the batches' own statistics,
-            not the average's lag) and its held-out Chamfer within 1% (6.58 against 6.66 x1e-5).
+            running averages): with the reference's ``frames`` sampling on the tiny preset it left
+            ``pop``'s train/eval gap over three outfits where it was (6.5% against 6.3%; the gap was the
+            spread of the batches' own statistics, batches holding different outfits, not the average's
+            lag) and its held-out Chamfer within 1% (6.58 against 6.66 x1e-5); with every outfit in
+            every batch the gap is under 1% without it.
         device: torch device.
     """
 
@@ -389,7 +400,7 @@ class AvatarTrainConfig:
     batch_size: int = 4
     epochs: int = 401
     steps: int | None = None
-    outfit_sampling: str = "frames"
+    outfit_sampling: str = DEFAULT_OUTFIT_SAMPLING
     points_per_step: int | None = None
     gt_points_per_step: int | None = None
     num_threads: int | None = None
