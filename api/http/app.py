@@ -9,7 +9,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
-from api.core import pointbin
+from api.core import heap, pointbin
 from api.core.services import Services
 from api.core.settings import Settings, get_settings
 from api.core.webhooks import warn_default_secret
@@ -106,4 +106,6 @@ def app_from_env() -> FastAPI:
     except SettingsError as err:
         raise SystemExit(f"fite api: {err}") from None
     warn_default_secret(get_settings())
+    # last, after all that start-up imports and builds: full collections then skip it (api/core/heap.py)
+    heap.install()
     return app
