@@ -14,6 +14,9 @@ temporary FITE_DATA_DIR, and the machine's Redis (db ``service_stack.REDIS_DB``,
    repeats every polling figure N times in a row and adds the medians (``"run": "median"``, the
    values of each run, ``meets_target_every_run``); ``--only poll`` measures the polls alone, of a
    template job cancelled while queued, on an API without workers (no upload, training or posing).
+   This process freezes its heap before each run (a full collection of what it imported stopped the
+   clients' loop, a pause no user's client has) and reports its own longest collector pause in the
+   run (``client_gc_pause_max_ms``): a latency figure is the server's only when that pause is small.
 2. Upload of a ~200 MiB FITE scan npz (a synth scan resampled to :data:`BIG_SCAN_POINTS` points,
    cached under ``.bench/service/``), streamed by httpx from the file: MB/s over the whole request
    (validation included) and the API process's RSS before and at its peak (VmRSS sampled every
@@ -33,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import os
 import re
@@ -212,8 +216,36 @@ async def _poll_clients(url: str, pid: int, path: str, clients: int, count: int,
     return PollRun(latencies, wall, cpu_seconds(pid) - cpu0, time.process_time() - client0)
 
 
+class _GcPauses:
+    """This process's cyclic-collector pauses (ms) while installed: the clients' clock runs through them."""
+
+    def __init__(self) -> None:
+        self.ms: list[float] = []
+        self._t0 = 0.0
+
+    def __call__(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+        else:
+            self.ms.append((time.perf_counter() - self._t0) * 1000)
+
+    def __enter__(self) -> _GcPauses:
+        gc.callbacks.append(self)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        gc.callbacks.remove(self)
+
+
 def _poll_figures(label: str, url: str, pid: int, path: str, interval_s: float, target: float | None) -> list[dict]:
-    run = asyncio.run(_poll_clients(url, pid, path, POLL_CLIENTS, POLL_REQUESTS, interval_s))
+    # The clients run in this process, which holds what the data and the breakdown imported (the app, torch:
+    # ~500,000 objects). Its own full collection (every ~3 runs of 2,000 polls) paused the clients' event loop
+    # for 0.1-0.3 s, and every poll in flight counted the pause as latency: a stall no user's client has (a
+    # poller holds a small heap). Frozen here, this process's collections scan only what the runs allocate.
+    gc.collect()
+    gc.freeze()
+    with _GcPauses() as pauses:
+        run = asyncio.run(_poll_clients(url, pid, path, POLL_CLIENTS, POLL_REQUESTS, interval_s))
     n = len(run.latencies_s)
     extra = {
         "clients": POLL_CLIENTS,
@@ -222,6 +254,7 @@ def _poll_figures(label: str, url: str, pid: int, path: str, interval_s: float, 
         "throughput_rps": round(n / run.wall_s, 1),
         "server_cpu_ms_per_request": round(run.server_cpu_s * 1000 / n, 3),
         "client_cpu_ms_per_request": round(run.client_cpu_s * 1000 / n, 3),
+        "client_gc_pause_max_ms": round(max(pauses.ms, default=0.0), 2),  # the measuring process's own pauses
     }
     ms = [x * 1000 for x in run.latencies_s]
     figures = [
