@@ -288,6 +288,7 @@ def _poll_runs(
             "server_cpu_ms_per_request": round(statistics.median(cpu), 3),
             "server_cpu_ms_per_request_values": cpu,
             "throughput_rps": round(statistics.median(figs[i]["throughput_rps"] for figs in per_run), 1),
+            "client_gc_pause_max_ms": max(figs[i]["client_gc_pause_max_ms"] for figs in per_run),
             "loadavg_1m": round(os.getloadavg()[0], 2),
         }
         if target is not None:
