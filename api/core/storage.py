@@ -14,6 +14,7 @@ Both stores follow one contract (tests/api/test_storage_s3.py runs the same test
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import logging
 import os
@@ -35,6 +36,14 @@ log = logging.getLogger(__name__)
 
 CHUNK = 1 << 20
 MB = 1 << 20
+# the local store's volume counts as full below this much free space (an upload's or a job's next write
+# would fail); its readiness probe also writes this many bytes, which a full volume refuses
+MIN_FREE_BYTES = MB
+PROBE_BYTES = 4096
+
+
+class StoreFullError(OSError):
+    """The store's volume has no room left (``/readyz`` says so in fixed words)."""
 
 
 @dataclass(frozen=True)
@@ -161,12 +170,24 @@ class LocalStore:
             yield from sorted(p.relative_to(self.root).as_posix() for p in base.rglob("*") if p.is_file())
 
     def ping(self) -> None:
+        """Raise :class:`StoreFullError` when the volume is full (under :data:`MIN_FREE_BYTES` free, or a
+        small write refused with ENOSPC or EDQUOT), :class:`OSError` when the folder is unusable otherwise."""
         try:
             self.root.mkdir(parents=True, exist_ok=True)
+            usage = os.statvfs(self.root)
+            free = usage.f_bavail * usage.f_frsize
+            if free < MIN_FREE_BYTES:
+                raise StoreFullError(errno.ENOSPC, f"local store {self.root}: {free} bytes free")
             probe = self._temp()
-            probe.unlink()
+            try:
+                probe.write_bytes(bytes(PROBE_BYTES))
+            finally:
+                probe.unlink(missing_ok=True)
+        except StoreFullError:
+            raise
         except OSError as err:
-            raise OSError(f"local store {self.root}: {type(err).__name__}: {err}") from err
+            kind = StoreFullError if err.errno in (errno.ENOSPC, errno.EDQUOT) else OSError
+            raise kind(err.errno, f"local store {self.root}: {type(err).__name__}: {err}") from err
 
     def describe(self) -> str:
         return f"local directory {self.root}"

@@ -79,6 +79,43 @@ def test_readyz_with_storage_unusable(services: Services, tmp_path) -> None:
     assert r.json()["status"] == "unavailable: storage"
 
 
+def _assert_store_full(r, services: Services) -> None:
+    assert r.status_code == 503
+    body = r.json()
+    assert body["status"] == "unavailable: storage"
+    assert body["checks"]["storage"]["detail"] == "the artefact store's volume is full"
+    assert body["checks"]["database"]["ok"]
+    assert str(services.settings.data_dir) not in r.text and "errno" not in r.text.lower()
+
+
+def test_readyz_names_a_full_data_volume(services: Services, monkeypatch: pytest.MonkeyPatch) -> None:
+    import api.core.storage as storage
+
+    real = storage.os.statvfs
+
+    class Full:
+        def __init__(self, path: object) -> None:
+            self.f_frsize, self.f_bavail = real(path).f_frsize, 3  # 3 blocks free: under MIN_FREE_BYTES
+
+    with client_for(services) as c:
+        assert c.get("/readyz").json()["checks"]["storage"]["ok"]
+        monkeypatch.setattr(storage.os, "statvfs", Full)
+        _assert_store_full(c.get("/readyz"), services)
+
+
+def test_readyz_names_a_volume_that_refuses_a_write(services: Services, monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+    from pathlib import Path
+
+    def refuse(self: Path, data: bytes) -> int:
+        raise OSError(errno.ENOSPC, "No space left on device", str(self))
+
+    with client_for(services) as c:
+        monkeypatch.setattr(Path, "write_bytes", refuse)  # the free-space figure can lag (reserved blocks, quotas)
+        _assert_store_full(c.get("/readyz"), services)
+    assert not list((services.store.root / ".tmp").glob("*")), "the probe's file is left behind"
+
+
 def job_posts(services: Services, client: TestClient) -> dict[str, tuple[str, dict]]:
     """One job-creating request of each kind, each acceptable but for the broker."""
     sub = client.post("/v1/subjects", json={"name": "bob"}).json()

@@ -12,6 +12,7 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 
+from api.core.storage import StoreFullError
 from api.http.deps import ServicesDep
 
 router = APIRouter(tags=["health"])
@@ -21,6 +22,7 @@ FAILED_DETAIL = {
     "database": "the database does not answer",
     "storage": "the artefact store is not usable",
 }
+FULL_DETAIL = "the artefact store's volume is full"
 
 
 class Health(BaseModel):
@@ -62,7 +64,8 @@ def readyz(services: ServicesDep) -> JSONResponse:
             checks[name] = Check(ok=True, detail="ok", ms=round((time.perf_counter() - t0) * 1000, 1))
         except Exception as err:  # each dependency fails in its own way; name it and go on
             log.warning("readiness: %s failed: %s: %s", name, type(err).__name__, err)
-            checks[name] = Check(ok=False, detail=FAILED_DETAIL[name], ms=round((time.perf_counter() - t0) * 1000, 1))
+            detail = FULL_DETAIL if isinstance(err, StoreFullError) else FAILED_DETAIL[name]
+            checks[name] = Check(ok=False, detail=detail, ms=round((time.perf_counter() - t0) * 1000, 1))
     ok = all(c.ok for c in checks.values())
     body = Ready(
         status="ready" if ok else "unavailable: " + ", ".join(n for n, c in checks.items() if not c.ok), checks=checks
