@@ -37,6 +37,11 @@ log = logging.getLogger(__name__)
 PENDING = "fite_unreferenced_blobs"  # Session.info: keys whose count a delete lowered
 
 
+def scan_key(digest: str) -> str:
+    """The store key of a normalised scan npz of sha256 ``digest`` (content-addressed, shared by tenants)."""
+    return f"scans/{digest[:2]}/{digest}.npz"
+
+
 def hold_blobs(session: Session, keys: Iterable[str]) -> None:
     """One reference more per occurrence of each key, in the session's transaction (which holds the
     keys' rows locked until it ends): call it before the files are written."""

@@ -1,7 +1,8 @@
 """From an upload to validated FITE scans: a scan npz, a zip of scan npz frames, or a PLY/OBJ mesh
 plus its fit (JSON or npz). Everything is read by fite_core.data (never unpickling) and checked
 against the subject's body (closed mesh, the fit matches the body, betas agree) before anything
-is kept.
+is kept. A mesh sent without a fit (or a PLY of points with normals, no faces) is read in its
+declared units and up axis and kept as a bare scan (:func:`read_bare`) until a registration job fits it.
 
 Decompression is bounded: a scan npz holding keys other than a scan's is refused before anything is
 inflated; every zip member (of the upload's zip, and of each npz in it) is held to
@@ -21,6 +22,7 @@ from api.http.errors import ApiError
 
 if TYPE_CHECKING:
     from fite_core.body.model import BodyModel
+    from fite_core.data.bare_scan import BareScan
     from fite_core.data.npz import DecompressionBudget
     from fite_core.data.scan import Scan
 
@@ -29,14 +31,49 @@ MAX_ZIP_MEMBERS = 1000
 BUDGET_FACTOR = 4  # an upload's scans may unpack to this many times the upload limit, in all
 ACCEPTED = (
     "multipart/form-data with 'file': a FITE scan .npz (pose, transl, scan_v, scan_f, scan_pc, scan_n) or a .zip "
-    "of such .npz frames; or 'mesh' (.ply/.obj) with 'fit' (.json {\"pose\": [72], \"transl\": [3]} or .npz)"
+    "of such .npz frames; or 'mesh' (.ply/.obj) with 'fit' (.json {\"pose\": [72], \"transl\": [3]} or .npz); "
+    "or 'mesh' alone (a closed .ply/.obj, or a .ply of points with normals and no faces) with optional 'units' "
+    "(m, cm, mm) and 'up' (y, z): kept without a fit until a registration job fits it"
 )
+UNITS = ("m", "cm", "mm")
+UP_AXES = ("y", "z")
 
 
 @dataclass(frozen=True)
 class IntakeScan:
     filename: str
     scan: Scan
+
+
+@dataclass(frozen=True)
+class IntakeBare:
+    """A scan sent without a fit, read in its declared units and up axis (metres, Y up)."""
+
+    filename: str
+    scan: BareScan
+
+
+def is_bare(files: dict[str, tuple[Path, str]]) -> bool:
+    """The upload is a mesh (or point set) alone: a scan without a fit."""
+    return set(files) == {"mesh"}
+
+
+def read_bare(files: dict[str, tuple[Path, str]], units: str, up: str) -> IntakeBare:
+    """The bare scan of an upload of ``mesh`` alone; 422 naming the client's file and what is accepted."""
+    from fite_core.data.bare_scan import BARE_ACCEPTED, read_bare_scan
+    from fite_core.errors import InvalidInputError
+
+    if units not in UNITS:
+        raise ApiError(422, f"units {units!r}", " | ".join(UNITS))
+    if up not in UP_AXES:
+        raise ApiError(422, f"up {up!r}", " | ".join(UP_AXES))
+    path, name = files["mesh"]
+    path = _with_suffix(path, name, (".ply", ".obj"), "mesh")
+    try:
+        return IntakeBare(name, read_bare_scan(path, MESH_POINTS, units, up))
+    except InvalidInputError as err:
+        accepted = err.accepted if "units" in err.accepted else f"{err.accepted} ({BARE_ACCEPTED})"
+        raise ApiError(422, f"{name}: {err.problem}", accepted) from None
 
 
 def _with_suffix(path: Path, filename: str, allowed: tuple[str, ...], field: str) -> Path:

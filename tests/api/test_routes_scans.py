@@ -236,7 +236,6 @@ REFUSALS: dict[str, tuple[Files, int, tuple[str, ...]]] = {
         ("open.npz", "not watertight"),
     ),
     "scan far from the body": (_far, 422, ("far.npz", "from the body", "fit does not match")),
-    "mesh without a fit": (lambda s, p: {"mesh": ("m.ply", mesh_bytes(s, "ply"))}, 422, ("mesh",)),
     "fit without a mesh": (lambda s, p: {"fit": ("f.json", fit_json(s))}, 422, ("fit",)),
     "malformed fit JSON": (
         lambda s, p: {"mesh": ("m.ply", mesh_bytes(s, "ply")), "fit": ("f.json", b'{"pose": [0.0, 0.1')},

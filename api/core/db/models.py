@@ -42,6 +42,14 @@ class JobState(enum.StrEnum):
         return self in (JobState.SUCCEEDED, JobState.FAILED, JobState.CANCELLED)
 
 
+class ScanFit(enum.StrEnum):
+    """Where a scan's fit (pose and translation) came from."""
+
+    UPLOADED = "uploaded"  # sent with the scan
+    REGISTERED = "registered"  # found by a registration job (residuals on the row)
+    NONE = "none"  # none yet: a bare scan, stored until a registration job fits it
+
+
 class JobKind(enum.StrEnum):
     """What a job computes; each kind is one Celery task and runs on one queue."""
 
@@ -50,6 +58,7 @@ class JobKind(enum.StrEnum):
     FIT_SCAN = "fit_scan"  # a new scan becomes a new outfit of an avatar
     ANIMATION = "animation"  # an outfit of an avatar in a pose sequence
     EXPORT = "export"  # an animation as a mesh file (glb, PLY mesh zip, Poisson PLY zip)
+    REGISTER = "register"  # fits (and the shape) of a subject's scans uploaded without fits
 
     @property
     def queue(self) -> str:
@@ -146,6 +155,11 @@ class Scan(Base):
     (fite_core's scan checks) and the fingerprint of the body its fit was checked against; a job reads
     such a file after checking only its digest. Rows from before migration 0003 have neither: the
     worker validates their file once and records both.
+
+    ``fit`` (:class:`ScanFit`): a scan uploaded without a fit (``none``) is stored as a bare scan npz
+    (fite_core.data.bare_scan: points and normals, the closed mesh when it has one) until a registration
+    job replaces its file by the FITE scan npz with the fit it found (``registered``, the figures in
+    ``fit_residuals``); ``validated_sha256`` is then the new file's.
     """
 
     __tablename__ = "scans"
@@ -160,6 +174,8 @@ class Scan(Base):
     summary: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     validated_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     validated_body: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    fit: Mapped[str] = mapped_column(String(16), default=ScanFit.UPLOADED.value, server_default=ScanFit.UPLOADED.value)
+    fit_residuals: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
     outfit: Mapped[Outfit] = relationship(back_populates="scans")

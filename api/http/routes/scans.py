@@ -7,11 +7,12 @@ from pathlib import Path
 
 from fastapi import Request, Response
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from api.core.blobs import commit_and_release, hold_blobs
+from api.core.blobs import commit_and_release, hold_blobs, scan_key
 from api.core.bodies import subject_body
-from api.core.db.models import Outfit, Scan
+from api.core.db.models import Outfit, Scan, ScanFit, Tenant
 from api.core.services import Services
 from api.core.storage import file_sha256
 from api.http.caps import check_storage
@@ -19,10 +20,20 @@ from api.http.deps import ServicesDep, SessionDep, TenantDep, get_outfit, get_sc
 from api.http.errors import ApiError
 from api.http.pagination import LimitQuery, OffsetQuery, paginate
 from api.http.resources import delete_scan_blob
-from api.http.scan_intake import ACCEPTED, IntakeScan, check_against_body, read_scans
+from api.http.scan_intake import (
+    ACCEPTED,
+    UNITS,
+    UP_AXES,
+    IntakeBare,
+    IntakeScan,
+    check_against_body,
+    is_bare,
+    read_bare,
+    read_scans,
+)
 from api.http.schemas.common import Page, problems
 from api.http.schemas.outfits import ScanOut, ScanUploadOut
-from api.http.uploads import receive_form
+from api.http.uploads import ReceivedForm, receive_form
 
 router = tenant_router(tags=["scans"])
 
@@ -36,9 +47,26 @@ UPLOAD_DOC = {
                     "type": "object",
                     "properties": {
                         "file": {"type": "string", "format": "binary", "description": "scan .npz or .zip of them"},
-                        "mesh": {"type": "string", "format": "binary", "description": ".ply or .obj (with fit)"},
+                        "mesh": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": ".ply or .obj, with fit; alone: a scan without a fit (a closed mesh, "
+                            "or a .ply of points with normals and no faces)",
+                        },
                         "fit": {"type": "string", "format": "binary", "description": ".json or .npz (with mesh)"},
                         "split": {"type": "string", "enum": list(SPLITS), "default": "train"},
+                        "units": {
+                            "type": "string",
+                            "enum": list(UNITS),
+                            "default": "m",
+                            "description": "of a mesh sent without a fit",
+                        },
+                        "up": {
+                            "type": "string",
+                            "enum": list(UP_AXES),
+                            "default": "y",
+                            "description": "the up axis of a mesh sent without a fit",
+                        },
                     },
                 }
             }
@@ -56,8 +84,31 @@ def scan_out(scan: Scan) -> ScanOut:
         sha256=scan.sha256,
         size=scan.size,
         summary=scan.summary or {},
+        fit=scan.fit,
+        residuals=scan.fit_residuals,
         created_at=scan.created_at,
     )
+
+
+def _bare_summary(item: IntakeBare, units: str, up: str) -> dict:
+    scan = item.scan
+    return {
+        "kind": scan.kind,
+        "vertices": 0 if scan.vertices is None else int(len(scan.vertices)),
+        "faces": 0 if scan.faces is None else int(len(scan.faces)),
+        "points": int(len(scan.points)),
+        "repairs": list(scan.repairs),
+        "units": units,
+        "up": up,
+    }
+
+
+def _validate_bare(form_files: dict, units: str, up: str, workdir: Path) -> tuple[IntakeBare, Path]:
+    """A scan without a fit, validated and written as a bare scan npz (nothing is stored yet)."""
+    from fite_core.data.bare_scan import save_bare_scan
+
+    item = read_bare(form_files, units, up)
+    return item, save_bare_scan(workdir / "bare.npz", item.scan)
 
 
 def _summary(item: IntakeScan) -> dict:
@@ -82,11 +133,6 @@ def _validate(
     return [(item, save_scan(workdir / f"normalised_{i}.npz", item.scan)) for i, item in enumerate(items)], body
 
 
-def scan_key(digest: str) -> str:
-    """The store key of a normalised scan npz of sha256 ``digest`` (content-addressed, shared by tenants)."""
-    return f"scans/{digest[:2]}/{digest}.npz"
-
-
 def _store(services: Services, keyed: list[tuple[IntakeScan, Path, str]]) -> list[tuple]:
     """Put the normalised npz files in the store under their keys; returns (item, stored) pairs."""
     return [(item, services.store.put_file(key, path, move=True)) for item, path, key in keyed]
@@ -101,7 +147,8 @@ def _store(services: Services, keyed: list[tuple[IntakeScan, Path, str]]) -> lis
     openapi_extra=UPLOAD_DOC,
     description=f"Upload one scan, or a zip of scan frames. Accepted: {ACCEPTED}. Nothing is kept when any part "
     "is refused, nor when the normalised scans would take the tenant over its storage cap (413, "
-    "FITE_TENANT_MAX_STORAGE_MB).",
+    "FITE_TENANT_MAX_STORAGE_MB). A scan sent without a fit is stored with fit 'none' (a point set is "
+    "reconstructed later, by the registration job, not during the upload).",
 )
 async def upload_scans(
     outfit_id: str, request: Request, services: ServicesDep, session: SessionDep, tenant: TenantDep
@@ -113,13 +160,20 @@ async def upload_scans(
         services.settings.upload_dir,
         limit_bytes=services.settings.upload_limit_bytes,
         file_fields=("file", "mesh", "fit"),
-        text_fields=("split",),
+        text_fields=("split", "units", "up"),
     )
     try:
         split = form.fields.get("split", "train")
         if split not in SPLITS:
             raise ApiError(422, f"split {split!r}", "train or test")
         files = {name: (f.path, f.filename) for name, f in form.files.items()}
+        if is_bare(files):
+            return await _upload_bare(services, session, tenant, outfit, split, files, form)
+        declared = sorted({"units", "up"} & set(form.fields))
+        if declared:
+            raise ApiError(
+                422, f"{declared} sent with a fit", "'units' and 'up' only with a mesh sent alone (without a fit)"
+            )
         with tempfile.TemporaryDirectory(dir=form.directory) as work:
             normalised, body = await run_in_threadpool(_validate, services, outfit, files, Path(work))
             check_storage(session, tenant, sum(p.stat().st_size for _, p in normalised), services.settings)
@@ -145,6 +199,34 @@ async def upload_scans(
         rows.append(row)
     session.commit()
     return ScanUploadOut(scans=[scan_out(r) for r in rows])
+
+
+async def _upload_bare(
+    services: Services, session: Session, tenant: Tenant, outfit: Outfit, split: str, files: dict, form: ReceivedForm
+) -> ScanUploadOut:
+    """Store a scan sent without a fit (fit 'none'); the caller cleans the form up."""
+    units, up = form.fields.get("units", "m"), form.fields.get("up", "y")
+    with tempfile.TemporaryDirectory(dir=form.directory) as work:
+        item, path = await run_in_threadpool(_validate_bare, files, units, up, Path(work))
+        check_storage(session, tenant, path.stat().st_size, services.settings)
+        key = scan_key(file_sha256(path))
+        hold_blobs(session, [key])  # before the file: no delete takes it meanwhile
+        ((_, obj),) = await run_in_threadpool(_store, services, [(item, path, key)])
+    row = Scan(
+        outfit_id=outfit.id,
+        split=split,
+        key=obj.key,
+        sha256=obj.sha256,
+        size=obj.size,
+        filename=item.filename,
+        summary=_bare_summary(item, units, up),
+        validated_sha256=obj.sha256,  # the bare scan file as validated (fite_core.data.bare_scan)
+        validated_body=None,  # no fit: checked against no body
+        fit=ScanFit.NONE.value,
+    )
+    session.add(row)
+    session.commit()
+    return ScanUploadOut(scans=[scan_out(row)])
 
 
 @router.get(

@@ -9,6 +9,7 @@ from pydantic import BaseModel, Field
 from api.http.schemas.common import NAME_PATTERN, UtcDateTime
 
 Split = Literal["train", "test"]
+FitStatus = Literal["uploaded", "registered", "none"]
 
 
 class OutfitCreate(BaseModel):
@@ -33,6 +34,13 @@ class ScanOut(BaseModel):
     sha256: str = Field(description="of the stored (validated, normalised) FITE scan npz")
     size: int
     summary: dict[str, Any]
+    fit: FitStatus = Field(
+        description="'uploaded': sent with the scan; 'registered': found by a registration job "
+        "(POST /v1/subjects/{id}/registration-jobs); 'none': not yet (no template or avatar job takes the scan)"
+    )
+    residuals: dict[str, Any] | None = Field(
+        default=None, description="the registration's figures of the fit (millimetres, shares), once registered"
+    )
     created_at: UtcDateTime
 
 
