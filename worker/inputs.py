@@ -16,7 +16,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from api.core.bodies import subject_body
-from api.core.db.models import Animation, Artefact, Avatar, Base, Outfit, Scan, Subject
+from api.core.db.models import Animation, Artefact, Avatar, Base, Outfit, Scan, ScanFit, Subject
 from api.core.storage import StoredObject
 from worker.runner import InputMissingError, JobContext
 
@@ -119,6 +119,7 @@ def outfit_folder(ctx: JobContext, outfit: Outfit) -> OutfitFolder:
             s.expunge(scan)
     if not scans:
         raise InputMissingError(f"outfit {outfit.id} ({outfit.name}) has no training scans any more")
+    refuse_unfitted(outfit.subject_id, [s for s in scans if s.fit == ScanFit.NONE.value])
     folder = ctx.scratch / "outfits" / outfit.name / "train"
     folder.mkdir(parents=True, exist_ok=True)
     for old in folder.iterdir():
@@ -130,6 +131,18 @@ def outfit_folder(ctx: JobContext, outfit: Outfit) -> OutfitFolder:
         link_into(src, folder / name)
         names[name] = scan
     return OutfitFolder(folder.parent, names)
+
+
+def refuse_unfitted(subject_id: str | None, scans: list[Scan]) -> None:
+    """A job's scans without fits (uploaded bare since the job was accepted) refuse the job."""
+    from fite_core.errors import InvalidInputError
+
+    if scans:
+        route = f"POST /v1/subjects/{subject_id or '{subject_id}'}/registration-jobs"
+        raise InvalidInputError(
+            f"scan(s) {', '.join(s.id for s in scans[:20])} have no fit yet",
+            f"scans with fits (a registration job, {route}, gives them fits)",
+        )
 
 
 def record_validated(ctx: JobContext, folder: OutfitFolder, body_fingerprint: str) -> None:
@@ -168,6 +181,8 @@ def uploaded_scan(ctx: JobContext, scan: Scan) -> FiteScan:
     from fite_core.data import load_scan, load_validated_scan
 
     path = local_file(ctx, scan.key, f"scan {scan.id}")
+    if scan.fit == ScanFit.NONE.value:
+        refuse_unfitted(None, [scan])
     if scan.validated_sha256 is not None:
         return load_validated_scan(path, scan.validated_sha256)
     return load_scan(path)

@@ -27,6 +27,7 @@ from worker.runner import run_job  # noqa: E402
 from worker.tasks.animation import AvatarCache, pose_points, run_animation  # noqa: E402
 from worker.tasks.avatar import run_avatar, run_fit_scan  # noqa: E402
 from worker.tasks.export import run_export  # noqa: E402
+from worker.tasks.register import run_register  # noqa: E402
 from worker.tasks.template import run_template  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -48,6 +49,7 @@ BODIES = {
     JobKind.FIT_SCAN: run_fit_scan,
     JobKind.ANIMATION: run_animation,
     JobKind.EXPORT: run_export,
+    JobKind.REGISTER: run_register,
 }
 
 

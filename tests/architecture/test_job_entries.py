@@ -42,10 +42,10 @@ JOB_CALLERS = {
     "animation_job": ("fite_core/cli/avatar_cmd.py:animate", "worker/tasks/animation.py:run_animation"),
     "export_job": ("fite_core/cli/export_cmd.py:export", "worker/tasks/export.py:run_export"),
     "preview_job": ("fite_core/cli/export_cmd.py:preview", "worker/tasks/export.py:avatar_preview"),
+    "register_job": ("fite_core/cli/register_cmd.py:register", "worker/tasks/register.py:run_register"),
 }
-# entries the service does not run yet (no worker task): their CLI command alone. Registration gets its
-# worker task with the service's registration job (issue 20 item 4); it then moves to JOB_CALLERS.
-CLI_ONLY_CALLERS = {"register_job": ("fite_core/cli/register_cmd.py:register",)}
+# entries the service does not run yet (no worker task): their CLI command alone
+CLI_ONLY_CALLERS: dict[str, tuple[str, ...]] = {}
 
 
 def _callers() -> list[Path]:

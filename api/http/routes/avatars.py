@@ -12,11 +12,12 @@ from sqlalchemy import select
 
 from api.core import pointbin
 from api.core.blobs import commit_and_release
-from api.core.db.models import Avatar, JobKind, Outfit, Scan, Subject
+from api.core.db.models import Avatar, JobKind, Outfit, Scan, ScanFit, Subject
 from api.core.pose_slots import Admission
 from api.core.queue import POSE_QUEUE, POSE_TASK
 from api.http.deps import ServicesDep, SessionDep, TenantDep, get_avatar, get_subject, tenant_router, trained_artefact
 from api.http.errors import ApiError
+from api.http.fits import refuse_unfitted, unfitted_scan_ids
 from api.http.jobs import IDEMPOTENCY_HEADER, NewJob, submit_job
 from api.http.pagination import LimitQuery, OffsetQuery, paginate
 from api.http.resources import delete_avatar_files
@@ -79,6 +80,7 @@ def create_avatar(
                     f"outfit {oid} ({outfit.name}) has no template yet",
                     "outfits whose template job succeeded (or baseline: 'pop')",
                 )
+        refuse_unfitted(unfitted_scan_ids(session, body.outfit_ids), subject.id)
         avatar = Avatar(subject_id=subject.id, name=body.name, outfit_ids=list(body.outfit_ids), baseline=body.baseline)
         session.add(avatar)
         session.flush()
@@ -145,6 +147,8 @@ def create_fit_scan_job(
         scan = session.get(Scan, body.scan_id)
         if scan is None or scan.outfit.subject_id != avatar.subject_id:
             raise ApiError(422, f"no scan {body.scan_id!r} of subject {avatar.subject_id}", "a scan of that subject")
+        if scan.fit == ScanFit.NONE.value:
+            refuse_unfitted([scan.id], avatar.subject_id)
         if body.outfit not in (avatar.outfit_names or []):
             raise ApiError(422, f"the avatar has no outfit {body.outfit!r}", f"one of {avatar.outfit_names}")
         name = body.name or scan.outfit.name

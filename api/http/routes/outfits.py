@@ -11,6 +11,7 @@ from api.core.blobs import commit_and_release
 from api.core.db.models import JobKind, Outfit, Scan, Subject
 from api.http.deps import ServicesDep, SessionDep, TenantDep, get_outfit, get_subject, tenant_router
 from api.http.errors import ApiError
+from api.http.fits import refuse_unfitted, unfitted_scan_ids
 from api.http.jobs import IDEMPOTENCY_HEADER, NewJob, submit_job
 from api.http.pagination import LimitQuery, OffsetQuery, paginate
 from api.http.resources import delete_outfit_files
@@ -103,7 +104,8 @@ def create_template_job(
     response: Response,
     idempotency_key: IdempotencyKey = None,
 ) -> JobOut:
-    """Stage one of the outfit (the subject's diffused skinning field is computed first when missing)."""
+    """Stage one of the outfit (the subject's diffused skinning field is computed first when missing); 409
+    while a training scan of the outfit has no fit (a registration job gives it one)."""
     outfit = get_outfit(session, tenant, outfit_id)
 
     def new_job() -> NewJob:
@@ -113,6 +115,7 @@ def create_template_job(
                 409, f"outfit {outfit.id} has {n} training scan(s)", f"at least {MIN_TRAIN_SCANS} training scans"
             )
         subject: Subject = outfit.subject
+        refuse_unfitted(unfitted_scan_ids(session, [outfit.id]), subject.id)
         params = {"preset": body.preset, "steps": body.steps, "resolution": services.settings.skinning_resolution}
         return NewJob(outfit.id, subject.id, params)
 

@@ -52,6 +52,18 @@ class AvatarCreate(JobCommon):
     )
 
 
+class RegistrationJobCreate(JobCommon):
+    preset: Literal["fast", "default"] = Field(
+        default="default", description="registration settings ('fast': fewer steps and coarser grids, for a quick look)"
+    )
+    steps: int | None = Field(default=None, ge=1, le=100_000, description="steps of a scan's full fit")
+    calibration: str | None = Field(
+        default=None,
+        description="id of the scan fitted first, whose fit sets the subject's shape (default: the fit chooses; "
+        "a canonical or A/T pose is best)",
+    )
+
+
 class FitScanJobCreate(JobCommon):
     scan_id: str = Field(description="an uploaded scan (of any outfit of the avatar's subject)")
     outfit: str = Field(description="the avatar's outfit whose template the new outfit uses")
