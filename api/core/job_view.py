@@ -39,7 +39,7 @@ class JobOut(BaseModel):
     id: str
     kind: JobKind
     state: JobState
-    target_id: str = Field(description="the outfit, avatar or animation the job makes (a registration job: its subject)")
+    target_id: str = Field(description="the outfit, avatar or animation the job makes (registration: the subject)")
     subject_id: str | None
     params: dict[str, Any]
     progress: Progress

@@ -104,6 +104,7 @@ class Settings(BaseSettings):
         time_limit_fit_scan_s: longest run of a fit-scan job.
         time_limit_animation_s: longest run of an animation job.
         time_limit_export_s: longest run of an export job (a mesh file of an animation).
+        time_limit_register_s: longest run of a registration job (fits of a subject's scans without fits).
         reaper: run the job reaper (api/core/reaper.py) in this process: every API process and worker starts
             it, one of them (a Redis lock) scans the job rows every ``reap_interval_s``.
         reap_interval_s: seconds between two scans of the reaper; a running job whose heartbeat is older
@@ -163,6 +164,7 @@ class Settings(BaseSettings):
     time_limit_fit_scan_s: float = Field(default=2 * 3600.0, gt=0)
     time_limit_animation_s: float = Field(default=1800.0, gt=0)
     time_limit_export_s: float = Field(default=1800.0, gt=0)
+    time_limit_register_s: float = Field(default=2 * 3600.0, gt=0)
     # the job reaper (api/core/reaper.py): recovery from dead workers and lost tasks
     reaper: bool = True
     reap_interval_s: float = Field(default=15.0, gt=0)
