@@ -113,6 +113,44 @@ class FiteClient:
             files = {"mesh": (mesh.name, fm), "fit": (fit.name, ff)}
             return self._json("POST", f"/v1/outfits/{outfit_id}/scans", files=files, data={"split": split})["scans"]
 
+    def upload_bare_scan(
+        self, outfit_id: str, mesh: str | Path, units: str = "m", up: str = "y", split: str = "train"
+    ) -> list[dict[str, Any]]:
+        """A scan without a fit: a closed .ply/.obj mesh, or a .ply of points with normals (no faces), in
+        ``units`` (m, cm, mm) with ``up`` (y, z) as its up axis; stored with ``fit: "none"`` until a
+        registration job (:meth:`start_registration`) fits it."""
+        mesh = Path(mesh)
+        with mesh.open("rb") as fm:
+            files = {"mesh": (mesh.name, fm)}
+            data = {"split": split, "units": units, "up": up}
+            return self._json("POST", f"/v1/outfits/{outfit_id}/scans", files=files, data=data)["scans"]
+
+    def scans(self, outfit_id: str, split: str | None = None) -> list[dict[str, Any]]:
+        """The outfit's scans (every page), each with its ``fit`` status and, once registered, ``residuals``."""
+        out: list[dict[str, Any]] = []
+        params: dict[str, Any] = {"limit": 100, "offset": 0} | ({"split": split} if split else {})
+        while True:
+            page = self._json("GET", f"/v1/outfits/{outfit_id}/scans", params=params)
+            out += page["items"]
+            params["offset"] += len(page["items"])
+            if not page["items"] or params["offset"] >= page["total"]:
+                return out
+
+    def start_registration(
+        self,
+        subject_id: str,
+        preset: str = "default",
+        steps: int | None = None,
+        calibration: str | None = None,
+        webhook_url: str | None = None,
+        idempotency_key: str | None = None,
+    ) -> JobDict:
+        """Fit the subject's scans uploaded without fits (and, once, its shape)."""
+        body = self._job_body(webhook_url, preset=preset, steps=steps, calibration=calibration)
+        return self._json(
+            "POST", f"/v1/subjects/{subject_id}/registration-jobs", json=body, headers=self._headers(idempotency_key)
+        )
+
     def start_template(
         self,
         outfit_id: str,

@@ -3,7 +3,10 @@
 Starts `fite serve` (API, a worker per queue, an embedded Redis), makes synthetic skirt scans
 (`fite synth`), uploads them with the Python client, trains the template (stage one) and the
 avatar (stage two) with short cpu-preset runs, animates the built-in dance, downloads its frames
-and stops the service. Only the demo's own steps and progress are printed: the service's logs go to
+and stops the service. With ``--bare`` (``make demo BARE=1``) the scans go up as bare meshes (PLY, no
+fits, in Z-up millimetres as a scanner might give them), a registration job finds their fits and
+the subject's shape, and training goes on from those.
+Only the demo's own steps and progress are printed: the service's logs go to
 files under its data dir (``service/logs/``), its banner to ``serve.out``, and only its warnings and
 errors reach the console.
 """
@@ -48,12 +51,33 @@ class ProgressPrinter:
         )
 
 
+def bare_meshes(scans: list[Path], out: Path) -> list[Path]:
+    """Each scan's mesh alone as a PLY in Z-up millimetres (its fit left out)."""
+    import numpy as np
+    import trimesh
+
+    from fite_core.data.axes import Z_UP_TO_Y_UP
+
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for path in scans:
+        with np.load(path) as d:
+            verts = d["scan_v"] @ Z_UP_TO_Y_UP * 1000.0  # Y-up metres -> Z-up millimetres
+            faces = d["scan_f"]
+        target = out / f"{path.stem}.ply"
+        trimesh.Trimesh(verts, faces, process=False).export(target)
+        paths.append(target)
+    return paths
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("out/demo"))
     parser.add_argument("--steps", type=int, default=300, help="optimizer steps of each stage")
     parser.add_argument("--frames", type=int, default=24, help="synthetic frames (half are training scans)")
     parser.add_argument("--port", type=int, default=8123)
+    parser.add_argument("--bare", action="store_true", help="upload bare meshes (no fits) and register them first")
+    parser.add_argument("--register-preset", default="default", help="registration preset with --bare: default | fast")
     args = parser.parse_args()
     t_start = time.monotonic()
     out: Path = args.out
@@ -82,9 +106,26 @@ def main() -> int:
             subject = c.create_subject("demo")
             outfit = c.create_outfit(subject["id"], "skirt")
             scans = sorted((synth / "skirt" / "train").glob("*.npz"))
-            print(f"== uploading {len(scans)} training scans", flush=True)
-            for path in scans:
-                c.upload_scan(outfit["id"], path)
+            if args.bare:
+                meshes = bare_meshes(scans, out / "bare")
+                print(f"== uploading {len(meshes)} bare meshes (no fits; Z-up millimetres)", flush=True)
+                for path in meshes:
+                    c.upload_bare_scan(outfit["id"], path, units="mm", up="z")
+                print(f"== registration: fits and shape of the bare scans ({args.register_preset} preset)", flush=True)
+                job = c.start_registration(subject["id"], preset=args.register_preset)
+                job = c.wait(job["id"], on_progress=ProgressPrinter("register"), poll_s=2)
+                for scan in c.scans(outfit["id"]):
+                    r = scan["residuals"] or {}
+                    print(
+                        f"  {scan['filename']}: {scan['fit']}, scan-to-body median "
+                        f"{r.get('scan_to_body_median_mm')} mm, {r.get('outside_mean_mm')} mm outside on average, "
+                        f"fit check {r.get('fit_check')}",
+                        flush=True,
+                    )
+            else:
+                print(f"== uploading {len(scans)} training scans", flush=True)
+                for path in scans:
+                    c.upload_scan(outfit["id"], path)
             print(f"== stage one: the skirt's template ({args.steps} steps; the skinning field first)", flush=True)
             job = c.start_template(outfit["id"], preset="cpu", steps=args.steps)
             c.wait(job["id"], on_progress=ProgressPrinter("template"), poll_s=2)
