@@ -29,6 +29,7 @@ OPERATIONS = {
     "deleteSubject": ("DELETE", "/v1/subjects/{subject_id}"),  # subjects
     "createOutfit": ("POST", "/v1/subjects/{subject_id}/outfits"),  # subjects
     "listOutfits": ("GET", "/v1/subjects/{subject_id}/outfits"),  # subjects
+    "createRegistrationJob": ("POST", "/v1/subjects/{subject_id}/registration-jobs"),  # scans_without_fits
     "getOutfit": ("GET", "/v1/outfits/{outfit_id}"),  # subjects
     "deleteOutfit": ("DELETE", "/v1/outfits/{outfit_id}"),  # subjects
     "createTemplateJob": ("POST", "/v1/outfits/{outfit_id}/template-jobs"),  # jobs
@@ -72,6 +73,7 @@ UNKNOWN = {
     "deleteSubject": ("subject", {}),
     "createOutfit": ("subject", {"json": {"name": "skirt"}}),
     "listOutfits": ("subject", {}),
+    "createRegistrationJob": ("subject", {"json": {}}),
     "getOutfit": ("outfit", {}),
     "deleteOutfit": ("outfit", {}),
     "createTemplateJob": ("outfit", {"json": {}}),
