@@ -17,6 +17,7 @@ from api.core.services import Services
 from fite_core.data import points_ply_bytes
 from fite_core.data.axes import Z_UP_TO_Y_UP
 from tests.api.routes_support import (  # noqa: F401
+    add_avatar,
     assert_nothing_kept,
     assert_problem,
     base_scan_fixture,
@@ -153,6 +154,14 @@ def test_avatar_job_over_a_scan_without_a_fit_is_409_naming_it(
     client: TestClient, subject: dict, outfit: dict, mixed: str
 ) -> None:
     r = client.post("/v1/avatars", json={"subject_id": subject["id"], "outfit_ids": [outfit["id"]], "baseline": "pop"})
+    assert_problem(r, 409, mixed, "no fit")
+
+
+def test_fit_scan_job_on_a_scan_without_a_fit_is_409_naming_it(
+    client: TestClient, services: Services, subject: dict, outfit: dict, mixed: str
+) -> None:
+    avatar_id, _ = add_avatar(services, subject["id"], [outfit["id"]], ["skirt"])
+    r = client.post(f"/v1/avatars/{avatar_id}/fit-scan-jobs", json={"scan_id": mixed, "outfit": "skirt", "name": "new"})
     assert_problem(r, 409, mixed, "no fit")
 
 
