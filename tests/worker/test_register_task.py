@@ -28,7 +28,7 @@ from tests.api.routes_support import (  # noqa: F401 (fixtures)
 )
 from tests.service_fixtures import synth_root  # noqa: F401 (fixture)
 from worker.runner import run_job
-from worker.tasks.register import run_register
+from worker.tasks.register import run_register, within_shape_space
 
 
 @pytest.fixture
@@ -96,3 +96,9 @@ def test_registration_job_fits_bare_meshes_and_a_point_scan(
     assert r.status_code == 202, r.text  # no scan without a fit any more
     r = client.post(f"/v1/subjects/{subject['id']}/registration-jobs", json={})
     assert r.status_code == 409
+
+
+def test_fitted_betas_are_kept_in_the_bodys_shape_space() -> None:
+    """The fit may leave the body's range (a subject's betas must lie in it): clipped, and said which."""
+    assert within_shape_space([0.5, -2.26, 3.0], 2.0) == ([0.5, -2.0, 2.0], [1, 2])
+    assert within_shape_space([0.5, -2.26], None) == ([0.5, -2.26], [])

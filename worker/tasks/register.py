@@ -31,6 +31,15 @@ SCAN_SAMPLES = 20_000  # points sampled from a reconstructed point scan (as many
 STAGE = "register.scans"
 
 
+def within_shape_space(betas: list[float], limit: float | None) -> tuple[list[float], list[int]]:
+    """``betas`` clipped to the body's ``[-limit, limit]`` (a subject's betas must lie there, see
+    api/core/bodies.py), and the indices that were clipped (``limit`` None: none)."""
+    if limit is None:
+        return list(betas), []
+    clipped = [k for k, b in enumerate(betas) if abs(b) > limit]
+    return [max(-limit, min(limit, b)) for b in betas], clipped
+
+
 def _waiting(ctx: JobContext, subject: Subject, ids: list[str]) -> list[Scan]:
     """The job's scans that still exist and still have no fit, in the job's order."""
     with ctx.services.db.session() as s:
@@ -102,6 +111,11 @@ def run_register(ctx: JobContext) -> dict[str, Any]:
     outcome = register_job(prepared, body, config, calibration=calibration, progress=ctx.progress)
     result = outcome.result
     betas = None if shape_fixed or result.betas is None else [float(b) for b in result.betas]
+    clipped: list[int] = []
+    if betas is not None:  # the fit does not bound the shape to the body's range: the subject's must be in it
+        betas, clipped = within_shape_space(betas, body.beta_limit)
+        if clipped:
+            log.warning("registration betas %s beyond the body's limit %s: clipped", clipped, body.beta_limit)
     shaped = body if betas is None else subject_body(ctx.services.settings, subject.body, betas)
     fingerprint = shaped.fingerprint()
     check = FitCheckConfig()
@@ -171,6 +185,7 @@ def run_register(ctx: JobContext) -> dict[str, Any]:
         "calibration": result.calibration,
         "betas": betas if betas is not None else subject.betas,
         "shape_fitted": betas is not None,
+        "betas_clipped": clipped,  # indices of fitted betas beyond the body's beta_limit, clipped to it
         "fit_check_failed": [s.id for s, _, _, r, _, _ in made if r["fit_check"] != "passed" and s.id in registered],
         "seconds": round(time.perf_counter() - t0, 1),
     }
