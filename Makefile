@@ -76,13 +76,15 @@ bench: install
 # an embedded Redis), synthetic skirt scans uploaded with the Python client, stage one and stage
 # two with short cpu-preset runs, the built-in dance animated and its 127 frames downloaded to
 # out/demo/dance/, the service stopped. `make demo BARE=1`: the scans go up as bare meshes (no fits, Z-up
-# millimetres) and a registration job fits them first.
+# millimetres) and a registration job fits them first (REGISTER_PRESET=fast; `default` is slower).
 FITE := $(VENV)/bin/fite
 DEMO := out/demo
 DEMO_STEPS ?= 300
+REGISTER_PRESET ?= fast
 DANCE := fite_core/data/assets/motions/dance_127f.npz
 demo: install
-	$(PY) tools/service_demo.py --out $(DEMO)$(if $(BARE),-bare) --steps $(DEMO_STEPS) $(if $(BARE),--bare)
+	$(PY) tools/service_demo.py --out $(DEMO)$(if $(BARE),-bare) --steps $(DEMO_STEPS) \
+	  $(if $(BARE),--bare --register-preset $(REGISTER_PRESET))
 
 # The same science with the command line only, no service.
 demo-cli: install
