@@ -89,10 +89,15 @@ def make_stage2_data(root: Path, outfits: tuple[str, ...], frames: int, num_poin
     """The synthetic subject (test preset, seed 0) generated in ``root/synth``, with stand-in templates of
     ``num_points`` points."""
     generate(root / "synth", outfits=outfits, frames=frames, seed=0, config="test")
-    dirs = [root / "synth" / o for o in outfits]
+    return load_stage2_data(root / "synth", outfits, num_points)
+
+
+def load_stage2_data(synth: Path, outfits: tuple[str, ...], num_points: int = STANDIN_POINTS) -> Stage2Data:
+    """:class:`Stage2Data` of a synthetic subject generated before in ``synth`` (read only)."""
+    dirs = [synth / o for o in outfits]
     body = load_body(dirs[0] / "body.npz")
     return Stage2Data(
-        root=root,
+        root=synth.parent,
         dirs=dirs,
         body=body,
         templates=[standin_template(d, body, num_points) for d in dirs],
