@@ -2,6 +2,9 @@
 
 - ``synth_root``: `fite synth` data (outfit ``skirt``, 6 frames: 3 train + 3 test scans), made once
   per test run and shared by the xdist workers (read it, never write into it).
+- ``small_subject_root``: `fite synth --config test` data (outfits ``tight`` and ``skirt``, 6 frames,
+  seed 0), made once per test run and shared by the xdist workers: the stage-one and stage-two
+  tests' subject (read it, never write into it).
 - ``db_url``: a migrated empty database per test, SQLite unless the test asks for PostgreSQL
   (tests/conftest.py: marker ``postgresql``, or ``parametrize("db_url", [...], indirect=True)``).
   SQLite: a copy of a file migrated once per process; PostgreSQL (the machine's server, database
@@ -79,6 +82,17 @@ def make_synth(out: Path, outfits: tuple[str, ...] = ("skirt",), frames: int = 6
     return out
 
 
+SMALL_SUBJECT_OUTFITS = ("tight", "skirt")
+
+
+def make_small_subject(out: Path) -> Path:
+    """The stage-one and stage-two tests' subject: outfits tight and skirt, 6 frames, test preset, seed 0."""
+    from fite_core.synthetic import generate
+
+    generate(out, SMALL_SUBJECT_OUTFITS, frames=6, seed=0, config="test")
+    return out
+
+
 def run_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The test run's temporary folder, the same for every xdist worker (each worker's own basetemp
     is a folder in it)."""
@@ -107,6 +121,16 @@ def shared_dir(tmp_path_factory: pytest.TempPathFactory, name: str, make: Callab
 @pytest.fixture(scope="session")
 def synth_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return shared_dir(tmp_path_factory, "synth", make_synth)
+
+
+def small_subject(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The run's one copy of :func:`make_small_subject` (``run_root/synth-small``)."""
+    return shared_dir(tmp_path_factory, "synth-small", make_small_subject)
+
+
+@pytest.fixture(scope="session")
+def small_subject_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return small_subject(tmp_path_factory)
 
 
 def pg_available() -> bool:

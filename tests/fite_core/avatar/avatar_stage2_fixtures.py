@@ -9,13 +9,16 @@ from __future__ import annotations
 import pytest
 
 from fite_core.avatar.train import AvatarTrainResult, train_avatar
-from testkit.stage2 import TINY_TRAIN, Stage2Data, make_stage2_data, with_steps
+from testkit.stage2 import TINY_TRAIN, Stage2Data, load_stage2_data, with_steps
 from tests.fite_core.avatar.avatar_fixtures import single_thread
+from tests.service_fixtures import SMALL_SUBJECT_OUTFITS, small_subject
 
 
 @pytest.fixture(scope="session")
 def stage2_data(tmp_path_factory: pytest.TempPathFactory) -> Stage2Data:
-    return make_stage2_data(tmp_path_factory.mktemp("stage2"), ("tight", "skirt"), 6)
+    """The run's small synthetic subject (tight and skirt, 6 frames; shared with the stage-one tests) and
+    stand-in templates."""
+    return load_stage2_data(small_subject(tmp_path_factory), SMALL_SUBJECT_OUTFITS)
 
 
 @pytest.fixture(scope="session")

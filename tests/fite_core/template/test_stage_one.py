@@ -1,3 +1,4 @@
+# ruff: noqa: F811 (pytest fixtures imported from stage_one_fixtures)
 """Stage one end to end on small synthetic data, and its input checks."""
 
 from __future__ import annotations
@@ -19,11 +20,7 @@ from fite_core.template.inputs import load_outfit_scans
 from fite_core.template.quality import volumetric_iou
 from fite_core.template.train import train_template
 from tests.fite_core.template import stage_one_fixtures as fx
-
-
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    return fx.synth_data(tmp_path_factory.mktemp("synth"))
+from tests.fite_core.template.stage_one_fixtures import coarse_field, coarse_field_path, data  # noqa: F401 (fixtures)
 
 
 def _copy_outfit(data, tmp_path, outfit="skirt"):
@@ -66,7 +63,7 @@ def test_open_scan_is_refused(data, tmp_path):
         load_outfit_scans(folder, fx.body())
 
 
-def test_field_of_another_body_is_refused():
+def test_field_of_another_body_is_refused(coarse_field):
     other = fx.body().__class__(
         vertices=fx.body().vertices * 1.01,
         faces=fx.body().faces,
@@ -75,7 +72,7 @@ def test_field_of_another_body_is_refused():
         parents=fx.body().parents,
     )
     with pytest.raises(IncompatibleArtefactError, match="computed for body"):
-        fx.coarse_field().check_body(other)
+        coarse_field.check_body(other)
 
 
 def _chosen_check(history, tolerance):
@@ -88,12 +85,12 @@ def _chosen_check(history, tolerance):
     return chosen
 
 
-def test_keep_best_prefers_the_latest_check_within_the_tolerance(data, monkeypatch):
+def test_keep_best_prefers_the_latest_check_within_the_tolerance(data, coarse_field, monkeypatch):
     import fite_core.template.train as train_module
     from fite_core.template.train import TemplateTask
 
     task = TemplateTask(
-        load_outfit_scans(data / "tight", fx.body()), fx.body(), fx.coarse_field(), StageOneConfig.preset("cpu")
+        load_outfit_scans(data / "tight", fx.body()), fx.body(), coarse_field, StageOneConfig.preset("cpu")
     )
     scores = iter([0.80, 0.86, 0.85, 0.70, 0.845, 0.90, 0.60])
     monkeypatch.setattr(train_module, "template_fidelity", lambda task, resolution: next(scores))
@@ -110,7 +107,7 @@ def test_keep_best_prefers_the_latest_check_within_the_tolerance(data, monkeypat
 
 
 @pytest.mark.slow
-def test_tiny_stage_one_learns_the_tight_outfit(data, tmp_path):
+def test_tiny_stage_one_learns_the_tight_outfit(data, coarse_field, tmp_path):
     """150 cpu-preset steps on 3 small scans: a closed template that overlaps the true shape."""
     from dataclasses import replace
 
@@ -121,7 +118,7 @@ def test_tiny_stage_one_learns_the_tight_outfit(data, tmp_path):
         train=replace(config.train, stop_sample_iou=None, checkpoint_every=50),
         extraction=replace(config.extraction, resolution=64, num_points=2000),
     )
-    result = train_template(scans, fx.body(), fx.coarse_field(), config, checkpoint_path=tmp_path / "c.pt")
+    result = train_template(scans, fx.body(), coarse_field, config, checkpoint_path=tmp_path / "c.pt")
     history = result.train.history
     assert np.mean([h["bce"] for h in history[-10:]]) < 0.7 * np.mean([h["bce"] for h in history[:10]])
     t = result.template
@@ -139,24 +136,22 @@ def test_tiny_stage_one_learns_the_tight_outfit(data, tmp_path):
     assert t.points.shape == (2000, 3) and t.point_weights.shape == (2000, 24)
     np.testing.assert_allclose(t.point_weights.sum(1), 1.0, atol=1e-3)
     assert t.meta["body_fingerprint"] == fx.body().fingerprint()
-    assert t.meta["skinning_fingerprint"] == fx.coarse_field().fingerprint()
+    assert t.meta["skinning_fingerprint"] == coarse_field.fingerprint()
     assert load_template(t.save(tmp_path / "t.npz")).outfit == "tight"
     # resumed, the run keeps its earlier checks and best weights (they travel in the checkpoint)
-    more = train_template(scans, fx.body(), fx.coarse_field(), config.with_steps(200), resume_from=tmp_path / "c.pt")
+    more = train_template(scans, fx.body(), coarse_field, config.with_steps(200), resume_from=tmp_path / "c.pt")
     assert [step for step, _ in more.fidelity] == [100, 150, 200]
     assert more.fidelity[:2] == result.fidelity
     assert more.template_step == _chosen_check(more.fidelity, config.train.keep_best_tolerance)[0]
 
 
-def test_template_cli_refuses_a_field_of_another_body(data, tmp_path):
+def test_template_cli_refuses_a_field_of_another_body(data, coarse_field_path, tmp_path):
     from fite_core.cli.main import app
+    from fite_core.skinning import load_skinning_field
 
-    field = fx.coarse_field()
+    field = load_skinning_field(coarse_field_path)  # a copy of the shared field
     field.body_fingerprint = "0000000000000000"
-    try:
-        field.save(tmp_path / "f.npz", float16=True)
-    finally:
-        fx.coarse_field.cache_clear()
+    field.save(tmp_path / "f.npz", float16=True)
     result = CliRunner().invoke(
         app,
         ["template", str(data / "skirt"), "--skinning", str(tmp_path / "f.npz"), "--out", str(tmp_path / "t.npz")],
@@ -246,7 +241,7 @@ def test_template_quality_cli_scores_a_template_file(data, tmp_path):
     assert bad.exit_code == 2 and "no gt_canonical.ply" in bad.output
 
 
-def test_template_consistency_poses_the_canonical_mesh_to_every_scan(data):
+def test_template_consistency_poses_the_canonical_mesh_to_every_scan(data, coarse_field):
     """The ground truth at the template pose, posed by LBS, matches every scan well; unposed it
     matches none, shrunk it matches worse."""
     from fite_core.data.mesh_io import load_mesh
@@ -257,7 +252,7 @@ def test_template_consistency_poses_the_canonical_mesh_to_every_scan(data):
     full = load_outfit_scans(folder, fx.body())
     # without the calibration frame 0, Eq. 7 picks a dance pose: posing matters
     outfit = OutfitScans(full.name, full.paths[1:], full.scans[1:])
-    task = TemplateTask(outfit, fx.body(), fx.coarse_field(), StageOneConfig.preset("cpu"))
+    task = TemplateTask(outfit, fx.body(), coarse_field, StageOneConfig.preset("cpu"))
     idx = int(np.abs(outfit.poses[:, 3:]).sum(1).argmin())
     gt = load_mesh(folder / "gt_canonical.ply")
     with np.load(folder / "gt_canonical_frames.npz") as frames:

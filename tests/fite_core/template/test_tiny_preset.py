@@ -1,3 +1,4 @@
+# ruff: noqa: F811 (pytest fixtures imported from stage_one_fixtures)
 """The ``tiny`` presets (smoke tests of the service): small, fast, checkpointing often, and a
 stage-one template that stage two accepts."""
 
@@ -23,6 +24,7 @@ from fite_core.template.train import TemplateTask, train_template
 from fite_core.train import checkpoint_step
 from fite_core.train.loop import check_plain
 from tests.fite_core.template import stage_one_fixtures as fx
+from tests.fite_core.template.stage_one_fixtures import coarse_field, coarse_field_path, data  # noqa: F401 (fixtures)
 
 
 class Killed(BaseException):
@@ -77,16 +79,12 @@ def test_every_stage_one_preset_round_trips_to_json():
         json.dumps(StageOneConfig.preset(name).to_dict())
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    return fx.synth_data(tmp_path_factory.mktemp("synth"))
-
-
 @pytest.mark.slow
-def test_tiny_presets_end_to_end_with_a_kill_and_resume_in_each_stage(data, tmp_path):
+def test_tiny_presets_end_to_end_with_a_kill_and_resume_in_stage_one(data, coarse_field, tmp_path):
     """Stage one (tiny) killed at step 12 resumes from step 10 and gives one watertight template;
-    stage two (tiny) on that template, killed the same way, resumes and finishes; both fast."""
-    body, field = fx.body(), fx.coarse_field()
+    stage two (tiny) trains on that template and animates it; both fast. (Stage two's tiny run killed
+    and resumed is test_avatar_tiny_preset.py's, which also compares it with a run straight through.)"""
+    body, field = fx.body(), coarse_field
     scans = load_outfit_scans(data / "skirt", body)
     cfg = StageOneConfig.preset("tiny")
     ckpt = tmp_path / "template.ckpt.pt"
@@ -113,11 +111,8 @@ def test_tiny_presets_end_to_end_with_a_kill_and_resume_in_each_stage(data, tmp_
     acfg = AvatarTrainConfig.preset("tiny")
     outfits = [scans]
     ackpt = tmp_path / "avatar.ckpt"
-    with pytest.raises(Killed):
-        train_avatar(outfits, [template], acfg, body, kill_at("avatar.train", 12), checkpoint_path=ackpt)
-    assert checkpoint_step(ackpt) == 10
     t0 = time.process_time()
-    two = train_avatar(outfits, [template], acfg, body, checkpoint_path=ackpt, resume_from=ackpt)
+    two = train_avatar(outfits, [template], acfg, body, checkpoint_path=ackpt)
     stage_two_s = time.process_time() - t0
     assert two.train.steps_done == acfg.steps == checkpoint_step(ackpt)
     assert stage_two_s < 60, f"tiny stage two took {stage_two_s:.0f} CPU s"
