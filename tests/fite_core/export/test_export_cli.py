@@ -37,16 +37,20 @@ def three_poses(tmp_path_factory):
     return save_pose_sequence(tmp_path_factory.mktemp("poses") / "three.json", seq)
 
 
-def test_export_glb_of_the_dance(avatar_file, tmp_path):
-    out = tmp_path / "dance.glb"
-    args = ["export", str(avatar_file), "--outfit", "skirt", "--poses", "dance", "--out", str(out), "--json"]
+def test_export_glb_of_a_pose_file(avatar_file, three_poses, tmp_path):
+    """The CLI's part: arguments, the file and the summary (the built-in dance's 127-frame .glb is
+    test_export_mesh.py's and the service's; ``--poses dance`` is read by the same load_motion as the
+    preview's below)."""
+    out = tmp_path / "three.glb"
+    args = ["export", str(avatar_file), "--outfit", "skirt", "--poses", str(three_poses), "--out", str(out), "--json"]
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)
-    assert summary["frames"] == 127 and summary["format"] == "glb" and summary["bytes"] == out.stat().st_size
+    assert summary["frames"] == 3 and summary["format"] == "glb" and summary["bytes"] == out.stat().st_size
     doc = pygltflib.GLTF2().load(str(out))
     prim = doc.meshes[0].primitives[0]
-    assert len(prim.targets) == 127 and doc.accessors[prim.attributes.POSITION].count == summary["vertices"]
+    assert len(prim.targets) == 3 and doc.accessors[prim.attributes.POSITION].count == summary["vertices"]
+    assert doc.asset.extras["fps"] == 24.0  # the file's frame rate
 
 
 def test_export_ply_mesh_and_poisson_of_an_uploaded_sequence(avatar_file, three_poses, tmp_path):
