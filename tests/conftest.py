@@ -17,10 +17,11 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 install()  # no name lookups outside this machine, here and in the subprocesses that inherit this environment
 os.environ["PYTHONPATH"] = subprocess_pythonpath(*filter(None, os.environ.get("PYTHONPATH", "").split(":")))
 if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:
-    # parallel workers share the cores: torch's OpenMP and numba's threads one core's worth each
-    # (set before either is imported; the live stacks' processes inherit it)
+    # parallel workers share the cores: torch's OpenMP, numba's and libigl's threads (libigl reads
+    # IGL_NUM_THREADS, not OMP_NUM_THREADS) one core's worth each (set before any is imported; the live
+    # stacks' processes inherit it)
     _threads = str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
-    for _name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    for _name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS", "IGL_NUM_THREADS"):
         os.environ.setdefault(_name, _threads)
 
 DATABASES = ("sqlite", "postgresql")
