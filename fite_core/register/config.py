@@ -98,6 +98,11 @@ class OptimConfig:
         lr_transl: Adam's learning rate for the translation (metres) in the full stage.
         lr_betas: Adam's learning rate for the betas.
         final_lr_fraction: the learning rates decay (cosine) to this fraction at the last step.
+        limb_search: after the full stage, search each limb's configuration over a fixed set
+            (:mod:`fite_core.register.limbs`) and refine the moved pose for ``sequence_steps`` steps,
+            kept when its objective is lower.
+        correspondence_every: the nearest-point correspondences of the scan-to-body and body-to-scan
+            terms are found again every this many steps (held in between; the last step always).
         num_threads: torch threads while fitting (``None``: torch's own setting).
         device: torch device of the fit.
         seed: seed of the point subsets.
@@ -114,6 +119,8 @@ class OptimConfig:
     lr_transl: float = 0.01
     lr_betas: float = 0.05
     final_lr_fraction: float = 0.1
+    limb_search: bool = True
+    correspondence_every: int = 1
     num_threads: int | None = None
     device: str = "cpu"
     seed: int = 0
@@ -190,12 +197,18 @@ class RegisterConfig:
 
 
 REGISTER_PRESETS: dict[str, RegisterConfig] = {
-    "default": RegisterConfig(preset="default"),
+    "default": RegisterConfig(preset="default", optim=OptimConfig(correspondence_every=3)),
     "fast": RegisterConfig(
         preset="fast",
         prep=ScanPrepConfig(points=5000, fit_points=1500, sdf_voxel_m=0.03),
         optim=OptimConfig(
-            body_points=1500, yaw_candidates=4, rigid_steps=25, full_candidates=1, pose_steps=200, sequence_steps=100
+            body_points=1500,
+            yaw_candidates=4,
+            rigid_steps=25,
+            full_candidates=1,
+            pose_steps=200,
+            sequence_steps=100,
+            correspondence_every=3,
         ),
     ),
 }

@@ -36,6 +36,7 @@ from fite_core.progress import NULL_PROGRESS, Progress
 from fite_core.register.config import LossWeights, RegisterConfig
 from fite_core.register.initial import Start, moved_start, starts
 from fite_core.register.inputs import RegisterScan
+from fite_core.register.limbs import search_limbs
 from fite_core.register.objective import Objective, ScanProblem, Terms, scan_problem
 from fite_core.register.posing import BodySubset, body_subset, spread_subset
 from fite_core.register.result import RegistrationResult, ScanRegistration, residuals
@@ -117,9 +118,11 @@ def run_stage(
     previous: Float[np.ndarray, " 72"] | None = None,
     progress: Progress = NULL_PROGRESS,
     stage: str = "register",
+    every: int = 1,
 ) -> StageResult:
     """Adam on the objective for ``steps`` steps; ``rigid``: only the root orientation and translation
-    move; ``betas`` (when given) move with learning rate ``lrs[2]``."""
+    move; ``betas`` (when given) move with learning rate ``lrs[2]``; the correspondences are found
+    again every ``every`` steps and at the last."""
     device = objective.problem.points.device
     pose_t = torch.tensor(pose[None], dtype=torch.float32, device=device)
     root = pose_t[:, :3].clone().requires_grad_(True)
@@ -146,7 +149,8 @@ def run_stage(
         sigma = robust_scale(step, steps, objective.weights, rigid)
         pull = body_to_scan_weight(step, steps, objective.weights, rigid)
         inside = outside_scale(step, steps, objective.weights, rigid)
-        total, terms = objective(torch.cat([root, joints], 1), transl_t, betas_t, prev_t, sigma, pull, inside)
+        refresh = step % every == 0 or step == steps - 1
+        total, terms = objective(torch.cat([root, joints], 1), transl_t, betas_t, prev_t, sigma, pull, inside, refresh)
         total.backward()
         opt.step()
         progress.update(stage, step + 1, steps, loss=terms.total)
@@ -178,6 +182,7 @@ def best_rigid(
         res = run_stage(
             objective, start.pose, start.transl, betas, opt.rigid_steps, (opt.lr_rigid, opt.lr_rigid, 0.0),
             True, opt.final_lr_fraction, progress=progress, stage=f"register.{objective.problem.name}.rigid{i}",
+            every=opt.correspondence_every,
         )  # fmt: skip
         tried.append(res)
     return sorted(tried, key=lambda r: r.terms.total)
@@ -198,11 +203,36 @@ def full_stage(
     res = run_stage(
         objective, start.pose, start.transl, betas if fit_betas else None, steps,
         (opt.lr_pose, opt.lr_transl, opt.lr_betas), False, opt.final_lr_fraction, previous,
-        progress, f"register.{objective.problem.name}.fit",
+        progress, f"register.{objective.problem.name}.fit", opt.correspondence_every,
     )  # fmt: skip
     if not fit_betas:
         res = StageResult(res.pose, res.transl, betas, res.terms, res.steps)
     return res
+
+
+def limb_refined(
+    objective: Objective,
+    fitted: StageResult,
+    betas: Float[np.ndarray, " S"] | None,
+    config: RegisterConfig,
+    fit_betas: bool,
+    progress: Progress = NULL_PROGRESS,
+) -> StageResult:
+    """``fitted`` with its limbs searched (:func:`fite_core.register.limbs.search_limbs`) and refined;
+    the refined fit when its objective is lower, else ``fitted``."""
+    shape = fitted.betas if fit_betas else betas
+    found = search_limbs(
+        objective.sub, objective.problem.grid, objective.problem.points, fitted.pose, fitted.transl,
+        _tensor(shape), objective.weights.outside, objective.weights.cloth_offset_m,
+    )  # fmt: skip
+    if not found.moved:
+        return fitted
+    begin = StageResult(found.pose, fitted.transl, shape, fitted.terms, 0)
+    res = full_stage(objective, begin, shape, config.optim.sequence_steps, config, fit_betas, None, progress)
+    log.info("%s: limbs %s searched, loss %.4g -> %.4g", objective.problem.name, found.moved, fitted.terms.total, res.terms.total)
+    if res.terms.total >= fitted.terms.total:
+        return fitted
+    return StageResult(res.pose, res.transl, res.betas, res.terms, fitted.steps + res.steps)
 
 
 def _num_betas(body: BodyModel, config: RegisterConfig) -> int:
@@ -279,6 +309,8 @@ def register_scans(
                 res = full_stage(objectives[i], begin, betas, opt.sequence_steps, config, False, prev.pose, progress)
                 tried.append((res, START_PREVIOUS))
             res, started = min(tried, key=lambda item: item[0].terms.total)
+            if opt.limb_search:
+                res = limb_refined(objectives[i], res, betas, config, free_betas, progress)
             if free_betas:
                 betas = res.betas
             fits[i] = res

@@ -68,12 +68,17 @@ def scan_to_body_loss(
     return geman_mcclure(signed - offset, scale).mean()
 
 
+def scan_nearest_indices(body_points: Float[Tensor, "B 3"], scan_tree: cKDTree) -> Int[Tensor, " B"]:
+    """Index of each body point's nearest scan point (in the tree's points; no gradient)."""
+    _, idx = scan_tree.query(body_points.detach().cpu().double().numpy())
+    return torch.as_tensor(np.asarray(idx), dtype=torch.long, device=body_points.device)
+
+
 def body_to_scan_loss(
     body_points: Float[Tensor, "B 3"], scan_tree: cKDTree, scan_points: Float[Tensor, "M 3"]
 ) -> Float[Tensor, ""]:
     """Mean squared distance of the body points to their nearest scan points (metres squared)."""
-    _, idx = scan_tree.query(body_points.detach().cpu().double().numpy())
-    near = scan_points[torch.as_tensor(np.asarray(idx), dtype=torch.long, device=body_points.device)]
+    near = scan_points[scan_nearest_indices(body_points, scan_tree)]
     return (body_points - near).square().sum(-1).mean()
 
 

@@ -79,6 +79,8 @@ class Objective:
         device = problem.points.device
         self.lower = torch.as_tensor(lo, dtype=torch.float32, device=device)
         self.upper = torch.as_tensor(hi, dtype=torch.float32, device=device)
+        self._nearest: Tensor | None = None
+        self._scan_nearest: Tensor | None = None
 
     def __call__(
         self,
@@ -89,16 +91,20 @@ class Objective:
         scale: float | None = None,
         body_to_scan: float = 0.0,
         outside_scale: float = 1.0,
+        refresh: bool = True,
     ) -> tuple[Tensor, Terms]:
         """The objective and its terms; ``scale``: the robust scale (default: the final one);
         ``body_to_scan``: the weight of the body-to-scan term (0: left out); ``outside_scale``: a factor on
-        the outside term's weight."""
+        the outside term's weight; ``refresh``: find the nearest-point correspondences again (else the
+        last call's are used: they move little between steps)."""
         w = self.weights
         scale = w.robust_scale_m if scale is None else scale
         posed = pose_subset(self.sub, pose, transl, betas)
         pts, nrm = posed.points[0], posed.normals[0]
         outside = losses.outside_loss(sample_sdf(self.problem.grid, pts))
-        nearest = losses.nearest_indices(self.problem.points, pts)
+        if refresh or self._nearest is None:
+            self._nearest = losses.nearest_indices(self.problem.points, pts)
+        nearest = self._nearest
         s2b = losses.scan_to_body_loss(self.problem.points, pts, nrm, nearest, scale, w.cloth_offset_m)
         prior = w.joint_limits * losses.joint_limit_loss(pose, self.lower, self.upper)
         prior = prior + w.pose_l2 * losses.pose_l2_loss(pose)
@@ -108,7 +114,10 @@ class Objective:
             prior = prior + w.betas * losses.betas_loss(betas)
         total = outside_scale * w.outside * outside + w.scan_to_body * s2b + prior
         if body_to_scan > 0:
-            total = total + body_to_scan * losses.body_to_scan_loss(pts, self.problem.tree, self.problem.points)
+            if refresh or self._scan_nearest is None:
+                self._scan_nearest = losses.scan_nearest_indices(pts, self.problem.tree)
+            near = self.problem.points[self._scan_nearest]
+            total = total + body_to_scan * (pts - near).square().sum(-1).mean()
         with torch.no_grad():
             terms = Terms(float(total), float(w.outside * outside), float(w.scan_to_body * s2b), float(prior))
         return total, terms

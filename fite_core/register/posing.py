@@ -68,9 +68,10 @@ class BodySubset:
         rest_normals: their rest normals.
         weights: their skinning weights.
         shape_dirs: their shape blendshapes (``None``: the body has no shape space or it is not fitted).
-        all_vertices: every rest vertex (for the joint regressor).
-        all_shape_dirs: every vertex's shape blendshapes (with ``shape_dirs``).
-        joint_regressor: regresses joints from shaped vertices (``None``: joints fixed).
+        joint_shape_dirs: the joints' shape blendshapes, the joint regressor applied to every vertex's
+            (``None``: the joints do not follow the shape): the rest joints of ``betas`` are
+            ``joints + joint_shape_dirs @ betas``, as :meth:`BodyModel.pose` regresses them from the
+            shape offsets, without touching every vertex at each step.
         joints: the rest joints.
         parents: the parent table.
     """
@@ -80,9 +81,7 @@ class BodySubset:
     rest_normals: Float[Tensor, "K 3"]
     weights: Float[Tensor, "K J"]
     shape_dirs: Float[Tensor, "K 3 S"] | None
-    all_vertices: Float[Tensor, "V 3"]
-    all_shape_dirs: Float[Tensor, "V 3 S"] | None
-    joint_regressor: Float[Tensor, "J V"] | None
+    joint_shape_dirs: Float[Tensor, "J 3 S"] | None
     joints: Float[Tensor, "J 3"]
     parents: tuple[int, ...]
 
@@ -114,9 +113,11 @@ def body_subset(
         rest_normals=t(normals[idx]),
         weights=t(body.weights[idx]),
         shape_dirs=None if dirs is None else t(dirs[idx]),
-        all_vertices=t(body.vertices),
-        all_shape_dirs=None if dirs is None else t(dirs),
-        joint_regressor=None if body.joint_regressor is None or dirs is None else t(body.joint_regressor),
+        joint_shape_dirs=(
+            None
+            if body.joint_regressor is None or dirs is None
+            else t(np.einsum("jv,vcs->jcs", np.asarray(body.joint_regressor, np.float64), dirs))
+        ),
         joints=t(body.joints),
         parents=tuple(int(p) for p in body.parents),
     )
@@ -138,11 +139,10 @@ class PosedSubset:
 
 
 def shaped_joints(sub: BodySubset, betas: Float[Tensor, " S"] | None) -> Float[Tensor, "J 3"]:
-    """Rest joints of the shape ``betas`` (the regressor on the shaped vertices, when the body has one)."""
-    if betas is None or sub.all_shape_dirs is None or sub.joint_regressor is None:
+    """Rest joints of the shape ``betas`` (the regressor on the shape offsets, when the body has one)."""
+    if betas is None or sub.joint_shape_dirs is None:
         return sub.joints
-    shaped = sub.all_vertices + torch.einsum("vcs,s->vc", sub.all_shape_dirs, betas)
-    return sub.joint_regressor @ shaped
+    return sub.joints + torch.einsum("jcs,s->jc", sub.joint_shape_dirs, betas)
 
 
 def pose_subset(
