@@ -111,7 +111,12 @@ def _rest(body: BodyModel, betas: np.ndarray) -> np.ndarray:
 
 
 def case_figures(
-    name: str, outfit: str, body: BodyModel, result: RegistrationResult, scans: tuple[RegisterScan, ...], truth: np.ndarray
+    name: str,
+    outfit: str,
+    body: BodyModel,
+    result: RegistrationResult,
+    scans: tuple[RegisterScan, ...],
+    truth: np.ndarray,
 ) -> dict:
     """MPJPE per scan, the rest-body error and the timings of one case's registration."""
     est = np.zeros(body.num_betas) if result.betas is None else np.asarray(result.betas, np.float64)
@@ -159,9 +164,7 @@ def summary(cases: list[dict]) -> dict:
             "rest_vertex_error_mm_worst_case": max(c["rest_vertex_error_mm"] for c in mine),
         }
     seconds = [c["seconds_per_scan_after_first"] for c in cases if c["seconds_per_scan_after_first"] is not None]
-    met = all(
-        v["goal_mpjpe_mm"] is None or v["mpjpe_mm_worst_case"] <= v["goal_mpjpe_mm"] for v in per_outfit.values()
-    )
+    met = all(v["goal_mpjpe_mm"] is None or v["mpjpe_mm_worst_case"] <= v["goal_mpjpe_mm"] for v in per_outfit.values())
     met = met and all(v["rest_vertex_error_mm_worst_case"] <= GOAL_VERTEX_MM for v in per_outfit.values())
     return {
         "name": "register.summary",

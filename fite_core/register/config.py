@@ -55,6 +55,8 @@ class LossWeights:
         robust_scale_start_m: its scale at the start of a fit (and in the rigid stage): a wide scale
             pulls limbs from afar; it shrinks geometrically to ``robust_scale_m`` over
             ``anneal_fraction`` of the steps.
+        robust_cutoff: scan-to-body residuals are clamped to this many robust scales (0: not clamped): a
+            scan point of loose clothing farther out costs the same wherever the body is.
         anneal_fraction: share of a stage's steps over which the scale shrinks.
         body_to_scan: body points pulled onto their nearest scan points (squared metres), at the start of
             a stage only: it brings limbs into the scan's limbs from afar, and fades to zero over
@@ -72,6 +74,7 @@ class LossWeights:
     scan_to_body: float = 1.0
     robust_scale_m: float = 0.015
     robust_scale_start_m: float = 0.08
+    robust_cutoff: float = 3.0
     anneal_fraction: float = 0.6
     body_to_scan: float = 1.0e3
     cloth_offset_m: float = 0.005
@@ -161,6 +164,7 @@ class RegisterConfig:
                     "cloth_offset_m",
                     "scan_to_body",
                     "body_to_scan",
+                    "robust_cutoff",
                 ):
                     if not isinstance(value, int | float) or value < 0:
                         raise InvalidInputError(f"loss.{f.name} = {value!r}", "a non-negative number")

@@ -223,13 +223,14 @@ def limb_refined(
     shape = fitted.betas if fit_betas else betas
     found = search_limbs(
         objective.sub, objective.problem.grid, objective.problem.points, fitted.pose, fitted.transl,
-        _tensor(shape), objective.weights.outside, objective.weights.cloth_offset_m,
+        _tensor(shape), 1.0, objective.weights.cloth_offset_m,
     )  # fmt: skip
     if not found.moved:
         return fitted
     begin = StageResult(found.pose, fitted.transl, shape, fitted.terms, 0)
     res = full_stage(objective, begin, shape, config.optim.sequence_steps, config, fit_betas, None, progress)
-    log.info("%s: limbs %s searched, loss %.4g -> %.4g", objective.problem.name, found.moved, fitted.terms.total, res.terms.total)
+    name = objective.problem.name
+    log.info("%s: limbs %s searched, loss %.4g -> %.4g", name, found.moved, fitted.terms.total, res.terms.total)
     if res.terms.total >= fitted.terms.total:
         return fitted
     return StageResult(res.pose, res.transl, res.betas, res.terms, fitted.steps + res.steps)

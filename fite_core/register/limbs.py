@@ -11,7 +11,10 @@ lower segment straight or bent by :data:`BENDS_DEG` with the upper segment turne
 :data:`TWISTS_DEG`, those within the joint limits kept. :func:`limb_costs` scores them all at once,
 the rest of the body held where the fit left it, by two cheap terms:
 
-- outside: the limb's body points outside the scan (the scan's signed-distance grid, squared);
+- outside: the limb's body points outside the scan (the scan's signed-distance grid) through the
+  robust kernel, summed over the limb's points and divided by all body points: a limb wholly outside
+  costs its share of the body (a squared distance would make the landscape so steep that a
+  configuration near the right one but partly outside never ranks);
 - coverage: each scan point's distance along the normal of its nearest body point (the rest of the
   body's found once, the limb's per candidate), less the cloth gap, through the robust kernel: a
   scan limb no body limb explains costs.
@@ -202,7 +205,7 @@ def limb_problem(
 
 def limb_cost(problem: LimbProblem, candidates: Float[Tensor, "C 6"]) -> Float[Tensor, " C"]:
     """Each candidate's cost (module docstring; differentiable in ``candidates``, the correspondences
-    held): the coverage term (in [0, 1]), the outside term times ``outside_weight`` and the squared
+    held): the coverage term (in [0, 1]), the outside term (in [0, 1]) times ``outside_weight`` and the squared
     excess over the joint limits times ``limit_weight``."""
     up, low = JOINT_INDEX[problem.limb.upper], JOINT_INDEX[problem.limb.lower]
     count = candidates.shape[0]
@@ -211,7 +214,7 @@ def limb_cost(problem: LimbProblem, candidates: Float[Tensor, "C 6"]) -> Float[T
                        base[:, 3 * low + 3 :]], 1)  # fmt: skip
     posed = pose_subset(problem.sub, poses, problem.transl.expand(count, -1), problem.betas)
     sdf = sample_sdf(problem.grid, posed.points.reshape(-1, 3)).reshape(count, -1)
-    outside = torch.relu(sdf).square().sum(1) / problem.points
+    outside = geman_mcclure(torch.relu(sdf), COVERAGE_SCALE_M).sum(1) / problem.points
     pts_np = posed.points.detach().cpu().double().numpy()
     cover = []
     for c in range(count):

@@ -55,17 +55,23 @@ def scan_to_body_loss(
     nearest: Int[Tensor, " M"],
     scale: float,
     offset: float = 0.0,
+    cutoff: float = 0.0,
 ) -> Float[Tensor, ""]:
     """Mean robust residual of the scan points against their nearest body points' tangent planes.
 
     The residual of scan point ``s`` with nearest body point ``b`` (normal ``n``) is
-    ``(s - b) . n - offset``: zero when the scan lies ``offset`` outside the body.
+    ``(s - b) . n - offset``: zero when the scan lies ``offset`` outside the body. ``cutoff`` > 0
+    clamps the residual to ``cutoff * scale`` before the kernel: a scan point farther than that
+    (loose clothing) costs the same wherever the body is and pulls not at all, where the kernel's
+    tail alone would still draw a limb toward a skirt or dress.
     """
     if body_points.shape != body_normals.shape:
         raise ShapeError(f"body points {tuple(body_points.shape)}, normals {tuple(body_normals.shape)}", "B x 3 both")
     near = body_points[nearest]
-    signed = ((scan_points - near) * body_normals[nearest]).sum(-1)
-    return geman_mcclure(signed - offset, scale).mean()
+    residual = ((scan_points - near) * body_normals[nearest]).sum(-1) - offset
+    if cutoff > 0:
+        residual = residual.clamp(-cutoff * scale, cutoff * scale)
+    return geman_mcclure(residual, scale).mean()
 
 
 def scan_nearest_indices(body_points: Float[Tensor, "B 3"], scan_tree: cKDTree) -> Int[Tensor, " B"]:

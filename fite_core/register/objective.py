@@ -105,7 +105,7 @@ class Objective:
         if refresh or self._nearest is None:
             self._nearest = losses.nearest_indices(self.problem.points, pts)
         nearest = self._nearest
-        s2b = losses.scan_to_body_loss(self.problem.points, pts, nrm, nearest, scale, w.cloth_offset_m)
+        s2b = losses.scan_to_body_loss(self.problem.points, pts, nrm, nearest, scale, w.cloth_offset_m, w.robust_cutoff)
         prior = w.joint_limits * losses.joint_limit_loss(pose, self.lower, self.upper)
         prior = prior + w.pose_l2 * losses.pose_l2_loss(pose)
         if previous is not None:
