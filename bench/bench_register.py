@@ -193,8 +193,11 @@ def run() -> list[dict]:
         data = Path(env("FITE_BENCH_REGISTER_DATA") or Path(tmp) / "synth")
         for shape in shapes:
             t0 = time.perf_counter()
+            cached = all((data / shape / o / "manifest.json").is_file() for o in outfits)
             folder = shape_folder(data, shape, outfits, frames)
-            figures.append({"name": f"register.{shape}.synth_seconds", "value": round(time.perf_counter() - t0, 1)})
+            if not cached:
+                seconds = round(time.perf_counter() - t0, 1)
+                figures.append({"name": f"register.{shape}.synth_seconds", "value": seconds, "unit": "s"})
             for outfit in outfits:
                 files = scan_files(folder / outfit)[:limit]
                 truth = true_betas(folder / outfit, body.num_betas)

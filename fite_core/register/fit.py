@@ -2,12 +2,16 @@
 
 Dimension legend: S shape coefficients.
 
-Per scan, two stages of Adam on the objective of :mod:`fite_core.register.objective`:
+Per scan, stages of Adam on the objective of :mod:`fite_core.register.objective`:
 
 1. rigid: the root orientation and translation from each starting facing of
    :mod:`fite_core.register.initial`, the other joints held; the ``full_candidates`` best go on;
 2. full: every joint, the translation and (for the calibration scan) the betas, learning rates
-   decaying on a cosine to ``final_lr_fraction``; the fit with the lowest objective is kept.
+   decaying on a cosine to ``final_lr_fraction``; the fit with the lowest objective is kept;
+3. limbs (``optim.limb_search``): each arm and leg searched over a fixed set of configurations
+   (:mod:`fite_core.register.limbs`), the moved pose refined by a full stage of ``sequence_steps``
+   steps and kept when its objective is lower: a limb the gradient left in a local minimum (folded
+   into the torso, pointing the wrong way) is found again.
 
 A sequence (:func:`register_scans`): every scan's rigid stage first; the calibration scan (the one
 named, else the one the canonical start fits best: a canonical, A or T pose) is fitted first,

@@ -6,6 +6,7 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+import pytest
 import torch
 
 from fite_core.body import JOINT_INDEX
@@ -69,6 +70,7 @@ def test_limb_masks_pick_each_limb_side():
     assert not (left_arm & right_leg).any()
 
 
+@pytest.mark.slow
 def test_the_true_limb_scores_best_and_a_limb_moved_away_is_found_again():
     body, sub, problem, config = _setup()
     truth = known_pose()
