@@ -15,8 +15,10 @@ Per scan, stages of Adam on the objective of :mod:`fite_core.register.objective`
 
 A sequence (:func:`register_scans`): every scan's rigid stage first; the calibration scan (the one
 named, else the one the canonical start fits best: a canonical, A or T pose) is fitted first,
-betas free; then the scans after it in order and those before it in reverse, betas held, each
-also started from its neighbour's fit (moved onto the scan; ``sequence_steps`` steps, with the
+betas free; then the scans after it in order and those before it in reverse, betas held (their
+rigid stage run again in the fitted shape: a subject much shorter or taller than the mean shape
+otherwise starts with its feet off the scan's), each also started from its neighbour's fit
+(moved onto the scan; ``sequence_steps`` steps, with the
 temporal term), the better of its fits kept.
 """
 
@@ -303,6 +305,9 @@ def register_scans(
         for i, neighbour in _order(len(scans), first):
             t0 = time.perf_counter()
             free_betas = neighbour is None and nb > 0
+            if neighbour is not None and nb > 0:
+                # the starts were placed with the mean shape: place them again in the subject's
+                rigid[i] = best_rigid(body, sub, scans[i], objectives[i], config, betas, progress)
             tried: list[tuple[StageResult, str]] = []
             for start in rigid[i][: opt.full_candidates]:
                 res = full_stage(objectives[i], start, betas, opt.pose_steps, config, free_betas, None, progress)
@@ -326,7 +331,8 @@ def register_scans(
         for i, scan in enumerate(scans):
             res = fits[i]
             fit = Fit(pose=res.pose, transl=res.transl)
-            steps_done = opt.rigid_steps * opt.yaw_candidates + res.steps  # the kept fit's full stage
+            rigid_runs = 2 if i != first and nb > 0 else 1
+            steps_done = opt.rigid_steps * opt.yaw_candidates * rigid_runs + res.steps  # the kept fit's full stage
             resid = residuals(body, scan, problems[i], fit, betas, res.terms, steps_done, seconds[i], starts_of[i])
             out.append(ScanRegistration(scan.name, fit, resid))
     return RegistrationResult(
