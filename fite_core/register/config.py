@@ -55,6 +55,8 @@ class LossWeights:
         robust_scale_start_m: its scale at the start of a fit (and in the rigid stage): a wide scale
             pulls limbs from afar; it shrinks geometrically to ``robust_scale_m`` over
             ``anneal_fraction`` of the steps.
+        robust_cutoff: scan-to-body residuals are clamped to this many robust scales (0: not clamped): a
+            scan point of loose clothing farther out costs the same wherever the body is.
         anneal_fraction: share of a stage's steps over which the scale shrinks.
         body_to_scan: body points pulled onto their nearest scan points (squared metres), at the start of
             a stage only: it brings limbs into the scan's limbs from afar, and fades to zero over
@@ -72,6 +74,7 @@ class LossWeights:
     scan_to_body: float = 1.0
     robust_scale_m: float = 0.015
     robust_scale_start_m: float = 0.08
+    robust_cutoff: float = 3.0
     anneal_fraction: float = 0.6
     body_to_scan: float = 1.0e3
     cloth_offset_m: float = 0.005
@@ -98,6 +101,11 @@ class OptimConfig:
         lr_transl: Adam's learning rate for the translation (metres) in the full stage.
         lr_betas: Adam's learning rate for the betas.
         final_lr_fraction: the learning rates decay (cosine) to this fraction at the last step.
+        limb_search: after the full stage, search each limb's configuration over a fixed set
+            (:mod:`fite_core.register.limbs`) and refine the moved pose for ``sequence_steps`` steps,
+            kept when its objective is lower.
+        correspondence_every: the nearest-point correspondences of the scan-to-body and body-to-scan
+            terms are found again every this many steps (held in between; the last step always).
         num_threads: torch threads while fitting (``None``: torch's own setting).
         device: torch device of the fit.
         seed: seed of the point subsets.
@@ -114,6 +122,8 @@ class OptimConfig:
     lr_transl: float = 0.01
     lr_betas: float = 0.05
     final_lr_fraction: float = 0.1
+    limb_search: bool = True
+    correspondence_every: int = 1
     num_threads: int | None = None
     device: str = "cpu"
     seed: int = 0
@@ -154,6 +164,7 @@ class RegisterConfig:
                     "cloth_offset_m",
                     "scan_to_body",
                     "body_to_scan",
+                    "robust_cutoff",
                 ):
                     if not isinstance(value, int | float) or value < 0:
                         raise InvalidInputError(f"loss.{f.name} = {value!r}", "a non-negative number")
@@ -190,12 +201,18 @@ class RegisterConfig:
 
 
 REGISTER_PRESETS: dict[str, RegisterConfig] = {
-    "default": RegisterConfig(preset="default"),
+    "default": RegisterConfig(preset="default", optim=OptimConfig(correspondence_every=3)),
     "fast": RegisterConfig(
         preset="fast",
         prep=ScanPrepConfig(points=5000, fit_points=1500, sdf_voxel_m=0.03),
         optim=OptimConfig(
-            body_points=1500, yaw_candidates=4, rigid_steps=25, full_candidates=1, pose_steps=200, sequence_steps=100
+            body_points=1500,
+            yaw_candidates=4,
+            rigid_steps=25,
+            full_candidates=1,
+            pose_steps=200,
+            sequence_steps=100,
+            correspondence_every=3,
         ),
     ),
 }

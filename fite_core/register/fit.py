@@ -2,17 +2,23 @@
 
 Dimension legend: S shape coefficients.
 
-Per scan, two stages of Adam on the objective of :mod:`fite_core.register.objective`:
+Per scan, stages of Adam on the objective of :mod:`fite_core.register.objective`:
 
 1. rigid: the root orientation and translation from each starting facing of
    :mod:`fite_core.register.initial`, the other joints held; the ``full_candidates`` best go on;
 2. full: every joint, the translation and (for the calibration scan) the betas, learning rates
-   decaying on a cosine to ``final_lr_fraction``; the fit with the lowest objective is kept.
+   decaying on a cosine to ``final_lr_fraction``; the fit with the lowest objective is kept;
+3. limbs (``optim.limb_search``): each arm and leg searched over a fixed set of configurations
+   (:mod:`fite_core.register.limbs`), the moved pose refined by a full stage of ``sequence_steps``
+   steps and kept when its objective is lower: a limb the gradient left in a local minimum (folded
+   into the torso, pointing the wrong way) is found again.
 
 A sequence (:func:`register_scans`): every scan's rigid stage first; the calibration scan (the one
 named, else the one the canonical start fits best: a canonical, A or T pose) is fitted first,
-betas free; then the scans after it in order and those before it in reverse, betas held, each
-also started from its neighbour's fit (moved onto the scan; ``sequence_steps`` steps, with the
+betas free; then the scans after it in order and those before it in reverse, betas held (their
+rigid stage run again in the fitted shape: a subject much shorter or taller than the mean shape
+otherwise starts with its feet off the scan's), each also started from its neighbour's fit
+(moved onto the scan; ``sequence_steps`` steps, with the
 temporal term), the better of its fits kept.
 """
 
@@ -36,6 +42,7 @@ from fite_core.progress import NULL_PROGRESS, Progress
 from fite_core.register.config import LossWeights, RegisterConfig
 from fite_core.register.initial import Start, moved_start, starts
 from fite_core.register.inputs import RegisterScan
+from fite_core.register.limbs import search_limbs
 from fite_core.register.objective import Objective, ScanProblem, Terms, scan_problem
 from fite_core.register.posing import BodySubset, body_subset, spread_subset
 from fite_core.register.result import RegistrationResult, ScanRegistration, residuals
@@ -117,9 +124,11 @@ def run_stage(
     previous: Float[np.ndarray, " 72"] | None = None,
     progress: Progress = NULL_PROGRESS,
     stage: str = "register",
+    every: int = 1,
 ) -> StageResult:
     """Adam on the objective for ``steps`` steps; ``rigid``: only the root orientation and translation
-    move; ``betas`` (when given) move with learning rate ``lrs[2]``."""
+    move; ``betas`` (when given) move with learning rate ``lrs[2]``; the correspondences are found
+    again every ``every`` steps and at the last."""
     device = objective.problem.points.device
     pose_t = torch.tensor(pose[None], dtype=torch.float32, device=device)
     root = pose_t[:, :3].clone().requires_grad_(True)
@@ -146,7 +155,8 @@ def run_stage(
         sigma = robust_scale(step, steps, objective.weights, rigid)
         pull = body_to_scan_weight(step, steps, objective.weights, rigid)
         inside = outside_scale(step, steps, objective.weights, rigid)
-        total, terms = objective(torch.cat([root, joints], 1), transl_t, betas_t, prev_t, sigma, pull, inside)
+        refresh = step % every == 0 or step == steps - 1
+        total, terms = objective(torch.cat([root, joints], 1), transl_t, betas_t, prev_t, sigma, pull, inside, refresh)
         total.backward()
         opt.step()
         progress.update(stage, step + 1, steps, loss=terms.total)
@@ -178,6 +188,7 @@ def best_rigid(
         res = run_stage(
             objective, start.pose, start.transl, betas, opt.rigid_steps, (opt.lr_rigid, opt.lr_rigid, 0.0),
             True, opt.final_lr_fraction, progress=progress, stage=f"register.{objective.problem.name}.rigid{i}",
+            every=opt.correspondence_every,
         )  # fmt: skip
         tried.append(res)
     return sorted(tried, key=lambda r: r.terms.total)
@@ -198,11 +209,37 @@ def full_stage(
     res = run_stage(
         objective, start.pose, start.transl, betas if fit_betas else None, steps,
         (opt.lr_pose, opt.lr_transl, opt.lr_betas), False, opt.final_lr_fraction, previous,
-        progress, f"register.{objective.problem.name}.fit",
+        progress, f"register.{objective.problem.name}.fit", opt.correspondence_every,
     )  # fmt: skip
     if not fit_betas:
         res = StageResult(res.pose, res.transl, betas, res.terms, res.steps)
     return res
+
+
+def limb_refined(
+    objective: Objective,
+    fitted: StageResult,
+    betas: Float[np.ndarray, " S"] | None,
+    config: RegisterConfig,
+    fit_betas: bool,
+    progress: Progress = NULL_PROGRESS,
+) -> StageResult:
+    """``fitted`` with its limbs searched (:func:`fite_core.register.limbs.search_limbs`) and refined;
+    the refined fit when its objective is lower, else ``fitted``."""
+    shape = fitted.betas if fit_betas else betas
+    found = search_limbs(
+        objective.sub, objective.problem.grid, objective.problem.points, fitted.pose, fitted.transl,
+        _tensor(shape), 1.0, objective.weights.cloth_offset_m,
+    )  # fmt: skip
+    if not found.moved:
+        return fitted
+    begin = StageResult(found.pose, fitted.transl, shape, fitted.terms, 0)
+    res = full_stage(objective, begin, shape, config.optim.sequence_steps, config, fit_betas, None, progress)
+    name = objective.problem.name
+    log.info("%s: limbs %s searched, loss %.4g -> %.4g", name, found.moved, fitted.terms.total, res.terms.total)
+    if res.terms.total >= fitted.terms.total:
+        return fitted
+    return StageResult(res.pose, res.transl, res.betas, res.terms, fitted.steps + res.steps)
 
 
 def _num_betas(body: BodyModel, config: RegisterConfig) -> int:
@@ -268,6 +305,9 @@ def register_scans(
         for i, neighbour in _order(len(scans), first):
             t0 = time.perf_counter()
             free_betas = neighbour is None and nb > 0
+            if neighbour is not None and nb > 0:
+                # the starts were placed with the mean shape: place them again in the subject's
+                rigid[i] = best_rigid(body, sub, scans[i], objectives[i], config, betas, progress)
             tried: list[tuple[StageResult, str]] = []
             for start in rigid[i][: opt.full_candidates]:
                 res = full_stage(objectives[i], start, betas, opt.pose_steps, config, free_betas, None, progress)
@@ -279,6 +319,8 @@ def register_scans(
                 res = full_stage(objectives[i], begin, betas, opt.sequence_steps, config, False, prev.pose, progress)
                 tried.append((res, START_PREVIOUS))
             res, started = min(tried, key=lambda item: item[0].terms.total)
+            if opt.limb_search:
+                res = limb_refined(objectives[i], res, betas, config, free_betas, progress)
             if free_betas:
                 betas = res.betas
             fits[i] = res
@@ -289,7 +331,8 @@ def register_scans(
         for i, scan in enumerate(scans):
             res = fits[i]
             fit = Fit(pose=res.pose, transl=res.transl)
-            steps_done = opt.rigid_steps * opt.yaw_candidates + res.steps  # the kept fit's full stage
+            rigid_runs = 2 if i != first and nb > 0 else 1
+            steps_done = opt.rigid_steps * opt.yaw_candidates * rigid_runs + res.steps  # the kept fit's full stage
             resid = residuals(body, scan, problems[i], fit, betas, res.terms, steps_done, seconds[i], starts_of[i])
             out.append(ScanRegistration(scan.name, fit, resid))
     return RegistrationResult(
