@@ -196,10 +196,10 @@ def scan_cases(scan_npz: Path, upload_limit_bytes: int) -> Iterator[Case]:
     def file(name: str, filename: str, data: bytes, expect: tuple[int, ...] = (422,)) -> Case:
         return Case(f"scan file: {name}", SCANS, files={"file": (filename, data, octet)}, expect=expect)
 
-    def mesh(name: str, filename: str, data: bytes, expect: tuple[int, ...] = (422,)) -> Case:
-        return Case(
-            f"scan mesh: {name}", SCANS, files={"mesh": (filename, data, octet), "fit": good_fit}, expect=expect
-        )
+    def mesh(name: str, filename: str, data: bytes, expect: tuple[int, ...] = (422,)) -> Iterator[Case]:
+        """The mesh with a fit, and the same mesh sent alone (a scan without a fit: its own reader)."""
+        yield Case(f"scan mesh: {name}", SCANS, files={"mesh": (filename, data, octet), "fit": good_fit}, expect=expect)
+        yield Case(f"bare scan mesh: {name}", SCANS, files={"mesh": (filename, data, octet)}, expect=expect)
 
     def fit(name: str, filename: str, data: bytes) -> Case:
         return Case(f"scan fit: {name}", SCANS, files={"mesh": good_ply, "fit": (filename, data, octet)})
@@ -241,24 +241,36 @@ def scan_cases(scan_npz: Path, upload_limit_bytes: int) -> Iterator[Case]:
     v, f = arrays["scan_v"], arrays["scan_f"]
     nan_v = v.astype(np.float64)
     nan_v[0, 0] = np.nan
-    yield mesh("garbage PLY", "mesh.ply", b"ply\n" + bytes(range(256)) * 8)
-    yield mesh("not a PLY at all", "mesh.ply", b"hello")
-    yield mesh("truncated binary PLY", "mesh.ply", parts["ply"][: len(parts["ply"]) // 3])  # type: ignore[index]
-    yield mesh("PLY header only", "mesh.ply", ply_header(len(v), len(f)))
-    yield mesh("PLY declaring 10M faces", "mesh.ply", ply_header(5_000_002, 10_000_000) + b"\x00" * 4096, (413, 422))
-    yield mesh("PLY declaring -1 vertices", "mesh.ply", ply_header(-1, 1))
-    yield mesh("PLY with a NaN vertex", "mesh.ply", binary_ply(nan_v, f))
-    yield mesh("PLY with faces out of range", "mesh.ply", binary_ply(v, f + len(v)))
-    yield mesh("OBJ with a NaN vertex", "mesh.obj", obj_text(nan_v, f))
+    yield from mesh("garbage PLY", "mesh.ply", b"ply\n" + bytes(range(256)) * 8)
+    yield from mesh("not a PLY at all", "mesh.ply", b"hello")
+    yield from mesh("truncated binary PLY", "mesh.ply", parts["ply"][: len(parts["ply"]) // 3])  # type: ignore[index]
+    yield from mesh("PLY header only", "mesh.ply", ply_header(len(v), len(f)))
+    yield from mesh(
+        "PLY declaring 10M faces", "mesh.ply", ply_header(5_000_002, 10_000_000) + b"\x00" * 4096, (413, 422)
+    )
+    yield from mesh("PLY declaring -1 vertices", "mesh.ply", ply_header(-1, 1))
+    yield from mesh("PLY with a NaN vertex", "mesh.ply", binary_ply(nan_v, f))
+    yield from mesh("PLY with faces out of range", "mesh.ply", binary_ply(v, f + len(v)))
+    yield from mesh("OBJ with a NaN vertex", "mesh.obj", obj_text(nan_v, f))
     inf_v = v.astype(np.float64)
     inf_v[5, 2] = np.inf
-    yield mesh("OBJ with an Inf vertex", "mesh.obj", obj_text(inf_v, f))
-    yield mesh("binary garbage as OBJ", "mesh.obj", b"\x00\x01\x02" * 300)
-    yield mesh("OBJ face index 0", "mesh.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0 1 2\n")
-    yield mesh("OBJ of 10M faces declared", "mesh.obj", b"v 0 0 0\n" + b"f 1 1 1\n" * 10 + b"\n", (413, 422))
-    yield mesh("a mesh of a few cm (units)", "mesh.ply", binary_ply(v * 0.01, f))
-    yield mesh("wrong suffix", "mesh.stl", parts["ply"])  # type: ignore[arg-type]
-    yield Case("scan mesh: no fit", SCANS, files={"mesh": good_ply})
+    yield from mesh("OBJ with an Inf vertex", "mesh.obj", obj_text(inf_v, f))
+    yield from mesh("binary garbage as OBJ", "mesh.obj", b"\x00\x01\x02" * 300)
+    yield from mesh("OBJ face index 0", "mesh.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0 1 2\n")
+    yield from mesh("OBJ of 10M faces declared", "mesh.obj", b"v 0 0 0\n" + b"f 1 1 1\n" * 10 + b"\n", (413, 422))
+    yield from mesh("a mesh of a few cm (units)", "mesh.ply", binary_ply(v * 0.01, f))
+    yield from mesh("wrong suffix", "mesh.stl", parts["ply"])  # type: ignore[arg-type]
+    yield Case("bare scan: unknown units", SCANS, files={"mesh": good_ply}, data={"units": "furlong"})
+    yield Case("bare scan: unknown up axis", SCANS, files={"mesh": good_ply}, data={"up": "w"})
+    yield Case("scan: units sent with a fit", SCANS, files={"mesh": good_ply, "fit": good_fit}, data={"units": "mm"})
+    no_normals = (
+        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    )
+    yield Case(
+        "bare scan: points without normals",
+        SCANS,
+        files={"mesh": ("p.ply", no_normals + b"0 0 0\n1 0 0\n0 1 0\n", octet)},
+    )
     body, ctype = multipart_text({"split": "train"})
     yield Case("scan: nothing sent", SCANS, body=body, content_type=ctype)
     yield Case("scan: split with a NUL", SCANS, files={"file": ("s.npz", good_npz, octet)}, data={"split": "tr\x00ain"})
