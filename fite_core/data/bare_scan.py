@@ -34,9 +34,9 @@ from fite_core.data.pointscan import (
     to_project_frame,
 )
 from fite_core.data.sampling import sample_surface
-from fite_core.data.scan import Scan, file_sha256, scan_from_reconstruction
+from fite_core.data.scan import Scan, check_validated_digest, scan_from_reconstruction
 from fite_core.data.validate import MeshCheckConfig, check_cloud, check_faces, check_person_size, check_vectors
-from fite_core.errors import InvalidInputError, ValidatedFileChangedError
+from fite_core.errors import InvalidInputError
 from fite_core.progress import NULL_PROGRESS, Progress
 
 BARE_MESH_KEYS = ("scan_v", "scan_f")
@@ -148,14 +148,7 @@ def load_bare_scan(path: str | Path, sha256: str) -> BareScan:
         InvalidInputError: the file is not a bare scan's npz.
     """
     src = str(path)
-    digest = file_sha256(path)
-    if digest != sha256:
-        raise ValidatedFileChangedError(
-            f"the file's SHA-256 is {digest[:12]}..., not the validated file's {sha256[:12]}...: it changed "
-            "after it was validated",
-            "the scan file exactly as it was validated (upload it again)",
-            source=src,
-        )
+    check_validated_digest(path, sha256)
     arrays = read_npz(path, _FILE_ACCEPTED, src, keys=BARE_KEYS, allowed=BARE_KEYS).arrays
     if any(k not in arrays for k in BARE_POINT_KEYS) or (set(BARE_MESH_KEYS) & set(arrays)) not in (
         set(),

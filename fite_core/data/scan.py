@@ -156,6 +156,22 @@ def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def check_validated_digest(path: str | Path, sha256: str) -> None:
+    """Check that the file at ``path`` is the one validated before, whose SHA-256 was ``sha256``.
+
+    Raises:
+        ValidatedFileChangedError: its digest is another (it changed since it was validated).
+    """
+    digest = file_sha256(path)
+    if digest != sha256:
+        raise ValidatedFileChangedError(
+            f"the file's SHA-256 is {digest[:12]}..., not the validated file's {sha256[:12]}...: it changed "
+            "after it was validated",
+            "the scan file exactly as it was validated (upload it again)",
+            source=str(path),
+        )
+
+
 def _float64_or_float32(arr: np.ndarray) -> np.ndarray:
     """As :func:`load_scan` keeps a scan's point arrays: float32 as they are, anything else as float64."""
     return arr if arr.dtype == np.float32 else arr.astype(np.float64, copy=False)
@@ -171,14 +187,7 @@ def load_validated_scan(path: str | Path, sha256: str) -> Scan:
         InvalidInputError: the file is not an npz with the scan's keys (it cannot be one that was validated).
     """
     src = str(path)
-    digest = file_sha256(path)
-    if digest != sha256:
-        raise ValidatedFileChangedError(
-            f"the file's SHA-256 is {digest[:12]}..., not the validated file's {sha256[:12]}...: it changed "
-            "after it was validated",
-            "the scan file exactly as it was validated (upload it again)",
-            source=src,
-        )
+    check_validated_digest(path, sha256)
     arrays = read_npz(path, _ACCEPTED, src, keys=SCAN_KEYS, allowed=SCAN_ALLOWED_KEYS).arrays
     missing = [k for k in SCAN_KEYS if k not in arrays]
     if missing:
