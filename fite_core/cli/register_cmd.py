@@ -53,8 +53,6 @@ def register(
         fail(f"--up {up!r}; accepted: {' | '.join(UPS)}")
     if units not in UNITS:
         fail(f"--units {units!r}; accepted: {' | '.join(UNITS)}")
-    if not scans:
-        fail("no scans given; accepted: one or more scan files")
     with library_errors():
         config = register_config(preset, steps, threads)
         model = load_body(body)

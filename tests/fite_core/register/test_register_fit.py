@@ -182,3 +182,19 @@ def test_holes_noise_and_a_floor_do_not_break_it():
     true_joints = _joints(known_pose(), TRANSL, None)
     mpjpe = np.linalg.norm(_joints(reg.fit.pose, reg.fit.transl, result.betas) - true_joints, axis=1)
     assert mpjpe.mean() < 0.06, mpjpe.round(3)
+
+
+def test_cli_registers_a_mesh_and_writes_what_fite_template_reads(tmp_path):
+    """`fite register` end to end on one mesh of the stand-in body (its fitted body.npz as --body)."""
+    result, scan = _registered()
+    write_registration(result, [scan], shaped_standin(), tmp_path / "first")
+    body = shaped_standin()
+    save_mesh_ply(tmp_path / "walk.ply", posed_mesh(body, known_pose(), TRANSL, BETAS), body.faces)
+    args = ["--out", str(tmp_path / "out"), "--body", str(tmp_path / "first" / "body.npz"), "--preset", "fast"]
+    res = _cli(str(tmp_path / "walk.ply"), *args, "--steps", "20", "--no-progress")
+    assert res.exit_code == 0, res.output
+    assert "1 scans registered to" in res.stdout and "walk: " in res.stdout and "mm outside on average" in res.stdout
+    names = {str(p.relative_to(tmp_path / "out")) for p in (tmp_path / "out").rglob("*") if p.is_file()}
+    assert names == {"walk.fit.json", "train/walk.npz", "body.npz", "registration.json"}
+    report = json.loads((tmp_path / "out" / "registration.json").read_text())
+    assert [s["name"] for s in report["scans"]] == ["walk"] and report["calibration"] == "walk"
