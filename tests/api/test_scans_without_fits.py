@@ -196,3 +196,24 @@ def test_registration_job_refusals(client: TestClient, subject: dict, outfit: di
     other = client.post("/v1/subjects", json={"name": "bob"}).json()
     assert_problem(client.post(f"/v1/subjects/{other['id']}/registration-jobs", json={}), 409, "no scan without a fit")
     assert_problem(client.post("/v1/subjects/sub_nope/registration-jobs", json={}), 404, accepted=False)
+
+
+def test_the_python_client_uploads_lists_and_registers_bare_scans(
+    client: TestClient, subject: dict, outfit: dict, base_scan: dict, tmp_path: Path
+) -> None:
+    """api/client.py's methods for scans without fits, over the app in this process (TestClient's transport)."""
+    from api.client import FiteClient, FiteError
+
+    path = tmp_path / "scanner.ply"
+    path.write_bytes(mesh_bytes(z_up_mm(base_scan), "ply"))
+    key = client.headers["Authorization"].removeprefix("Bearer ")
+    fc = FiteClient(str(client.base_url), transport=client._transport, api_key=key)  # the app, no socket
+    (scan,) = fc.upload_bare_scan(outfit["id"], path, units="mm", up="z")
+    assert (scan["fit"], scan["summary"]["units"], scan["summary"]["up"]) == ("none", "mm", "z")
+    listed = fc.scans(outfit["id"], split="train")
+    assert scan["id"] in [s["id"] for s in listed] and {s["id"]: s["fit"] for s in listed}[scan["id"]] == "none"
+    job = fc.start_registration(subject["id"], preset="fast", calibration=scan["id"])
+    assert (job["kind"], job["state"], job["target_id"]) == ("register", "queued", subject["id"])
+    with pytest.raises(FiteError) as refused:
+        fc.start_registration(subject["id"], preset="fast")
+    assert refused.value.status == 409 and "not finished" in refused.value.problem["detail"]
