@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import select
@@ -68,6 +69,18 @@ def _bare(ctx: JobContext, scan: Scan) -> BareScan:
     return load_bare_scan(path, scan.validated_sha256 or scan.sha256)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Fitted:
+    """A scan's registered FITE scan, written to scratch and waiting to be stored."""
+
+    scan: Scan  # the bare scan's row, as the job read it
+    path: Path
+    digest: str
+    residuals: dict[str, Any]
+    summary: dict[str, Any]
+    validated: bool  # its fit passed the check: training jobs need not check it again
+
+
 def run_register(ctx: JobContext) -> dict[str, Any]:
     from fite_core.data.bare_scan import fitted_scan
     from fite_core.data.scan import file_sha256, save_scan
@@ -119,7 +132,7 @@ def run_register(ctx: JobContext) -> dict[str, Any]:
     shaped = body if betas is None else subject_body(ctx.services.settings, subject.body, betas)
     fingerprint = shaped.fingerprint()
     check = FitCheckConfig()
-    made = []  # (scan row, file, residuals, summary, validated)
+    made: list[_Fitted] = []
     for i, (scan, bare, reg) in enumerate(zip(scans, bares, result.scans, strict=True)):
         ctx.progress.update(STAGE, i, len(scans), message=f"scan {scan.id}")
         ctx.progress.check_cancelled()
@@ -142,31 +155,31 @@ def run_register(ctx: JobContext) -> dict[str, Any]:
             "points": int(len(fitted.scan.points)),
             "repairs": list(fitted.scan.repairs),
         }
-        made.append((scan, path, file_sha256(path), residuals, summary, residuals["fit_check"] == "passed"))
+        made.append(_Fitted(scan, path, file_sha256(path), residuals, summary, residuals["fit_check"] == "passed"))
     ctx.progress.update(STAGE, len(scans), len(scans), message="storing the fitted scans")
     with ctx.services.db.transaction() as s:  # the references first: no delete takes the files meanwhile
-        hold_blobs(s, [scan_key(digest) for _, _, digest, _, _, _ in made])
+        hold_blobs(s, [scan_key(m.digest) for m in made])
     released: list[str] = []
     try:
-        for _, path, digest, _, _, _ in made:
-            ctx.services.store.put_file(scan_key(digest), path, move=True)
+        for m in made:
+            ctx.services.store.put_file(scan_key(m.digest), m.path, move=True)
         ctx.progress.check_cancelled()
         with ctx.services.db.transaction() as s:
             registered = []
-            for scan, _, digest, residuals, summary, validated in made:
-                live = s.get(Scan, scan.id)
-                key = scan_key(digest)
-                if live is None or live.fit != ScanFit.NONE.value or live.key != scan.key:
+            for m in made:
+                live = s.get(Scan, m.scan.id)
+                key = scan_key(m.digest)
+                if live is None or live.fit != ScanFit.NONE.value or live.key != m.scan.key:
                     drop_blob(s, key)  # deleted or replaced meanwhile: this file is not needed
                     released.append(key)
                     continue
                 drop_blob(s, live.key)  # the bare scan's file
                 released.append(live.key)
-                live.key, live.sha256, live.size = key, digest, ctx.services.store.size(key)
-                live.validated_sha256 = digest if validated else None
-                live.validated_body = fingerprint if validated else None
-                live.fit, live.fit_residuals, live.summary = ScanFit.REGISTERED.value, residuals, summary
-                registered.append(scan.id)
+                live.key, live.sha256, live.size = key, m.digest, ctx.services.store.size(key)
+                live.validated_sha256 = m.digest if m.validated else None
+                live.validated_body = fingerprint if m.validated else None
+                live.fit, live.fit_residuals, live.summary = ScanFit.REGISTERED.value, m.residuals, m.summary
+                registered.append(m.scan.id)
             if betas is not None:
                 live_subject = s.get(Subject, subject.id)
                 if live_subject is None:
@@ -174,9 +187,9 @@ def run_register(ctx: JobContext) -> dict[str, Any]:
                 live_subject.betas, live_subject.body_fingerprint = betas, fingerprint
     except BaseException:
         with ctx.services.db.transaction() as s:  # nothing was pointed at the new files: let them go
-            for _, _, digest, _, _, _ in made:
-                drop_blob(s, scan_key(digest))
-        release_unreferenced(ctx.services, [scan_key(d) for _, _, d, _, _, _ in made])
+            for m in made:
+                drop_blob(s, scan_key(m.digest))
+        release_unreferenced(ctx.services, [scan_key(m.digest) for m in made])
         raise
     release_unreferenced(ctx.services, released)
     log.info("registered %d scan(s) of subject %s", len(registered), subject.id)
@@ -186,6 +199,6 @@ def run_register(ctx: JobContext) -> dict[str, Any]:
         "betas": betas if betas is not None else subject.betas,
         "shape_fitted": betas is not None,
         "betas_clipped": clipped,  # indices of fitted betas beyond the body's beta_limit, clipped to it
-        "fit_check_failed": [s.id for s, _, _, r, _, _ in made if r["fit_check"] != "passed" and s.id in registered],
+        "fit_check_failed": [m.scan.id for m in made if not m.validated and m.scan.id in registered],
         "seconds": round(time.perf_counter() - t0, 1),
     }
