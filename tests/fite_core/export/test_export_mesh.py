@@ -37,6 +37,14 @@ from fite_core.export.preview import PreviewConfig, background_mask, png_bytes, 
 from tests.fite_core.avatar.avatar_stage2_fixtures import stage2_data, trained  # noqa: F401 (fixtures)
 
 OUTFIT = "skirt"
+# the frames of the dance that the tests of the decoded mesh look at: ``dance_mesh`` decodes these only (the
+# whole dance, 127 frames, is decoded once, by export_motion in test_dance_glb_reads_back_...)
+FRAMES = (*range(10), 63, 64, 100, 126)
+
+
+def at(frame: int) -> int:
+    """The index in ``dance_mesh`` of frame ``frame`` of the dance."""
+    return FRAMES.index(frame)
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +59,9 @@ def dance():
 
 @pytest.fixture(scope="module")
 def dance_mesh(avatar, dance) -> MeshAnimation:
-    return animate_mesh(avatar, OUTFIT, dance.poses, dance.transl, fps=dance.fps)
+    """The dance's ``FRAMES`` decoded (its frame ``k`` at index ``at(k)``)."""
+    frames = list(FRAMES)
+    return animate_mesh(avatar, OUTFIT, dance.poses[frames], dance.transl[frames], fps=dance.fps)
 
 
 def glb_frames(doc: pygltflib.GLTF2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -102,8 +112,8 @@ def test_a_vertex_on_a_template_point_takes_that_points_code(avatar):
 
 def test_every_frame_is_the_decoders_output_at_the_vertices(avatar, dance, dance_mesh):
     entry = avatar.outfit(OUTFIT)
-    assert dance_mesh.num_frames == dance.num_frames == 127
-    assert dance_mesh.vertices.shape == (127, len(entry.vertices), 3)
+    assert dance.num_frames == 127 and dance_mesh.num_frames == len(FRAMES)
+    assert dance_mesh.vertices.shape == (len(FRAMES), len(entry.vertices), 3)
     np.testing.assert_array_equal(dance_mesh.faces, entry.faces)
     assert np.isfinite(dance_mesh.vertices).all() and np.isfinite(dance_mesh.normals).all()
     inputs = vertex_inputs(entry)
@@ -113,8 +123,8 @@ def test_every_frame_is_the_decoders_output_at_the_vertices(avatar, dance, dance
         x = batch_inputs(entry, avatar.skeleton, avatar.render_config, dance.poses[k : k + 1], dance.transl[k : k + 1])
         with torch.no_grad():
             out = model(x.posmaps, t(inputs.vertices), t(inputs.weights), t(inputs.geom), x.transforms, x.transl)
-        np.testing.assert_allclose(dance_mesh.vertices[k], out.points[0].numpy(), atol=1e-5)
-        np.testing.assert_allclose(dance_mesh.normals[k], out.normals[0].numpy(), atol=1e-5)
+        np.testing.assert_allclose(dance_mesh.vertices[at(k)], out.points[0].numpy(), atol=1e-5)
+        np.testing.assert_allclose(dance_mesh.normals[at(k)], out.normals[0].numpy(), atol=1e-5)
 
 
 def test_the_mesh_lies_on_the_decoded_point_cloud_of_the_same_frame(avatar, dance, dance_mesh):
@@ -124,9 +134,9 @@ def test_the_mesh_lies_on_the_decoded_point_cloud_of_the_same_frame(avatar, danc
     spacing = cKDTree(entry.points).query(entry.vertices)[0].mean()  # vertex -> template point, canonical
     clouds = animate(avatar, OUTFIT, dance.poses[[0, 100]], dance.transl[[0, 100]])
     for i, k in enumerate((0, 100)):
-        d = cKDTree(clouds.points[i]).query(dance_mesh.vertices[k])[0]
+        d = cKDTree(clouds.points[i]).query(dance_mesh.vertices[at(k)])[0]
         assert d.mean() < 1.5 * spacing + 0.002, (k, d.mean(), spacing)
-    other = cKDTree(clouds.points[1]).query(dance_mesh.vertices[0])[0].mean()
+    other = cKDTree(clouds.points[1]).query(dance_mesh.vertices[at(0)])[0].mean()
     assert other > 3 * spacing  # a wrong frame would not fit
 
 
@@ -190,10 +200,10 @@ def test_glb_frame_k_is_the_decoded_frame_k(dance_mesh):
     doc = pygltflib.GLTF2().load_from_bytes(glb_bytes(dance_mesh))
     base, targets, _ = glb_frames(doc)
     for k in (0, 1, 64, 126):
-        np.testing.assert_allclose(base + targets[k], dance_mesh.vertices[k], atol=1e-5)
+        np.testing.assert_allclose(base + targets[at(k)], dance_mesh.vertices[at(k)], atol=1e-5)
     prim = doc.meshes[0].primitives[0]
-    acc = doc.accessors[prim.targets[64]["POSITION"]]
-    np.testing.assert_allclose(acc.max, targets[64].max(0), atol=1e-6)  # the bounds glTF requires
+    acc = doc.accessors[prim.targets[at(64)]["POSITION"]]
+    np.testing.assert_allclose(acc.max, targets[at(64)].max(0), atol=1e-6)  # the bounds glTF requires
     assert "NORMAL" in prim.targets[0] and prim.attributes.NORMAL is not None
 
 
